@@ -1,0 +1,146 @@
+"""The four-mass flexible manipulator, written once as CasADi expressions.
+
+Everything that needs the dynamics derives it from :func:`plant_rhs`: the
+discrete closed loop (:mod:`objectives.loop`), the linearized model
+(:func:`linearize`) and, through the smooth gear, gradients.
+
+States ``x = [qm, qa1, qa2, qa3, dqm, dqa1, dqa2, dqa3]`` (angles on the motor
+side of the gear, rad and rad/s); inputs are the motor-side torque ``u + w``
+and the tool torque ``v`` [Nm]; the parameter vector follows
+:data:`objectives.benchmark.PARAMETER_NAMES`.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from objectives import benchmark as bm
+
+N_STATES = 8
+N_PARAMETERS = len(bm.PARAMETER_NAMES)
+GearKind = Literal["piecewise", "smooth"]
+
+
+def _ramp(s, smooth_width: float | None):
+    """max(s, 0), or its softplus smoothing eps*log(1+exp(s/eps))."""
+    if smooth_width is None:
+        return ca.fmax(s, 0)
+    eps = smooth_width
+    # Written as max(s,0) + eps*log1p(exp(-|s|/eps)) so it never overflows.
+    return ca.fmax(s, 0) + eps * ca.log1p(ca.exp(-ca.fabs(s) / eps))
+
+
+def gear_torque(delta, k1_low, k1_high, k1_pos, smooth_width: float | None = None):
+    """Gear spring torque g(delta) [Nm] of the five-segment odd elasticity.
+
+    Slopes ``k1_low`` for ``|delta| < k1_pos/2``, the mean slope up to
+    ``k1_pos`` and ``k1_high`` beyond. With ``smooth_width`` [rad] the ramps
+    are softplus-smoothed (for gradients only; evaluation uses the exact one).
+    Works on CasADi symbols and on plain floats.
+    """
+    k1_mid = (k1_low + k1_high) / 2
+    half_pos = k1_pos / 2
+    r = lambda s: _ramp(s, smooth_width)  # noqa: E731
+    return (k1_low * delta
+            + (k1_mid - k1_low) * (r(delta - half_pos) - r(-delta - half_pos))
+            + (k1_high - k1_mid) * (r(delta - k1_pos) - r(-delta - k1_pos)))
+
+
+def plant_rhs(x, motor_torque, tool_torque, p, smooth_width: float | None = None):
+    """dx/dt of the four-mass model (BENCHMARK.md §1) as a CasADi expression."""
+    P = dict(zip(bm.PARAMETER_NAMES, ca.vertsplit(p)))
+    qm, qa1, qa2, qa3, dqm, dqa1, dqa2, dqa3 = ca.vertsplit(x)
+    tau1 = (gear_torque(qm - qa1, P["k1_low"], P["k1_high"], P["k1_pos"], smooth_width)
+            + P["d1"] * (dqm - dqa1))
+    tau2 = P["k2"] * (qa1 - qa2) + P["d2"] * (dqa1 - dqa2)
+    tau3 = P["k3"] * (qa2 - qa3) + P["d3"] * (dqa2 - dqa3)
+    return ca.vertcat(
+        dqm, dqa1, dqa2, dqa3,
+        (motor_torque - tau1 - P["fm"] * dqm) / P["Jm"],
+        (tau1 - tau2 - P["fa1"] * dqa1) / P["Ja1"],
+        (tau2 - tau3 - P["fa2"] * dqa2) / P["Ja2"],
+        (tau3 + tool_torque - P["fa3"] * dqa3) / P["Ja3"],
+    )
+
+
+def tool_position(x, p):
+    """Tool position z = (l1 qa1 + l2 qa2 + l3 qa3) / n [m]."""
+    P = dict(zip(bm.PARAMETER_NAMES, ca.vertsplit(p)))
+    return (P["l1"] * x[1] + P["l2"] * x[2] + P["l3"] * x[3]) / P["n"]
+
+
+def rhs_function(smooth_width: float | None = None) -> ca.Function:
+    """``f(x, motor_torque, tool_torque, p) -> dx/dt`` as a CasADi Function."""
+    x = ca.SX.sym("x", N_STATES)
+    um = ca.SX.sym("motor_torque")
+    v = ca.SX.sym("tool_torque")
+    p = ca.SX.sym("p", N_PARAMETERS)
+    return ca.Function("plant_rhs", [x, um, v, p],
+                       [plant_rhs(x, um, v, p, smooth_width)],
+                       ["x", "motor_torque", "tool_torque", "p"], ["dx"])
+
+
+def rk4_step(f: ca.Function, x, motor_torque, tool_torque, p, dt: float, substeps: int):
+    """Classic RK4 over ``dt`` in ``substeps`` equal substeps, inputs held."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = f(x, motor_torque, tool_torque, p)
+        k2 = f(x + h / 2 * k1, motor_torque, tool_torque, p)
+        k3 = f(x + h / 2 * k2, motor_torque, tool_torque, p)
+        k4 = f(x + h * k3, motor_torque, tool_torque, p)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def segment_deflection(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> float:
+    """A gear deflection [rad] strictly inside the segment with slope ``k1``."""
+    k1_pos = params[bm.PARAMETER_NAMES.index("k1_pos")]
+    return {"low": 0.0, "mid": 0.75 * k1_pos, "high": 2.0 * k1_pos}[k1]
+
+
+_JACOBIANS: ca.Function | None = None
+
+
+def _jacobians() -> ca.Function:
+    global _JACOBIANS
+    if _JACOBIANS is None:
+        x = ca.SX.sym("x", N_STATES)
+        um = ca.SX.sym("um")
+        v = ca.SX.sym("v")
+        p = ca.SX.sym("p", N_PARAMETERS)
+        dx = plant_rhs(x, um, v, p)
+        z = tool_position(x, p)
+        _JACOBIANS = ca.Function(
+            "plant_jacobians", [x, p],
+            [ca.jacobian(dx, x), ca.jacobian(dx, um), ca.jacobian(dx, v),
+             ca.jacobian(x[0], x), ca.jacobian(z, x)])
+    return _JACOBIANS
+
+
+def linearize(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
+    """Linearized model (paper eq. 13-15) at the gear segment ``k1``.
+
+    Returns
+    -------
+    A, B, C, E, Bv : numpy arrays
+        ``dx = A x + B (u + w) + Bv v``, ``y = C x``, ``z = E x``. The paper's
+        B has both torque inputs as columns of J^-1; B and Bv are its first
+        and last columns.
+    """
+    x0 = np.zeros(N_STATES)
+    x0[0] = segment_deflection(params, k1)  # qm - qa1 inside the segment
+    A, B, Bv, C, E = (np.array(m, dtype=float) for m in _jacobians()(x0, params))
+    return A, B, C, E, Bv
+
+
+def resonance_frequencies_hz(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> np.ndarray:
+    """Open-loop resonance frequencies [Hz], ascending.
+
+    The damped frequencies, Im(lambda)/(2 pi), of the complex eigenvalue
+    pairs of the linearized A at the gear segment ``k1``.
+    """
+    eigenvalues = np.linalg.eigvals(linearize(params, k1)[0])
+    return np.sort(eigenvalues.imag[eigenvalues.imag > 0]) / (2 * np.pi)
