@@ -1,0 +1,172 @@
+"""Full evaluation of a design (C1, C2): every run, measures, cost, feasibility.
+
+One evaluation is the 21 regular runs (Mnom with C1, M1 and M2 with C2, and
+Mnom with C2 when C2 differs from C1) plus the robustness runs on Mnom (gain
+x2.5 and Td = 2 ms, for C1 and C2), each with its linear stability check.
+Runs execute in parallel threads through joblib: the compiled rollout
+releases the GIL.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import joblib
+import numpy as np
+
+from objectives import benchmark as bm
+from objectives import constraints
+from objectives.controller import Controller
+from objectives.cost import total_cost, weighted_sum, worst_case
+from objectives.disturbances import disturbances
+from objectives.loop import simulate
+from objectives.measures import is_bounded, limit_cycle_um, measures
+from objectives.models import SET_NAMES, Model, model_sets
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One closed-loop run: which controller on which model, and how."""
+
+    controller: str                  # "C1", "C2" or "C1=C2"
+    model: Model
+    gain: float = 1.0
+    delay_samples: int = bm.DELAY_SAMPLES
+    scored: bool = False             # its measures enter V_nom, V1 or V2
+    settling_checked: bool = False   # its Ts_i are constrained
+
+    @property
+    def regular(self) -> bool:
+        return self.gain == 1.0 and self.delay_samples == bm.DELAY_SAMPLES
+
+    @property
+    def case(self) -> str:
+        if self.gain != 1.0:
+            return f"gain x{self.gain:g}"
+        if self.delay_samples != bm.DELAY_SAMPLES:
+            return f"Td = {self.delay_samples * bm.SAMPLE_TIME * 1e3:g} ms"
+        return "regular"
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What one run produced; ``measures`` is None if the run diverged."""
+
+    spec: RunSpec
+    bounded: bool
+    max_abs_z: float
+    limit_cycle_um: float
+    spectral_radii: dict[str, float]
+    measures: dict[str, float] | None
+    violations: list[constraints.Violation]
+
+
+@dataclass
+class Evaluation:
+    """Cost and feasibility of a design. V values are None only where a run diverged."""
+
+    V_nom: float | None
+    V1: float | None
+    V2: float | None
+    V: float | None
+    feasible: bool
+    violations: list[constraints.Violation]
+    measures: dict[str, dict[str, float] | None]     # "nom", "M1" (worst), "M2" (worst)
+    runs: list[RunResult] = field(repr=False, default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``evaluate --json`` object."""
+        return {"V_nom": self.V_nom, "V1": self.V1, "V2": self.V2, "V": self.V,
+                "feasible": self.feasible,
+                "violations": [v.to_dict() for v in self.violations],
+                "measures": self.measures}
+
+
+def run_specs(same_controller: bool) -> list[RunSpec]:
+    """Every run of one evaluation, without duplicates when C1 = C2."""
+    nominal = model_sets()["nom"][0]
+    c1 = "C1=C2" if same_controller else "C1"
+    specs = [RunSpec(c1, nominal, scored=True, settling_checked=True)]
+    for set_name in ("M1", "M2"):
+        specs += [RunSpec("C2", m, scored=True, settling_checked=True) for m in model_sets()[set_name]]
+    for label in [c1] if same_controller else [c1, "C2"]:
+        if label == "C2":
+            specs.append(RunSpec("C2", nominal))   # stability and T_NOISE of C2 on Mnom
+        specs.append(RunSpec(label, nominal, gain=bm.ROBUST_GAIN))
+        specs.append(RunSpec(label, nominal, delay_samples=bm.ROBUST_DELAY_SAMPLES))
+    return specs
+
+
+def run_one(spec: RunSpec, controller: Controller, compiled: bool = True) -> RunResult:
+    """Simulate one run and check its constraints."""
+    parameters = spec.model.parameter_vector
+    response = simulate(parameters, controller, spec.gain, spec.delay_samples, compiled=compiled)
+    with np.errstate(invalid="ignore", over="ignore"):
+        bounded = is_bounded(response)
+        max_abs_z = float(np.max(np.abs(response.tool_position)))
+        if not math.isfinite(max_abs_z):
+            max_abs_z = math.inf
+        cycle = limit_cycle_um(response) if bounded else math.inf
+    radii = {slope: constraints.spectral_radius(spec.model.parameters, controller, slope,
+                                                spec.gain, spec.delay_samples)
+             for slope in constraints.GEAR_SLOPES}
+    run_measures = None
+    if bounded and spec.regular:
+        band = bm.SETTLING_BAND_MM[spec.model.set_name]
+        run_measures = measures(response, disturbances().static_torque, band)
+    violations = constraints.check_run(
+        model=spec.model.name, controller=spec.controller, case=spec.case, bounded=bounded,
+        max_abs_z=max_abs_z, limit_cycle_um=cycle, spectral_radii=radii,
+        measures=run_measures if spec.regular else None,
+        settling_limit_s=bm.SETTLING_LIMIT_S[spec.model.set_name] if spec.settling_checked else None)
+    return RunResult(spec, bounded, max_abs_z, cycle, radii, run_measures, violations)
+
+
+class Evaluator:
+    """Scores designs; holds the worker pool settings.
+
+    Parameters
+    ----------
+    n_jobs : int, optional
+        Parallel threads for the runs (default: all cores).
+    compiled : bool
+        Use the compiled rollout when a C compiler is available.
+    """
+
+    def __init__(self, n_jobs: int | None = None, compiled: bool = True):
+        self.n_jobs = n_jobs or os.cpu_count() or 1
+        self.compiled = compiled
+
+    def evaluate(self, c2: Controller, c1: Controller | None = None) -> Evaluation:
+        """Evaluate the design; ``c1`` defaults to ``c2``."""
+        same = c1 is None or c1.key() == c2.key()
+        c1 = c2 if c1 is None else c1
+        specs = run_specs(same)
+        chosen = {"C1": c1, "C2": c2, "C1=C2": c2}
+        tasks = (joblib.delayed(run_one)(s, chosen[s.controller], self.compiled) for s in specs)
+        results = joblib.Parallel(n_jobs=self.n_jobs, prefer="threads")(tasks)
+        return summarize(results)
+
+
+def summarize(results: list[RunResult]) -> Evaluation:
+    """Combine run results into measures per set, V's and violations."""
+    per_set: dict[str, list[dict[str, float] | None]] = {name: [] for name in SET_NAMES}
+    for r in results:
+        if r.spec.scored:
+            per_set[r.spec.model.set_name].append(r.measures)
+    table: dict[str, dict[str, float] | None] = {}
+    for name, rows in per_set.items():
+        table[name] = None if any(m is None for m in rows) else worst_case(rows)
+    v = {name: None if m is None else weighted_sum(m) for name, m in table.items()}
+    total = None if None in v.values() else total_cost(v["nom"], v["M1"], v["M2"])
+    violations = [x for r in results for x in r.violations]
+    return Evaluation(v["nom"], v["M1"], v["M2"], total, not violations, violations, table,
+                      list(results))
+
+
+def evaluate(c2: Controller, c1: Controller | None = None, n_jobs: int | None = None) -> Evaluation:
+    """Convenience: :meth:`Evaluator.evaluate` with default settings."""
+    return Evaluator(n_jobs).evaluate(c2, c1)
