@@ -1,0 +1,91 @@
+"""Speed benchmark: full evaluations per second, side by side in one run.
+
+Rows: the evaluator on all cores, on one core, CasADi's VM without a
+compiler and the naive per-sample ``solve_ivp`` loop (both extrapolated from
+a short slice, as a full evaluation would take minutes). Medians of repeated
+timings; ratios are against the naive loop.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.integrate
+
+from objectives import benchmark as bm
+from objectives.controller import Controller, load
+from objectives.evaluate import Evaluator, run_specs
+from objectives.loop import benchmark_inputs, loop_parameters, rollout
+from objectives.models import NOMINAL
+from objectives.plant import rhs_function
+
+
+REFERENCE_PID = Path(__file__).resolve().parent.parent / "studies" / "reference_pid.json"
+
+
+def _median_seconds(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def naive_loop_seconds(controller: Controller, n_samples: int) -> float:
+    """Seconds for ``n_samples`` of the closed loop, each sample one ``solve_ivp``."""
+    f = rhs_function()
+    p = NOMINAL.parameter_vector
+    inputs = benchmark_inputs(n_samples)
+    start = time.perf_counter()
+    x = np.zeros(8)
+    xc = np.zeros(controller.order)
+    previous_qm = 0.0
+    for w, v, noise in inputs:
+        error = -(previous_qm + noise)
+        u = float(np.clip(controller.C @ xc + controller.D * error, -bm.TORQUE_LIMIT, bm.TORQUE_LIMIT))
+        xc = controller.A @ xc + controller.B * error
+        previous_qm = x[0]
+        solution = scipy.integrate.solve_ivp(
+            lambda t, state: np.asarray(f(state, u + w, v, p)).ravel(), (0.0, bm.SAMPLE_TIME), x)
+        x = solution.y[:, -1]
+    return time.perf_counter() - start
+
+
+def run_benchmark(repeats: int = 7, naive_samples: int = 200) -> dict[str, float]:
+    """Print and return full evaluations per second for each method."""
+    controller = load(REFERENCE_PID)
+    runs = len(run_specs(same_controller=True))
+    samples_per_evaluation = runs * bm.N_SAMPLES
+    compiled = rollout(controller.order).compiled
+    print(f"one full evaluation = {runs} runs x {bm.N_SAMPLES} samples; "
+          f"{os.cpu_count()} cores; compiled rollout: {'yes' if compiled else 'no (VM fallback)'}")
+
+    rates: dict[str, float] = {}
+    for label, n_jobs in ((f"evaluator, {os.cpu_count()} threads", None), ("evaluator, 1 thread", 1)):
+        evaluator = Evaluator(n_jobs=n_jobs)
+        evaluator.evaluate(controller)  # warm-up: compile or load, caches
+        rates[label] = 1.0 / _median_seconds(lambda: evaluator.evaluate(controller), repeats)
+
+    vm = rollout(controller.order, compiled=False)
+    params = loop_parameters(NOMINAL.parameter_vector, controller)
+    slice_samples = 2000
+    inputs = benchmark_inputs(slice_samples)
+    vm.run(params, inputs)
+    vm_seconds = _median_seconds(lambda: vm.run(params, inputs), max(1, repeats // 2))
+    rates["CasADi VM, 1 thread (extrapolated)"] = slice_samples / (vm_seconds * samples_per_evaluation)
+
+    naive_seconds = naive_loop_seconds(controller, naive_samples)
+    naive_rate = naive_samples / (naive_seconds * samples_per_evaluation)
+    rates["naive solve_ivp loop (extrapolated)"] = naive_rate
+
+    print(f"{'method':<40}{'evals/s':>10}{'s/eval':>10}{'x naive':>12}")
+    for label, rate in rates.items():
+        print(f"{label:<40}{rate:>10.3g}{1 / rate:>10.3g}{rate / naive_rate:>12.0f}")
+    print(f"(medians of {repeats} evaluations; naive loop timed over {naive_samples} samples, "
+          f"VM over {slice_samples})")
+    return rates

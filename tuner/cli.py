@@ -1,0 +1,125 @@
+"""Command line: ``python -m tuner COMMAND``.
+
+Input errors print one line naming the file and the problem and exit with
+code 2; infeasible or diverging designs are results, printed like any other.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from objectives import benchmark as bm
+from objectives.controller import ControllerFileError, load
+from objectives.evaluate import Evaluation, Evaluator
+
+EXIT_INPUT_ERROR = 2
+
+
+class InputError(Exception):
+    """Bad user input; the message is the one line shown."""
+
+
+def _number(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def format_table(result: Evaluation) -> str:
+    """A Table-I-style table: the 15 measures per set, the V's and feasibility."""
+    header = f"{'measure':<14}{'Mnom':>10}{'M1 worst':>10}{'M2 worst':>10}"
+    lines = [header, "-" * len(header)]
+    for name in bm.MEASURE_NAMES:
+        label = f"{name} [{bm.MEASURE_UNITS[name]}]"
+        cells = "".join(f"{_number(None if m is None else m[name]):>10}"
+                        for m in (result.measures[s] for s in ("nom", "M1", "M2")))
+        lines.append(f"{label:<14}{cells}")
+    lines.append("-" * len(header))
+    for label, value in (("V_nom", result.V_nom), ("V1", result.V1), ("V2", result.V2),
+                         ("V", result.V)):
+        lines.append(f"{label:<14}{_number(value, 2):>10}")
+    if result.feasible:
+        lines.append("feasible: yes")
+    else:
+        lines.append(f"feasible: no ({len(result.violations)} violation"
+                     f"{'s' if len(result.violations) != 1 else ''})")
+        lines += [f"  - {v}" for v in result.violations]
+    return "\n".join(lines)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    try:
+        c2 = load(args.controller)
+        c1 = load(args.c1) if args.c1 else None
+    except ControllerFileError as exc:
+        raise InputError(str(exc)) from None
+    evaluator = Evaluator(n_jobs=args.jobs)
+    for _ in range(args.repeat):
+        result = evaluator.evaluate(c2, c1)
+    if args.json:
+        print(json.dumps(result.to_dict(), allow_nan=False))
+    else:
+        print(format_table(result))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from tuner.bench import run_benchmark
+
+    run_benchmark(repeats=args.repeats, naive_samples=args.naive_samples)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m tuner",
+        description="Tune and evaluate controllers for the flexible-manipulator benchmark.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    evaluate = commands.add_parser(
+        "evaluate", help="score a controller on the benchmark (cost V and feasibility)",
+        description="Score a design: C2 over Mnom, M1, M2 and the robustness runs; "
+                    "C1 (default: the same controller) over Mnom.")
+    evaluate.add_argument("controller", metavar="C2.json", help="controller file for C2")
+    evaluate.add_argument("--c1", metavar="C1.json", help="controller file for C1 (default: C2)")
+    evaluate.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluate.add_argument("--repeat", type=_positive_int, default=1, metavar="N",
+                          help="evaluate N times in this process, print once (for timing)")
+    evaluate.add_argument("--jobs", type=_positive_int, default=None, metavar="N",
+                          help="parallel runs (default: all cores)")
+    evaluate.set_defaults(handler=cmd_evaluate)
+
+    bench = commands.add_parser(
+        "bench", help="measure full evaluations per second",
+        description="Full evaluations per second on all cores and on one core, beside "
+                    "the naive per-sample solve_ivp loop (extrapolated from a short slice).")
+    bench.add_argument("--repeats", type=_positive_int, default=7, metavar="N",
+                       help="timed evaluations per setting; medians are printed (default 7)")
+    bench.add_argument("--naive-samples", type=_positive_int, default=200, metavar="N",
+                       help="samples of the naive loop to time (default 200)")
+    bench.set_defaults(handler=cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.handler(args)
+    except InputError as exc:
+        print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    except KeyboardInterrupt:
+        print(f"{parser.prog} {args.command}: interrupted", file=sys.stderr)
+        return 130
