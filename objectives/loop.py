@@ -2,12 +2,29 @@
 
 One sample of the loop is a CasADi Function built from :func:`plant_rhs`:
 measurement through the delay line, noise, controller, gain, saturation, and
-the plant integrated over the sample by classic RK4 with two substeps, inputs
-held (zero-order hold). The rollout over all samples runs that Function as C:
-CasADi generates the code, the system C compiler builds it once per
-controller order into a shared library cached on disk, and ctypes calls it
-(releasing the GIL, so threads run rollouts in parallel). Without a working
-compiler the same Function runs in CasADi's virtual machine, slower.
+the plant advanced over the sample with inputs held (zero-order hold).
+
+Two ways to advance the plant, both derived from the same expressions:
+
+* ``"rk4"`` (:func:`step_function`): classic RK4 with two substeps, the
+  accuracy floor of BENCHMARK.md §2, kept as the reference.
+* ``"exact"`` (:func:`exact_step_function`, the default): the gear g is
+  piecewise linear, so inside each of its five segments the plant is affine,
+  ``dx = A_s x + B (u+w) + Bv v + c_s``, and its zero-order-hold
+  discretization ``x+ = Phi_s x + Gamma_s [u+w, v, 1]`` is exact.
+  ``A_s, B, Bv, c_s`` are taken from :func:`plant_rhs` (its Jacobian and
+  value at a point inside the segment) and discretized with ``expm``, once
+  per model (:func:`discretization`). Each sample uses the segment of the
+  deflection ``qm - qa1`` at its start; if the deflection at its end lies in
+  another segment (a kink was crossed), the sample is redone with the RK4
+  step, so the result is never less accurate than the RK4 loop. Only the
+  chosen branch is executed (``Function.conditional``).
+
+The rollout over all samples runs the sample Function as C: CasADi generates
+the code, the system C compiler builds it once per controller order and
+method into a shared library cached on disk, and ctypes calls it (releasing
+the GIL, so threads run rollouts in parallel). Without a working compiler the
+same Function runs in CasADi's virtual machine, slower, with the same results.
 
 Loop state ``[x (8), xc (order), delay line (4)]``; the delay line holds
 ``qm`` at the previous four samples, so ``y_k = qm(t_k - d Ts) + n_k`` selects
@@ -29,16 +46,28 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
 
 from objectives import benchmark as bm
 from objectives.controller import Controller
 from objectives.disturbances import disturbances
-from objectives.plant import N_PARAMETERS, N_STATES, plant_rhs, rhs_function, rk4_step, tool_position
+from objectives.plant import (N_PARAMETERS, N_STATES, plant_rhs, rhs_function, rk4_step,
+                              segment_deflection, tool_position)
 
 log = logging.getLogger(__name__)
 
 DELAY_LINE = 4  # taps: enough for Td = 2 ms
 _COMPILE_FLAGS = ("-O2", "-fPIC", "-shared", "-Wl,-Bsymbolic")
+METHODS = ("exact", "rk4")
+
+#: Gear segments, from the most negative deflection: slopes kh, km, kl, km, kh.
+N_SEGMENTS = 5
+#: Columns of one segment's ``[Phi | Gamma]``: 8 states, then u + w, v and 1.
+_SEGMENT_COLUMNS = N_STATES + 3
+_SEGMENT_SIZE = N_STATES * _SEGMENT_COLUMNS
+#: Length of the :func:`discretization` vector.
+DISCRETIZATION_SIZE = N_SEGMENTS * _SEGMENT_SIZE
+_K1_POS = bm.PARAMETER_NAMES.index("k1_pos")
 
 
 @dataclass(frozen=True)
@@ -49,12 +78,13 @@ class Response:
     torque: np.ndarray          # u_k after saturation [Nm]
 
 
-def step_function(order: int, smooth_width: float | None = None) -> ca.Function:
-    """One sample of the closed loop for a controller of the given order.
+def _controller_part(order: int):
+    """Symbols and expressions of one sample, all but the plant update.
 
-    ``step(state, inputs, params) -> (next_state, [z_k, u_k])`` with
-    ``inputs = [w_k, v_k, n_k]`` and ``params`` = plant parameters, then
-    ``vec(Ac), Bc, Cc, Dc``, the delay-tap selector (4) and the loop gain.
+    Returns the step's inputs ``state, inputs, params`` (with the layout of
+    :func:`loop_parameters`), the plant state ``x``, the held motor-side
+    torque ``u + w``, the tool torque ``v``, the plant parameters ``p``, the
+    rest of the next state ``[xc_next, line_next]`` and the outputs ``[z, u]``.
     """
     x = ca.SX.sym("x", N_STATES)
     xc = ca.SX.sym("xc", order)
@@ -71,17 +101,30 @@ def step_function(order: int, smooth_width: float | None = None) -> ca.Function:
     error = -(ca.dot(tap, line) + noise)
     controller_output = (ca.mtimes(Cc, xc) if order else 0) + Dc * error
     u = ca.fmin(ca.fmax(gain * controller_output, -bm.TORQUE_LIMIT), bm.TORQUE_LIMIT)
-    f = rhs_function(smooth_width)
-    x_next = rk4_step(f, x, u + w, v, p, bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)
     xc_next = ca.mtimes(Ac, xc) + Bc * error
     line_next = ca.vertcat(x[0], line[:DELAY_LINE - 1])
 
     state = ca.vertcat(x, xc, line)
+    inputs = ca.vertcat(w, v, noise)
     params = ca.vertcat(p, ca.vec(Ac), Bc, ca.vec(Cc), Dc, tap, gain)
+    return (state, inputs, params, x, u + w, v, p, ca.vertcat(xc_next, line_next),
+            ca.vertcat(tool_position(x, p), u))
+
+
+def step_function(order: int, smooth_width: float | None = None) -> ca.Function:
+    """One sample of the closed loop, the plant by RK4 (two substeps).
+
+    ``step(state, inputs, params) -> (next_state, [z_k, u_k])`` with
+    ``inputs = [w_k, v_k, n_k]`` and ``params`` = plant parameters, then
+    ``vec(Ac), Bc, Cc, Dc``, the delay-tap selector (4) and the loop gain.
+    """
+    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = _controller_part(order)
+    f = rhs_function(smooth_width)
+    x_next = rk4_step(f, x, motor_torque, v, p, bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)
     return ca.Function(
         f"tuner_loop_step_n{order}",
-        [state, ca.vertcat(w, v, noise), params],
-        [ca.vertcat(x_next, xc_next, line_next), ca.vertcat(tool_position(x, p), u)],
+        [state, inputs, params],
+        [ca.vertcat(x_next, rest_next), outputs],
         ["state", "inputs", "params"], ["next_state", "outputs"])
 
 
@@ -96,30 +139,200 @@ def loop_parameters(model_parameters: np.ndarray, controller: Controller,
                            controller.C, [controller.D], tap, [gain]])
 
 
+# --- Exact discretization per gear segment ------------------------------------
+
+def gear_segment(deflection, k1_pos):
+    """Index 0..4 of the gear segment holding ``deflection`` (CasADi or float).
+
+    The kinks of :func:`objectives.plant.gear_torque` are at ``±k1_pos/2``
+    and ``±k1_pos``; a deflection exactly on a kink counts to the inner
+    segment (g is continuous there, so either is exact).
+    """
+    half = k1_pos / 2
+    return (2 + (deflection > half) + (deflection > k1_pos)
+            - (deflection < -half) - (deflection < -k1_pos))
+
+
+def _segment_deflections(model_parameters: np.ndarray) -> np.ndarray:
+    """A deflection strictly inside each segment, in segment order."""
+    high = segment_deflection(model_parameters, "high")
+    mid = segment_deflection(model_parameters, "mid")
+    low = segment_deflection(model_parameters, "low")
+    return np.array([-high, -mid, low, mid, high])
+
+
+_AFFINE: ca.Function | None = None
+
+
+def _affine_function() -> ca.Function:
+    """``(x0, p) -> (A, B, Bv, c)``: plant_rhs = A x + B (u+w) + Bv v + c near x0."""
+    global _AFFINE
+    if _AFFINE is None:
+        x = ca.SX.sym("x", N_STATES)
+        um, v = ca.SX.sym("um"), ca.SX.sym("v")
+        p = ca.SX.sym("p", N_PARAMETERS)
+        dx = plant_rhs(x, um, v, p)
+        A = ca.jacobian(dx, x)
+        c = ca.substitute(dx - ca.mtimes(A, x), ca.vertcat(um, v), ca.DM.zeros(2))
+        _AFFINE = ca.Function("plant_affine", [x, p],
+                              [A, ca.jacobian(dx, um), ca.jacobian(dx, v), c])
+    return _AFFINE
+
+
+def _check_affine(model_parameters: np.ndarray, pieces) -> None:
+    """Check the affine pieces against plant_rhs across each whole segment.
+
+    Test points sit near both ends of every segment, so a gear in
+    :mod:`objectives.plant` whose kinks differ from :func:`gear_segment`
+    fails here instead of silently giving wrong rollouts.
+    """
+    k1_pos = model_parameters[_K1_POS]
+    ends = [(-10 * k1_pos, -k1_pos), (-k1_pos, -k1_pos / 2), (-k1_pos / 2, k1_pos / 2),
+            (k1_pos / 2, k1_pos), (k1_pos, 10 * k1_pos)]
+    rng = np.random.default_rng(0)
+    f = rhs_function()
+    for s, ((lo, hi), (A, B, Bv, c)) in enumerate(zip(ends, pieces)):
+        margin = 1e-3 * (hi - lo)
+        for deflection in (lo + margin, 0.5 * (lo + hi), hi - margin):
+            x = rng.standard_normal(N_STATES)
+            x[0] = x[1] + deflection
+            um, v = rng.standard_normal(2)
+            exact = np.array(f(x, um, v, model_parameters)).ravel()
+            affine = A @ x + B * um + Bv * v + c
+            scale = np.abs(A).max() * np.abs(x).max() + np.abs(B).max() + np.abs(Bv).max() + 1.0
+            if (gear_segment(deflection, k1_pos) != s
+                    or np.abs(exact - affine).max() > 1e-9 * scale):
+                raise RuntimeError(
+                    f"the affine model of gear segment {s} does not match plant_rhs at "
+                    f"deflection {deflection:g} rad: gear_segment() and "
+                    "objectives.plant.gear_torque disagree on the kinks")
+
+
+def _discretize(model_parameters: np.ndarray) -> np.ndarray:
+    affine = _affine_function()
+    pieces = []
+    for deflection in _segment_deflections(model_parameters):
+        x0 = np.zeros(N_STATES)
+        x0[0] = deflection  # qm - qa1 inside the segment
+        A, B, Bv, c = (np.array(m, dtype=float).reshape(-1) if i else np.array(m, dtype=float)
+                       for i, m in enumerate(affine(x0, model_parameters)))
+        pieces.append((A, B, Bv, c))
+    _check_affine(model_parameters, pieces)
+    blocks = []
+    for A, B, Bv, c in pieces:
+        augmented = np.zeros((_SEGMENT_COLUMNS, _SEGMENT_COLUMNS))
+        augmented[:N_STATES, :N_STATES] = A
+        augmented[:N_STATES, N_STATES:] = np.column_stack([B, Bv, c])
+        # ZOH: expm([[A, G], [0, 0]] Ts) = [[Phi, Gamma], [0, I]].
+        phi_gamma = scipy.linalg.expm(augmented * bm.SAMPLE_TIME)[:N_STATES]
+        blocks.append(phi_gamma.ravel(order="F"))
+    return np.concatenate(blocks)
+
+
+_DISCRETIZATIONS: dict[bytes, np.ndarray] = {}
+_DISCRETIZATIONS_LOCK = threading.Lock()
+_DISCRETIZATIONS_MAX = 1024
+
+
+def discretization(model_parameters: np.ndarray) -> np.ndarray:
+    """``[vec([Phi_s | Gamma_s]) for s in 0..4]`` of one model (cached).
+
+    ``x(t_k + Ts) = Phi_s x(t_k) + Gamma_s [u + w, v, 1]`` exactly while the
+    gear stays in segment ``s`` (:func:`gear_segment`) over the sample.
+    """
+    model_parameters = np.ascontiguousarray(model_parameters, dtype=float)
+    if model_parameters.shape != (N_PARAMETERS,):
+        raise ValueError(f"expected {N_PARAMETERS} model parameters, got shape "
+                         f"{model_parameters.shape}")
+    key = model_parameters.tobytes()
+    with _DISCRETIZATIONS_LOCK:
+        cached = _DISCRETIZATIONS.get(key)
+    if cached is not None:
+        return cached
+    result = _discretize(model_parameters)
+    result.setflags(write=False)
+    with _DISCRETIZATIONS_LOCK:
+        if len(_DISCRETIZATIONS) >= _DISCRETIZATIONS_MAX:
+            _DISCRETIZATIONS.clear()
+        _DISCRETIZATIONS[key] = result
+    return result
+
+
+def exact_step_function(order: int) -> ca.Function:
+    """One sample of the closed loop, the plant by exact per-segment ZOH.
+
+    ``step(state, inputs, params, discretization) -> (next_state, [z_k, u_k,
+    fallback])``: ``state``, ``inputs`` and ``params`` as in
+    :func:`step_function`, ``discretization`` from :func:`discretization`.
+    ``fallback`` is 1 when the sample crossed a gear kink and was redone with
+    the RK4 step of :func:`step_function`, else 0.
+    """
+    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = _controller_part(order)
+    segment = gear_segment(x[0] - x[1], p[_K1_POS])
+    controller = ca.Function(f"tuner_loop_ctrl_n{order}", [state, inputs, params],
+                             [motor_torque, rest_next, outputs, segment])
+
+    um = ca.SX.sym("um")
+    table = ca.SX.sym("discretization", DISCRETIZATION_SIZE)
+    x_exact = ca.SX.sym("x_exact", N_STATES)
+    branch_inputs = [state, inputs, um, params, table]
+    exact = []
+    for s in range(N_SEGMENTS):
+        block = ca.reshape(table[s * _SEGMENT_SIZE:(s + 1) * _SEGMENT_SIZE],
+                           N_STATES, _SEGMENT_COLUMNS)
+        x_next = ca.mtimes(block, ca.vertcat(x, um, v, 1))
+        left = gear_segment(x_next[0] - x_next[1], p[_K1_POS]) != s
+        exact.append(ca.Function(f"tuner_loop_zoh{s}_n{order}", branch_inputs, [x_next, left]))
+    exact = ca.Function.conditional(f"tuner_loop_zoh_n{order}", exact[:-1], exact[-1])
+
+    f = rhs_function()
+    keep = ca.Function(f"tuner_loop_keep_n{order}", [*branch_inputs, x_exact], [x_exact])
+    redo = ca.Function(f"tuner_loop_redo_n{order}", [*branch_inputs, x_exact],
+                       [rk4_step(f, x, um, v, p, bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)])
+    fallback = ca.Function.conditional(f"tuner_loop_fallback_n{order}", [keep], redo)
+
+    S = ca.MX.sym("state", state.numel())
+    I = ca.MX.sym("inputs", inputs.numel())
+    P = ca.MX.sym("params", params.numel())
+    T = ca.MX.sym("discretization", DISCRETIZATION_SIZE)
+    U, rest, out, seg = controller(S, I, P)
+    X, left = exact(seg, S, I, U, P, T)
+    X = fallback(left, S, I, U, P, T, X)
+    return ca.Function(f"tuner_loop_exact_n{order}", [S, I, P, T],
+                       [ca.vertcat(X, rest), ca.vertcat(out, left)],
+                       ["state", "inputs", "params", "discretization"],
+                       ["next_state", "outputs"])
+
+
 # --- Compiled rollout ----------------------------------------------------------
 
 _DRIVER = r"""
 #include <stdlib.h>
 #include <string.h>
-/* Rollout over n samples: inputs is n x 3 (w, v, noise), row-major. */
-int {name}_rollout(const double* params, const double* inputs, long n,
-                   double* z, double* u) {
+/* Rollout over n samples: inputs is n x 3 (w, v, noise), row-major. The step
+   takes (state, inputs, params[, discretization]) and returns (next_state,
+   [z, u[, fallback]]); *n_fallback counts the samples with fallback != 0. */
+int {name}_rollout(const double* params, const double* table, const double* inputs, long n,
+                   double* z, double* u, long* n_fallback) {
   casadi_int sz_arg, sz_res, sz_iw, sz_w;
   {name}_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
-  const double** arg = malloc(sizeof(double*) * (sz_arg > 3 ? sz_arg : 3));
+  const double** arg = malloc(sizeof(double*) * (sz_arg > 4 ? sz_arg : 4));
   double** res = malloc(sizeof(double*) * (sz_res > 2 ? sz_res : 2));
   casadi_int* iw = malloc(sizeof(casadi_int) * (sz_iw + 1));
   double* w = malloc(sizeof(double) * (sz_w + 1));
-  double state[{nstate}], next[{nstate}], out[2];
+  double state[{nstate}], next[{nstate}], out[3] = {0, 0, 0};
+  long fallbacks = 0;
   int status = 0;
   memset(state, 0, sizeof state);
   for (long k = 0; k < n; ++k) {
-    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
+    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params; arg[3] = table;
     res[0] = next; res[1] = out;
     if ({name}(arg, res, iw, w, 0)) { status = 1; break; }
     memcpy(state, next, sizeof state);
     z[k] = out[0]; u[k] = out[1];
+    fallbacks += out[2] != 0;
   }
+  *n_fallback = fallbacks;
   free(arg); free(res); free(iw); free(w);
   return status;
 }
@@ -165,52 +378,97 @@ def _compile(step: ca.Function) -> Path | None:
 
 
 class Rollout:
-    """Closed-loop simulation for controllers of one order."""
+    """Closed-loop simulation for controllers of one order.
 
-    def __init__(self, order: int, compiled: bool = True):
+    ``method="exact"`` (default) advances the plant by the exact per-segment
+    discretization with the RK4 fallback at kinks (:func:`exact_step_function`);
+    ``method="rk4"`` by RK4 throughout (:func:`step_function`). ``step`` is
+    always the RK4 sample Function; ``exact_step`` the exact one.
+    """
+
+    _VM_CHUNK = 2000  # samples per VM call (bounds the tiled params' memory)
+
+    def __init__(self, order: int, compiled: bool = True, method: str = "exact"):
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         self.order = order
+        self.method = method
         self.step = step_function(order)
-        library = _compile(self.step) if compiled else None
+        self.exact_step = exact_step_function(order) if method == "exact" else None
+        self._sample = self.exact_step if method == "exact" else self.step
+        library = _compile(self._sample) if compiled else None
         self.compiled = library is not None
         if self.compiled:
-            function = getattr(ctypes.CDLL(str(library)), f"{self.step.name()}_rollout")
+            function = getattr(ctypes.CDLL(str(library)), f"{self._sample.name()}_rollout")
             double_p = ctypes.POINTER(ctypes.c_double)
-            function.argtypes = [double_p, double_p, ctypes.c_long, double_p, double_p]
+            function.argtypes = [double_p, double_p, double_p, ctypes.c_long, double_p, double_p,
+                                 ctypes.POINTER(ctypes.c_long)]
             function.restype = ctypes.c_int
             self._function = function
         self._vm: dict[int, ca.Function] = {}
 
-    def run(self, params: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Simulate; ``inputs`` is ``n x 3`` (w, v, noise). Returns z [m], u [Nm]."""
+    def _run_vm(self, params: np.ndarray, table: np.ndarray | None,
+                inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        n = inputs.shape[0]
+        state = np.zeros(self._sample.size1_in(0))
+        z, u, fallbacks = np.empty(n), np.empty(n), 0
+        static = params if table is None else np.concatenate([params, table])
+        for first in range(0, n, self._VM_CHUNK):
+            length = min(self._VM_CHUNK, n - first)
+            if length not in self._vm:
+                self._vm[length] = self._sample.mapaccum(length)
+            tiled = np.tile(static[:, None], (1, length))
+            args = [state, inputs[first:first + length].T, tiled[:params.size]]
+            if table is not None:
+                args.append(tiled[params.size:])
+            states, outputs = self._vm[length](*args)
+            state = np.array(states[:, -1]).ravel()
+            outputs = np.array(outputs)
+            z[first:first + length] = outputs[0]
+            u[first:first + length] = outputs[1]
+            if table is not None:
+                fallbacks += int(np.count_nonzero(outputs[2]))
+        return z, u, fallbacks
+
+    def run(self, params: np.ndarray, inputs: np.ndarray, count_fallbacks: bool = False):
+        """Simulate; ``inputs`` is ``n x 3`` (w, v, noise). Returns z [m], u [Nm].
+
+        ``params`` is :func:`loop_parameters`' vector (the discretization of
+        the exact method is added here, cached per model). With
+        ``count_fallbacks`` also returns how many samples took the RK4
+        fallback (always 0 for ``method="rk4"``).
+        """
         params = np.ascontiguousarray(params, dtype=float)
         inputs = np.ascontiguousarray(inputs, dtype=float)
+        table = discretization(params[:N_PARAMETERS]) if self.method == "exact" else None
         n = inputs.shape[0]
         if not self.compiled:
-            if n not in self._vm:
-                self._vm[n] = self.step.mapaccum(n)
-            _, outputs = self._vm[n](np.zeros(self.step.size1_in(0)), inputs.T,
-                                     np.tile(params[:, None], (1, n)))
-            outputs = np.array(outputs)
-            return outputs[0].copy(), outputs[1].copy()
-        z, u = np.empty(n), np.empty(n)
-        double_p = ctypes.POINTER(ctypes.c_double)
-        status = self._function(params.ctypes.data_as(double_p), inputs.ctypes.data_as(double_p),
-                                n, z.ctypes.data_as(double_p), u.ctypes.data_as(double_p))
-        if status:
-            raise RuntimeError("the compiled rollout reported an error")
-        return z, u
+            z, u, fallbacks = self._run_vm(params, table, inputs)
+        else:
+            z, u = np.empty(n), np.empty(n)
+            count = ctypes.c_long(0)
+            double_p = ctypes.POINTER(ctypes.c_double)
+            status = self._function(params.ctypes.data_as(double_p),
+                                    None if table is None else table.ctypes.data_as(double_p),
+                                    inputs.ctypes.data_as(double_p), n,
+                                    z.ctypes.data_as(double_p), u.ctypes.data_as(double_p),
+                                    ctypes.byref(count))
+            if status:
+                raise RuntimeError("the compiled rollout reported an error")
+            fallbacks = count.value
+        return (z, u, fallbacks) if count_fallbacks else (z, u)
 
 
-_ROLLOUTS: dict[tuple[int, bool], Rollout] = {}
+_ROLLOUTS: dict[tuple[int, bool, str], Rollout] = {}
 _ROLLOUTS_LOCK = threading.Lock()
 
 
-def rollout(order: int, compiled: bool = True) -> Rollout:
+def rollout(order: int, compiled: bool = True, method: str = "exact") -> Rollout:
     """The (cached) :class:`Rollout` for a controller order."""
     with _ROLLOUTS_LOCK:
-        key = (order, compiled)
+        key = (order, compiled, method)
         if key not in _ROLLOUTS:
-            _ROLLOUTS[key] = Rollout(order, compiled)
+            _ROLLOUTS[key] = Rollout(order, compiled, method)
         return _ROLLOUTS[key]
 
 
@@ -225,15 +483,17 @@ _INPUTS: np.ndarray | None = None
 
 def simulate(model_parameters: np.ndarray, controller: Controller, gain: float = 1.0,
              delay_samples: int = bm.DELAY_SAMPLES, n_samples: int = bm.N_SAMPLES,
-             compiled: bool = True) -> Response:
+             compiled: bool = True, method: str = "exact") -> Response:
     """Run the benchmark sequence through the closed loop of one model."""
     global _INPUTS
     if _INPUTS is None:
         _INPUTS = np.ascontiguousarray(benchmark_inputs())
     params = loop_parameters(model_parameters, controller, gain, delay_samples)
-    z, u = rollout(controller.order, compiled).run(params, _INPUTS[:n_samples])
+    z, u = rollout(controller.order, compiled, method).run(params, _INPUTS[:n_samples])
     return Response(z, u)
 
 
-__all__ = ["Response", "Rollout", "benchmark_inputs", "cache_dir", "loop_parameters",
-           "plant_rhs", "rollout", "simulate", "step_function"]
+__all__ = ["DISCRETIZATION_SIZE", "METHODS", "N_SEGMENTS", "Response", "Rollout",
+           "benchmark_inputs", "cache_dir", "discretization", "exact_step_function",
+           "gear_segment", "loop_parameters", "plant_rhs", "rollout", "simulate",
+           "step_function"]
