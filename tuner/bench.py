@@ -13,15 +13,12 @@ import statistics
 import time
 from pathlib import Path
 
-import numpy as np
-import scipy.integrate
-
 from objectives import benchmark as bm
+from objectives.adaptive import simulate_adaptive
 from objectives.controller import Controller, load
 from objectives.evaluate import Evaluator, run_specs
 from objectives.loop import benchmark_inputs, loop_parameters, rollout
 from objectives.models import NOMINAL
-from objectives.plant import rhs_function
 
 
 REFERENCE_PID = Path(__file__).resolve().parent.parent / "studies" / "reference_pid.json"
@@ -38,21 +35,8 @@ def _median_seconds(function, repeats: int) -> float:
 
 def naive_loop_seconds(controller: Controller, n_samples: int) -> float:
     """Seconds for ``n_samples`` of the closed loop, each sample one ``solve_ivp``."""
-    f = rhs_function()
-    p = NOMINAL.parameter_vector
-    inputs = benchmark_inputs(n_samples)
     start = time.perf_counter()
-    x = np.zeros(8)
-    xc = np.zeros(controller.order)
-    previous_qm = 0.0
-    for w, v, noise in inputs:
-        error = -(previous_qm + noise)
-        u = float(np.clip(controller.C @ xc + controller.D * error, -bm.TORQUE_LIMIT, bm.TORQUE_LIMIT))
-        xc = controller.A @ xc + controller.B * error
-        previous_qm = x[0]
-        solution = scipy.integrate.solve_ivp(
-            lambda t, state: np.asarray(f(state, u + w, v, p)).ravel(), (0.0, bm.SAMPLE_TIME), x)
-        x = solution.y[:, -1]
+    simulate_adaptive(NOMINAL.parameter_vector, controller, benchmark_inputs(n_samples))
     return time.perf_counter() - start
 
 

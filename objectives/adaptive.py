@@ -1,0 +1,48 @@
+"""The closed loop with an adaptive ODE solver per sample: slow, for checks.
+
+Same loop as :mod:`objectives.loop` (delay line, noise, controller,
+saturation, zero-order hold) but each sample is integrated by
+``scipy.integrate.solve_ivp`` on the CasADi plant. Tight tolerances make it
+the accuracy reference for the compiled rollout; default ones make it the
+naive baseline of the speed benchmark.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import scipy.integrate
+
+from objectives import benchmark as bm
+from objectives.controller import Controller
+from objectives.loop import Response
+from objectives.plant import N_STATES, rhs_function, tool_position
+
+
+
+
+def simulate_adaptive(model_parameters: np.ndarray, controller: Controller, inputs: np.ndarray,
+                      delay_samples: int = bm.DELAY_SAMPLES, gain: float = 1.0,
+                      method: str = "RK45", rtol: float = 1e-3, atol: float = 1e-6) -> Response:
+    """Simulate ``inputs`` (``n x 3``: w, v, noise) with one ``solve_ivp`` per sample."""
+    f = rhs_function()
+    p = np.asarray(model_parameters, dtype=float)
+    x_sym = ca.SX.sym("x", N_STATES)
+    z_of = ca.Function("z", [x_sym], [tool_position(x_sym, p)])
+    x = np.zeros(N_STATES)
+    xc = np.zeros(controller.order)
+    past_qm = [0.0] * delay_samples          # qm at k-1 .. k-d
+    z = np.empty(len(inputs))
+    u_out = np.empty(len(inputs))
+    for k, (w, v, noise) in enumerate(inputs):
+        error = -(past_qm[-1] + noise)
+        u = float(np.clip(gain * (controller.C @ xc + controller.D * error),
+                          -bm.TORQUE_LIMIT, bm.TORQUE_LIMIT))
+        xc = controller.A @ xc + controller.B * error
+        z[k], u_out[k] = float(z_of(x)), u
+        past_qm = [x[0]] + past_qm[:-1]
+        solution = scipy.integrate.solve_ivp(
+            lambda t, state: np.asarray(f(state, u + w, v, p)).ravel(),
+            (0.0, bm.SAMPLE_TIME), x, method=method, rtol=rtol, atol=atol)
+        x = solution.y[:, -1]
+    return Response(z, u_out)

@@ -1,0 +1,45 @@
+"""The compiled RK4 rollout against a tight adaptive solution (BENCHMARK.md §2)."""
+
+import numpy as np
+import pytest
+
+from objectives import benchmark as bm
+from objectives.adaptive import simulate_adaptive
+from objectives.disturbances import disturbances
+from objectives.loop import loop_parameters, rollout
+from objectives.models import NOMINAL, model_sets
+from objectives.plant import gear_torque
+
+STEP_AT = 100
+N = 700
+
+
+def step_inputs():
+    """A 10 Nm tool step at sample 100, with the benchmark's noise."""
+    inputs = np.zeros((N, 3))
+    inputs[STEP_AT:, 1] = 10.0
+    inputs[:, 2] = disturbances().noise[:N]
+    return inputs
+
+
+def test_window_crosses_both_gear_kinks():
+    # The static gear deflection under 10 Nm lies beyond k1_pos, and the loop
+    # starts at rest: the response passes both kinks of the gear.
+    p = bm.NOMINAL_PARAMETERS
+    assert float(gear_torque(p["k1_pos"], p["k1_low"], p["k1_high"], p["k1_pos"])) < 10.0
+
+
+@pytest.mark.parametrize("model", [NOMINAL, model_sets()["M2"][7]], ids=lambda m: m.name)
+def test_rollout_matches_tight_adaptive_solver(model, reference_controller):
+    inputs = step_inputs()
+    params = loop_parameters(model.parameter_vector, reference_controller)
+    z, u = rollout(reference_controller.order).run(params, inputs)
+    exact = simulate_adaptive(model.parameter_vector, reference_controller, inputs,
+                              method="DOP853", rtol=1e-11, atol=1e-14)
+    z_range = np.ptp(exact.tool_position[STEP_AT:])
+    assert z_range > 1e-3  # the step really moved the tool (> 1 mm)
+    assert np.max(np.abs(z - exact.tool_position)) <= 1e-5 * z_range
+    assert np.max(np.abs(u - exact.torque)) <= 1e-5 * np.ptp(exact.torque)
+    # the benchmark's own accuracy demand: 1e-3 relative on the measures
+    peak_to_peak = np.ptp(z[STEP_AT:]), np.ptp(exact.tool_position[STEP_AT:])
+    assert peak_to_peak[0] == pytest.approx(peak_to_peak[1], rel=1e-3)
