@@ -258,79 +258,148 @@ def discretization(model_parameters: np.ndarray) -> np.ndarray:
     return result
 
 
+def segment_function(order: int) -> ca.Function:
+    """``segment(state, params) -> s``: the gear segment of the loop state."""
+    state, _, params, x, _, _, p, _, _ = _controller_part(order)
+    return ca.Function(f"tuner_loop_segment_n{order}", [state, params],
+                       [gear_segment(x[0] - x[1], p[_K1_POS])], ["state", "params"], ["segment"])
+
+
+def zoh_function(order: int) -> ca.Function:
+    """One sample by the exact discretization of one gear segment.
+
+    ``zoh(state, inputs, params, block) -> (next_state, [z_k, u_k, s_end])``,
+    ``block`` = ``vec([Phi_s | Gamma_s])`` of the segment holding the gear at
+    the start of the sample, ``s_end`` the segment at its end. Exact when
+    ``s_end`` is that segment (the deflection is smooth within a sample).
+    """
+    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = _controller_part(order)
+    block = ca.SX.sym("block", _SEGMENT_SIZE)
+    x_next = ca.mtimes(ca.reshape(block, N_STATES, _SEGMENT_COLUMNS),
+                       ca.vertcat(x, motor_torque, v, 1))
+    return ca.Function(
+        f"tuner_loop_zoh_n{order}", [state, inputs, params, block],
+        [ca.vertcat(x_next, rest_next),
+         ca.vertcat(outputs, gear_segment(x_next[0] - x_next[1], p[_K1_POS]))],
+        ["state", "inputs", "params", "block"], ["next_state", "outputs"])
+
+
 def exact_step_function(order: int) -> ca.Function:
     """One sample of the closed loop, the plant by exact per-segment ZOH.
 
     ``step(state, inputs, params, discretization) -> (next_state, [z_k, u_k,
     fallback])``: ``state``, ``inputs`` and ``params`` as in
     :func:`step_function`, ``discretization`` from :func:`discretization`.
-    ``fallback`` is 1 when the sample crossed a gear kink and was redone with
-    the RK4 step of :func:`step_function`, else 0.
+    The sample is :func:`zoh_function` with the block of the gear's segment
+    at its start; if the gear ends the sample in another segment it is redone
+    by :func:`step_function` (RK4) and ``fallback`` is 1, else 0. Only the
+    chosen branches are evaluated. This is the definition the compiled
+    rollout driver follows (it calls the same three Functions).
     """
-    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = _controller_part(order)
-    segment = gear_segment(x[0] - x[1], p[_K1_POS])
-    controller = ca.Function(f"tuner_loop_ctrl_n{order}", [state, inputs, params],
-                             [motor_torque, rest_next, outputs, segment])
-
-    um = ca.SX.sym("um")
-    table = ca.SX.sym("discretization", DISCRETIZATION_SIZE)
-    x_exact = ca.SX.sym("x_exact", N_STATES)
-    branch_inputs = [state, inputs, um, params, table]
-    exact = []
-    for s in range(N_SEGMENTS):
-        block = ca.reshape(table[s * _SEGMENT_SIZE:(s + 1) * _SEGMENT_SIZE],
-                           N_STATES, _SEGMENT_COLUMNS)
-        x_next = ca.mtimes(block, ca.vertcat(x, um, v, 1))
-        left = gear_segment(x_next[0] - x_next[1], p[_K1_POS]) != s
-        exact.append(ca.Function(f"tuner_loop_zoh{s}_n{order}", branch_inputs, [x_next, left]))
-    exact = ca.Function.conditional(f"tuner_loop_zoh_n{order}", exact[:-1], exact[-1])
-
-    f = rhs_function()
-    keep = ca.Function(f"tuner_loop_keep_n{order}", [*branch_inputs, x_exact], [x_exact])
-    redo = ca.Function(f"tuner_loop_redo_n{order}", [*branch_inputs, x_exact],
-                       [rk4_step(f, x, um, v, p, bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)])
-    fallback = ca.Function.conditional(f"tuner_loop_fallback_n{order}", [keep], redo)
-
-    S = ca.MX.sym("state", state.numel())
-    I = ca.MX.sym("inputs", inputs.numel())
-    P = ca.MX.sym("params", params.numel())
+    segment, zoh, rk4 = segment_function(order), zoh_function(order), step_function(order)
+    S = ca.MX.sym("state", rk4.size1_in(0))
+    I = ca.MX.sym("inputs", rk4.size1_in(1))
+    P = ca.MX.sym("params", rk4.size1_in(2))
     T = ca.MX.sym("discretization", DISCRETIZATION_SIZE)
-    U, rest, out, seg = controller(S, I, P)
-    X, left = exact(seg, S, I, U, P, T)
-    X = fallback(left, S, I, U, P, T, X)
+
+    # One branch per segment, each passing its block of the table to zoh.
+    S_, I_, P_, T_ = (ca.MX.sym(e.name(), e.sparsity()) for e in (S, I, P, T))
+    branches = [ca.Function(f"tuner_loop_zoh{s}_n{order}", [S_, I_, P_, T_],
+                            zoh(S_, I_, P_, T_[s * _SEGMENT_SIZE:(s + 1) * _SEGMENT_SIZE]))
+                for s in range(N_SEGMENTS)]
+    by_segment = ca.Function.conditional(f"tuner_loop_zoh_by_segment_n{order}",
+                                         branches[:-1], branches[-1])
+    X_ = ca.MX.sym("next_state", S.sparsity())
+    O_ = ca.MX.sym("outputs", 3)
+    keep = ca.Function(f"tuner_loop_keep_n{order}", [S_, I_, P_, X_, O_], [X_, O_[:2]])
+    redo = ca.Function(f"tuner_loop_redo_n{order}", [S_, I_, P_, X_, O_], rk4(S_, I_, P_))
+    keep_or_redo = ca.Function.conditional(f"tuner_loop_keep_or_redo_n{order}", [keep], redo)
+
+    start = segment(S, P)
+    X, O = by_segment(start, S, I, P, T)
+    fallback = O[2] != start
+    X, O = keep_or_redo(fallback, S, I, P, X, O)
     return ca.Function(f"tuner_loop_exact_n{order}", [S, I, P, T],
-                       [ca.vertcat(X, rest), ca.vertcat(out, left)],
+                       [X, ca.vertcat(O, fallback)],
                        ["state", "inputs", "params", "discretization"],
                        ["next_state", "outputs"])
 
 
 # --- Compiled rollout ----------------------------------------------------------
 
-_DRIVER = r"""
-#include <stdlib.h>
-#include <string.h>
-/* Rollout over n samples: inputs is n x 3 (w, v, noise), row-major. The step
-   takes (state, inputs, params[, discretization]) and returns (next_state,
-   [z, u[, fallback]]); *n_fallback counts the samples with fallback != 0. */
-int {name}_rollout(const double* params, const double* table, const double* inputs, long n,
+_WORK = r"""
+static int {prefix}_alloc(const double*** arg, double*** res, casadi_int** iw, double** w) {
+  casadi_int sz_arg = 4, sz_res = 2, sz_iw = 1, sz_w = 1, a, r, i, x;
+  int (*work[])(casadi_int*, casadi_int*, casadi_int*, casadi_int*) = {{works}};
+  for (unsigned j = 0; j < sizeof work / sizeof work[0]; ++j) {
+    work[j](&a, &r, &i, &x);
+    if (a > sz_arg) sz_arg = a;
+    if (r > sz_res) sz_res = r;
+    if (i > sz_iw) sz_iw = i;
+    if (x > sz_w) sz_w = x;
+  }
+  *arg = malloc(sizeof(double*) * sz_arg);
+  *res = malloc(sizeof(double*) * sz_res);
+  *iw = malloc(sizeof(casadi_int) * sz_iw);
+  *w = malloc(sizeof(double) * sz_w);
+  return !(*arg && *res && *iw && *w);
+}
+"""
+
+_DRIVER_RK4 = r"""
+/* Rollout over n samples: inputs is n x 3 (w, v, noise), row-major. */
+int {step}_rollout(const double* params, const double* table, const double* inputs, long n,
                    double* z, double* u, long* n_fallback) {
-  casadi_int sz_arg, sz_res, sz_iw, sz_w;
-  {name}_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
-  const double** arg = malloc(sizeof(double*) * (sz_arg > 4 ? sz_arg : 4));
-  double** res = malloc(sizeof(double*) * (sz_res > 2 ? sz_res : 2));
-  casadi_int* iw = malloc(sizeof(casadi_int) * (sz_iw + 1));
-  double* w = malloc(sizeof(double) * (sz_w + 1));
-  double state[{nstate}], next[{nstate}], out[3] = {0, 0, 0};
-  long fallbacks = 0;
-  int status = 0;
+  const double** arg; double** res; casadi_int* iw; double* w;
+  double state[{nstate}], next[{nstate}], out[2];
+  int status = {step}_alloc(&arg, &res, &iw, &w);
+  (void)table;
   memset(state, 0, sizeof state);
-  for (long k = 0; k < n; ++k) {
-    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params; arg[3] = table;
+  for (long k = 0; k < n && !status; ++k) {
+    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
     res[0] = next; res[1] = out;
-    if ({name}(arg, res, iw, w, 0)) { status = 1; break; }
+    if ({step}(arg, res, iw, w, 0)) { status = 1; break; }
     memcpy(state, next, sizeof state);
     z[k] = out[0]; u[k] = out[1];
-    fallbacks += out[2] != 0;
+  }
+  *n_fallback = 0;
+  free(arg); free(res); free(iw); free(w);
+  return status;
+}
+"""
+
+# Follows exact_step_function: zoh with the start segment's block; if the end
+# segment differs, redo the sample with the RK4 step. No plant equations here.
+_DRIVER_EXACT = r"""
+int {exact}_rollout(const double* params, const double* table, const double* inputs, long n,
+                    double* z, double* u, long* n_fallback) {
+  const double** arg; double** res; casadi_int* iw; double* w;
+  double state[{nstate}], next[{nstate}], out[3], segment = 0;
+  long fallbacks = 0;
+  int status = {exact}_alloc(&arg, &res, &iw, &w);
+  memset(state, 0, sizeof state);
+  if (!status) {
+    arg[0] = state; arg[1] = params; res[0] = &segment;
+    status = {segment}(arg, res, iw, w, 0);
+  }
+  for (long k = 0; k < n && !status; ++k) {
+    if (!(segment >= 0 && segment < {nsegments})) { status = 2; break; }
+    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
+    arg[3] = table + {blocksize} * (long)segment;
+    res[0] = next; res[1] = out;
+    if ({zoh}(arg, res, iw, w, 0)) { status = 1; break; }
+    if (out[2] == segment) {
+      memcpy(state, next, sizeof state);
+    } else {  /* a kink was crossed: redo the sample by RK4 */
+      ++fallbacks;
+      arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
+      res[0] = next; res[1] = out;
+      if ({step}(arg, res, iw, w, 0)) { status = 1; break; }
+      memcpy(state, next, sizeof state);
+      arg[0] = state; arg[1] = params; res[0] = &segment;
+      if ({segment}(arg, res, iw, w, 0)) { status = 1; break; }
+    }
+    z[k] = out[0]; u[k] = out[1];
   }
   *n_fallback = fallbacks;
   free(arg); free(res); free(iw); free(w);
@@ -346,18 +415,29 @@ def cache_dir() -> Path:
     return Path(root)
 
 
-def _compile(step: ca.Function) -> Path | None:
-    """Build ``step`` and its rollout driver into a cached shared library."""
+def _fill(template: str, **values) -> str:
+    for key, value in values.items():
+        template = template.replace("{" + key + "}", str(value))
+    return template
+
+
+def _compile(name: str, functions: list[ca.Function], driver: str) -> Path | None:
+    """Build ``functions`` and a rollout driver into a cached shared library.
+
+    The library exports ``<name>_rollout``; ``driver`` is its C source.
+    """
     compiler = os.environ.get("CC") or "cc"
     if os.environ.get("TUNER_NO_COMPILE") or shutil.which(compiler) is None:
         return None
-    name = step.name()
     with tempfile.TemporaryDirectory() as tmp:
         generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        generator.add(step)
+        for function in functions:
+            generator.add(function)
         generator.generate(tmp + os.sep)
-        source = Path(tmp, f"{name}.c").read_text() + _DRIVER.replace("{name}", name).replace(
-            "{nstate}", str(step.size1_in(0)))
+        works = ", ".join(f"{f.name()}_work" for f in functions)
+        source = ("#include <stdlib.h>\n#include <string.h>\n"
+                  + Path(tmp, f"{name}.c").read_text()
+                  + _fill(_WORK, prefix=name, works=works) + driver)
         digest = hashlib.sha256((source + compiler + " ".join(_COMPILE_FLAGS)).encode()).hexdigest()
         target = cache_dir() / f"{name}_{digest[:16]}.so"
         if target.exists():
@@ -377,13 +457,30 @@ def _compile(step: ca.Function) -> Path | None:
     return target
 
 
+def _compile_rollout(order: int, method: str) -> tuple[Path, str] | None:
+    """The cached library and exported symbol of one order's rollout."""
+    step = step_function(order)
+    nstate = step.size1_in(0)
+    if method == "rk4":
+        name = step.name()
+        library = _compile(name, [step], _fill(_DRIVER_RK4, step=name, nstate=nstate))
+    else:
+        zoh, segment = zoh_function(order), segment_function(order)
+        name = f"tuner_loop_exact_n{order}"
+        driver = _fill(_DRIVER_EXACT, exact=name, zoh=zoh.name(), step=step.name(),
+                       segment=segment.name(), nstate=nstate, nsegments=N_SEGMENTS,
+                       blocksize=_SEGMENT_SIZE)
+        library = _compile(name, [zoh, step, segment], driver)
+    return None if library is None else (library, f"{name}_rollout")
+
+
 class Rollout:
     """Closed-loop simulation for controllers of one order.
 
     ``method="exact"`` (default) advances the plant by the exact per-segment
     discretization with the RK4 fallback at kinks (:func:`exact_step_function`);
     ``method="rk4"`` by RK4 throughout (:func:`step_function`). ``step`` is
-    always the RK4 sample Function; ``exact_step`` the exact one.
+    always the RK4 sample Function, ``exact_step`` the exact one.
     """
 
     _VM_CHUNK = 2000  # samples per VM call (bounds the tiled params' memory)
@@ -396,10 +493,11 @@ class Rollout:
         self.step = step_function(order)
         self.exact_step = exact_step_function(order) if method == "exact" else None
         self._sample = self.exact_step if method == "exact" else self.step
-        library = _compile(self._sample) if compiled else None
-        self.compiled = library is not None
+        built = _compile_rollout(order, method) if compiled else None
+        self.compiled = built is not None
         if self.compiled:
-            function = getattr(ctypes.CDLL(str(library)), f"{self._sample.name()}_rollout")
+            library, symbol = built
+            function = getattr(ctypes.CDLL(str(library)), symbol)
             double_p = ctypes.POINTER(ctypes.c_double)
             function.argtypes = [double_p, double_p, double_p, ctypes.c_long, double_p, double_p,
                                  ctypes.POINTER(ctypes.c_long)]
@@ -433,13 +531,15 @@ class Rollout:
     def run(self, params: np.ndarray, inputs: np.ndarray, count_fallbacks: bool = False):
         """Simulate; ``inputs`` is ``n x 3`` (w, v, noise). Returns z [m], u [Nm].
 
-        ``params`` is :func:`loop_parameters`' vector (the discretization of
-        the exact method is added here, cached per model). With
+        ``params`` is :func:`loop_parameters`' vector (the exact method adds
+        the model's :func:`discretization`, cached per model). With
         ``count_fallbacks`` also returns how many samples took the RK4
         fallback (always 0 for ``method="rk4"``).
         """
         params = np.ascontiguousarray(params, dtype=float)
         inputs = np.ascontiguousarray(inputs, dtype=float)
+        if inputs.ndim != 2 or inputs.shape[1] != 3:
+            raise ValueError(f"inputs must be n x 3, got shape {inputs.shape}")
         table = discretization(params[:N_PARAMETERS]) if self.method == "exact" else None
         n = inputs.shape[0]
         if not self.compiled:
@@ -454,7 +554,7 @@ class Rollout:
                                     z.ctypes.data_as(double_p), u.ctypes.data_as(double_p),
                                     ctypes.byref(count))
             if status:
-                raise RuntimeError("the compiled rollout reported an error")
+                raise RuntimeError(f"the compiled rollout reported an error ({status})")
             fallbacks = count.value
         return (z, u, fallbacks) if count_fallbacks else (z, u)
 
@@ -495,5 +595,5 @@ def simulate(model_parameters: np.ndarray, controller: Controller, gain: float =
 
 __all__ = ["DISCRETIZATION_SIZE", "METHODS", "N_SEGMENTS", "Response", "Rollout",
            "benchmark_inputs", "cache_dir", "discretization", "exact_step_function",
-           "gear_segment", "loop_parameters", "plant_rhs", "rollout", "simulate",
-           "step_function"]
+           "gear_segment", "loop_parameters", "plant_rhs", "rollout", "segment_function",
+           "simulate", "step_function", "zoh_function"]
