@@ -100,10 +100,12 @@ def run_specs(same_controller: bool) -> list[RunSpec]:
     return specs
 
 
-def run_one(spec: RunSpec, controller: Controller, compiled: bool = True) -> RunResult:
+def run_one(spec: RunSpec, controller: Controller, compiled: bool = True,
+            method: str = "exact") -> RunResult:
     """Simulate one run and check its constraints."""
     parameters = spec.model.parameter_vector
-    response = simulate(parameters, controller, spec.gain, spec.delay_samples, compiled=compiled)
+    response = simulate(parameters, controller, spec.gain, spec.delay_samples, compiled=compiled,
+                        method=method)
     with np.errstate(invalid="ignore", over="ignore"):
         bounded = is_bounded(response)
         max_abs_z = float(np.max(np.abs(response.tool_position)))
@@ -134,11 +136,14 @@ class Evaluator:
         Parallel threads for the runs (default: all cores).
     compiled : bool
         Use the compiled rollout when a C compiler is available.
+    method : {"exact", "rk4"}
+        How the plant advances over a sample (see :mod:`objectives.loop`).
     """
 
-    def __init__(self, n_jobs: int | None = None, compiled: bool = True):
+    def __init__(self, n_jobs: int | None = None, compiled: bool = True, method: str = "exact"):
         self.n_jobs = n_jobs or os.cpu_count() or 1
         self.compiled = compiled
+        self.method = method
 
     def evaluate(self, c2: Controller, c1: Controller | None = None) -> Evaluation:
         """Evaluate the design; ``c1`` defaults to ``c2``."""
@@ -146,9 +151,16 @@ class Evaluator:
         c1 = c2 if c1 is None else c1
         specs = run_specs(same)
         chosen = {"C1": c1, "C2": c2, "C1=C2": c2}
-        tasks = (joblib.delayed(run_one)(s, chosen[s.controller], self.compiled) for s in specs)
-        results = joblib.Parallel(n_jobs=self.n_jobs, prefer="threads")(tasks)
-        return summarize(results)
+        # One task per thread, each a strided share of the runs: dispatching
+        # runs one by one costs joblib more than a run takes.
+        shares = [specs[i::self.n_jobs] for i in range(min(self.n_jobs, len(specs)))]
+        done = joblib.Parallel(n_jobs=len(shares), prefer="threads")(
+            joblib.delayed(self._run_share)(share, chosen) for share in shares)
+        by_spec = {id(r.spec): r for share in done for r in share}
+        return summarize([by_spec[id(s)] for s in specs])
+
+    def _run_share(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> list[RunResult]:
+        return [run_one(s, chosen[s.controller], self.compiled, self.method) for s in specs]
 
 
 def summarize(results: list[RunResult]) -> Evaluation:

@@ -51,8 +51,8 @@ import scipy.linalg
 from objectives import benchmark as bm
 from objectives.controller import Controller
 from objectives.disturbances import disturbances
-from objectives.plant import (N_PARAMETERS, N_STATES, plant_rhs, rhs_function, rk4_step,
-                              segment_deflection, tool_position)
+from objectives.plant import (N_PARAMETERS, N_STATES, gear_segment, plant_rhs, rhs_function,
+                              rk4_step, segment_deflection, tool_position)
 
 log = logging.getLogger(__name__)
 
@@ -141,18 +141,6 @@ def loop_parameters(model_parameters: np.ndarray, controller: Controller,
 
 # --- Exact discretization per gear segment ------------------------------------
 
-def gear_segment(deflection, k1_pos):
-    """Index 0..4 of the gear segment holding ``deflection`` (CasADi or float).
-
-    The kinks of :func:`objectives.plant.gear_torque` are at ``±k1_pos/2``
-    and ``±k1_pos``; a deflection exactly on a kink counts to the inner
-    segment (g is continuous there, so either is exact).
-    """
-    half = k1_pos / 2
-    return (2 + (deflection > half) + (deflection > k1_pos)
-            - (deflection < -half) - (deflection < -k1_pos))
-
-
 def _segment_deflections(model_parameters: np.ndarray) -> np.ndarray:
     """A deflection strictly inside each segment, in segment order."""
     high = segment_deflection(model_parameters, "high")
@@ -209,14 +197,15 @@ def _check_affine(model_parameters: np.ndarray, pieces) -> None:
 
 
 def _discretize(model_parameters: np.ndarray) -> np.ndarray:
+    """Affine pieces of plant_rhs per segment, then their ZOH over Ts."""
     affine = _affine_function()
     pieces = []
     for deflection in _segment_deflections(model_parameters):
         x0 = np.zeros(N_STATES)
         x0[0] = deflection  # qm - qa1 inside the segment
-        A, B, Bv, c = (np.array(m, dtype=float).reshape(-1) if i else np.array(m, dtype=float)
-                       for i, m in enumerate(affine(x0, model_parameters)))
-        pieces.append((A, B, Bv, c))
+        A, B, Bv, c = affine(x0, model_parameters)
+        pieces.append((np.array(A, dtype=float), *(np.array(m, dtype=float).ravel()
+                                                    for m in (B, Bv, c))))
     _check_affine(model_parameters, pieces)
     blocks = []
     for A, B, Bv, c in pieces:
@@ -483,7 +472,7 @@ class Rollout:
     always the RK4 sample Function, ``exact_step`` the exact one.
     """
 
-    _VM_CHUNK = 2000  # samples per VM call (bounds the tiled params' memory)
+    _VM_CHUNK = 2000  # samples per call of the VM rollout
 
     def __init__(self, order: int, compiled: bool = True, method: str = "exact"):
         if method not in METHODS:
@@ -505,22 +494,35 @@ class Rollout:
             self._function = function
         self._vm: dict[int, ca.Function] = {}
 
+    def _vm_rollout(self, n: int) -> ca.Function:
+        """``(state, inputs (3 x n), params[, discretization]) -> (state_n, outputs)``.
+
+        ``mapaccum`` over ``n`` samples with the per-run constants repeated
+        inside the graph (cheap) rather than passed in as ``n`` columns.
+        """
+        if n not in self._vm:
+            sample = self._sample
+            state = ca.MX.sym("state", sample.size1_in(0))
+            inputs = ca.MX.sym("inputs", sample.size1_in(1), n)
+            constants = [ca.MX.sym(sample.name_in(i), sample.size1_in(i))
+                         for i in range(2, sample.n_in())]
+            states, outputs = sample.mapaccum(n)(state, inputs,
+                                                 *(ca.repmat(c, 1, n) for c in constants))
+            self._vm[n] = ca.Function(f"{sample.name()}_vm{n}", [state, inputs, *constants],
+                                      [states[:, -1], outputs])
+        return self._vm[n]
+
     def _run_vm(self, params: np.ndarray, table: np.ndarray | None,
                 inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         n = inputs.shape[0]
         state = np.zeros(self._sample.size1_in(0))
         z, u, fallbacks = np.empty(n), np.empty(n), 0
-        static = params if table is None else np.concatenate([params, table])
+        constants = [params] if table is None else [params, table]
         for first in range(0, n, self._VM_CHUNK):
             length = min(self._VM_CHUNK, n - first)
-            if length not in self._vm:
-                self._vm[length] = self._sample.mapaccum(length)
-            tiled = np.tile(static[:, None], (1, length))
-            args = [state, inputs[first:first + length].T, tiled[:params.size]]
-            if table is not None:
-                args.append(tiled[params.size:])
-            states, outputs = self._vm[length](*args)
-            state = np.array(states[:, -1]).ravel()
+            state, outputs = self._vm_rollout(length)(
+                state, inputs[first:first + length].T, *constants)
+            state = np.array(state).ravel()
             outputs = np.array(outputs)
             z[first:first + length] = outputs[0]
             u[first:first + length] = outputs[1]

@@ -49,6 +49,18 @@ def gear_torque(delta, k1_low, k1_high, k1_pos, smooth_width: float | None = Non
             + (k1_high - k1_mid) * (r(delta - k1_pos) - r(-delta - k1_pos)))
 
 
+def gear_segment(deflection, k1_pos):
+    """Index 0..4 of the gear segment holding ``deflection`` (CasADi or float).
+
+    The kinks of :func:`gear_torque` are at ``±k1_pos/2``
+    and ``±k1_pos``; a deflection exactly on a kink counts to the inner
+    segment (g is continuous there, so either is exact).
+    """
+    half = k1_pos / 2
+    return (2 + (deflection > half) + (deflection > k1_pos)
+            - (deflection < -half) - (deflection < -k1_pos))
+
+
 def plant_rhs(x, motor_torque, tool_torque, p, smooth_width: float | None = None):
     """dx/dt of the four-mass model (BENCHMARK.md §1) as a CasADi expression."""
     P = dict(zip(bm.PARAMETER_NAMES, ca.vertsplit(p)))

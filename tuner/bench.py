@@ -50,12 +50,17 @@ def run_benchmark(repeats: int = 7, naive_samples: int = 200) -> dict[str, float
           f"{os.cpu_count()} cores; compiled rollout: {'yes' if compiled else 'no (VM fallback)'}")
 
     rates: dict[str, float] = {}
-    for label, n_jobs in ((f"evaluator, {os.cpu_count()} threads", None), ("evaluator, 1 thread", 1)):
-        evaluator = Evaluator(n_jobs=n_jobs)
+    cores = os.cpu_count()
+    settings = ((f"exact ZOH, {cores} threads (default)", cores, "exact"),
+                ("exact ZOH, 1 thread", 1, "exact"),
+                (f"RK4 2 substeps, {cores} threads", cores, "rk4"),
+                ("RK4 2 substeps, 1 thread", 1, "rk4"))
+    for label, n_jobs, method in settings:
+        evaluator = Evaluator(n_jobs=n_jobs, method=method)
         evaluator.evaluate(controller)  # warm-up: compile or load, caches
         rates[label] = 1.0 / _median_seconds(lambda: evaluator.evaluate(controller), repeats)
 
-    vm = rollout(controller.order, compiled=False)
+    vm = rollout(controller.order, compiled=False)  # exact ZOH in CasADi's VM
     params = loop_parameters(NOMINAL.parameter_vector, controller)
     slice_samples = 2000
     inputs = benchmark_inputs(slice_samples)
