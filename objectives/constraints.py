@@ -89,7 +89,11 @@ def spectral_radius(parameters: tuple[float, ...], controller: Controller, slope
     M = closed_loop_matrix(parameters, controller, slope, gain, delay_samples)
     if not np.all(np.isfinite(M)):
         return math.inf
-    return float(np.max(np.abs(np.linalg.eigvals(M))))
+    try:
+        radius = float(np.max(np.abs(np.linalg.eigvals(M))))
+    except np.linalg.LinAlgError:  # e.g. overflow inside LAPACK for absurd gains
+        return math.inf
+    return radius if math.isfinite(radius) else math.inf
 
 
 def check_run(*, model: str, controller: str, case: str, bounded: bool, max_abs_z: float,

@@ -59,6 +59,17 @@ class Controller:
         """The controller-file form, with ``Ts``."""
         return {**self.spec, "Ts": bm.SAMPLE_TIME}
 
+    def transfer_function(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(num, den)`` in powers of z^-1, ``den[0] = 1``, of equal length.
+
+        The form of a discrete transfer-function block: ``C(z) = (num[0] +
+        num[1] z^-1 + ..) / (1 + den[1] z^-1 + ..)``.
+        """
+        if self.order == 0:
+            return np.array([self.D]), np.array([1.0])
+        num, den = scipy.signal.ss2tf(self.A, self.B[:, None], self.C[None, :], self.D)
+        return num[0] / den[0], den / den[0]
+
     def key(self) -> tuple:
         """Identity of the realized system (for de-duplicating runs)."""
         return (self.A.tobytes(), self.B.tobytes(), self.C.tobytes(), float(self.D))
