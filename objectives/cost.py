@@ -21,6 +21,11 @@ def worst_case(measures_per_model: Sequence[Mapping[str, float]]) -> dict[str, f
     return {k: max(m[k] for m in measures_per_model) for k in bm.MEASURE_NAMES}
 
 
+def c2_share(v1: float, v2: float) -> float:
+    """C2's part of V: beta_1 V1 + beta_2 V2 (what tuning C2 alone minimizes)."""
+    return bm.BETA_1 * v1 + bm.BETA_2 * v2
+
+
 def total_cost(v_nom: float, v1: float, v2: float) -> float:
     """V = beta_nom V_nom + beta_1 V1 + beta_2 V2."""
-    return bm.BETA_NOM * v_nom + bm.BETA_1 * v1 + bm.BETA_2 * v2
+    return bm.BETA_NOM * v_nom + c2_share(v1, v2)

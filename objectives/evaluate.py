@@ -20,7 +20,7 @@ import numpy as np
 from objectives import benchmark as bm
 from objectives import constraints
 from objectives.controller import Controller
-from objectives.cost import total_cost, weighted_sum, worst_case
+from objectives.cost import c2_share, total_cost, weighted_sum, worst_case
 from objectives.disturbances import disturbances
 from objectives.loop import simulate
 from objectives.measures import is_bounded, limit_cycle_um, measures
@@ -77,6 +77,11 @@ class Evaluation:
     measures: dict[str, dict[str, float] | None]     # "nom", "M1" (worst), "M2" (worst)
     runs: list[RunResult] = field(repr=False, default_factory=list)
 
+    @property
+    def V_C2(self) -> float | None:
+        """C2's share of V, beta_1 V1 + beta_2 V2 (None if V1 or V2 is)."""
+        return None if self.V1 is None or self.V2 is None else c2_share(self.V1, self.V2)
+
     def to_dict(self) -> dict[str, Any]:
         """The ``evaluate --json`` object."""
         return {"V_nom": self.V_nom, "V1": self.V1, "V2": self.V2, "V": self.V,
@@ -86,18 +91,35 @@ class Evaluation:
 
 
 def run_specs(same_controller: bool) -> list[RunSpec]:
-    """Every run of one evaluation, without duplicates when C1 = C2."""
+    """Every run of one evaluation of a design, without duplicates when C1 = C2."""
+    if same_controller:
+        return _nominal_specs("C1=C2", scored=True, settling=True) + _set_specs()
+    return (_nominal_specs("C1", scored=True, settling=True)
+            + _nominal_specs("C2", scored=False, settling=False) + _set_specs())
+
+
+def role_specs(role: str) -> list[RunSpec]:
+    """The runs that score one controller alone: ``"C1"`` (Mnom, its settling
+    times and robustness) or ``"C2"`` (M1, M2, and Mnom for stability, T_NOISE
+    and robustness; its Mnom measures give V_nom as if C1 = C2)."""
+    if role == "C1":
+        return _nominal_specs("C1", scored=True, settling=True)
+    if role == "C2":
+        return _nominal_specs("C2", scored=True, settling=False) + _set_specs()
+    raise ValueError(f"role must be 'C1' or 'C2', got {role!r}")
+
+
+def _nominal_specs(label: str, scored: bool, settling: bool) -> list[RunSpec]:
+    """The regular Mnom run of one controller and its two robustness runs."""
     nominal = model_sets()["nom"][0]
-    c1 = "C1=C2" if same_controller else "C1"
-    specs = [RunSpec(c1, nominal, scored=True, settling_checked=True)]
-    for set_name in ("M1", "M2"):
-        specs += [RunSpec("C2", m, scored=True, settling_checked=True) for m in model_sets()[set_name]]
-    for label in [c1] if same_controller else [c1, "C2"]:
-        if label == "C2":
-            specs.append(RunSpec("C2", nominal))   # stability and T_NOISE of C2 on Mnom
-        specs.append(RunSpec(label, nominal, gain=bm.ROBUST_GAIN))
-        specs.append(RunSpec(label, nominal, delay_samples=bm.ROBUST_DELAY_SAMPLES))
-    return specs
+    return [RunSpec(label, nominal, scored=scored, settling_checked=settling),
+            RunSpec(label, nominal, gain=bm.ROBUST_GAIN),
+            RunSpec(label, nominal, delay_samples=bm.ROBUST_DELAY_SAMPLES)]
+
+
+def _set_specs() -> list[RunSpec]:
+    return [RunSpec("C2", m, scored=True, settling_checked=True)
+            for set_name in ("M1", "M2") for m in model_sets()[set_name]]
 
 
 def run_one(spec: RunSpec, controller: Controller, compiled: bool = True,
@@ -149,8 +171,9 @@ class Evaluator:
         """Evaluate the design; ``c1`` defaults to ``c2``."""
         same = c1 is None or c1.key() == c2.key()
         c1 = c2 if c1 is None else c1
-        specs = run_specs(same)
-        chosen = {"C1": c1, "C2": c2, "C1=C2": c2}
+        return self._evaluate(run_specs(same), {"C1": c1, "C2": c2, "C1=C2": c2})
+
+    def _evaluate(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> Evaluation:
         # One task per thread, each a strided share of the runs: dispatching
         # runs one by one costs joblib more than a run takes.
         shares = [specs[i::self.n_jobs] for i in range(min(self.n_jobs, len(specs)))]
@@ -158,6 +181,13 @@ class Evaluator:
             joblib.delayed(self._run_share)(share, chosen) for share in shares)
         by_spec = {id(r.spec): r for share in done for r in share}
         return summarize([by_spec[id(s)] for s in specs])
+
+    def evaluate_role(self, controller: Controller, role: str) -> Evaluation:
+        """Evaluate one controller alone as C1 or C2 (:func:`role_specs`).
+
+        Sets a role does not run have ``None`` measures and V.
+        """
+        return self._evaluate(role_specs(role), {role: controller})
 
     def _run_share(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> list[RunResult]:
         return [run_one(s, chosen[s.controller], self.compiled, self.method) for s in specs]
@@ -171,7 +201,7 @@ def summarize(results: list[RunResult]) -> Evaluation:
             per_set[r.spec.model.set_name].append(r.measures)
     table: dict[str, dict[str, float] | None] = {}
     for name, rows in per_set.items():
-        table[name] = None if any(m is None for m in rows) else worst_case(rows)
+        table[name] = None if not rows or any(m is None for m in rows) else worst_case(rows)
     v = {name: None if m is None else weighted_sum(m) for name, m in table.items()}
     total = None if None in v.values() else total_cost(v["nom"], v["M1"], v["M2"])
     violations = [x for r in results for x in r.violations]
