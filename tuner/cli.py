@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from objectives import benchmark as bm
 from objectives.controller import ControllerFileError, load
@@ -81,6 +82,53 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_study(path: str):
+    from tuner.study import StudyFileError, load_study_file
+
+    try:
+        return load_study_file(path)
+    except StudyFileError as exc:
+        raise InputError(str(exc)) from None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from tuner.search import run_study
+    from tuner.study import StudyFileError
+
+    loaded = _load_study(args.study)
+    try:
+        return run_study(loaded)
+    except StudyFileError as exc:
+        raise InputError(str(exc)) from None
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from tuner.export import ExportError, export
+
+    loaded = _load_study(args.study)
+    study = loaded.study
+    out_dir = Path(args.out) if args.out else study.results_dir
+    try:
+        written = export(study.storage_url, study.name, study.target, out_dir)
+    except ExportError as exc:
+        raise InputError(f"{args.study}: {exc}") from None
+    for path in written:
+        print(path)
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from tuner.export import ExportError, summary
+
+    loaded = _load_study(args.study)
+    study = loaded.study
+    try:
+        print(summary(study.storage_url, study.name, study.target))
+    except ExportError as exc:
+        raise InputError(f"{args.study}: {exc}") from None
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m tuner",
@@ -99,6 +147,25 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--jobs", type=_positive_int, default=None, metavar="N",
                           help="parallel runs (default: all cores)")
     evaluate.set_defaults(handler=cmd_evaluate)
+
+    run = commands.add_parser(
+        "run", help="run (or continue) a tuning study",
+        description="Run the Optuna search of a study file. Running it again continues the "
+                    "stored study; Ctrl-C stops after the current trial.")
+    run.add_argument("study", metavar="STUDY.toml", help="study file, e.g. studies/quick.toml")
+    run.set_defaults(handler=cmd_run)
+
+    export = commands.add_parser(
+        "export", help="write the best controller, Pareto and trial tables of a study",
+        description="Write best_controller.json, pareto.csv, trials.csv and coefficients.txt "
+                    "to results/<name>/ (or --out).")
+    export.add_argument("study", metavar="STUDY.toml")
+    export.add_argument("--out", metavar="DIR", help="output folder (default results/<name>)")
+    export.set_defaults(handler=cmd_export)
+
+    show = commands.add_parser("show", help="summarize a study: trials, feasible share, best")
+    show.add_argument("study", metavar="STUDY.toml")
+    show.set_defaults(handler=cmd_show)
 
     bench = commands.add_parser(
         "bench", help="measure full evaluations per second",

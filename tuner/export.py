@@ -1,0 +1,501 @@
+"""Read tuning studies back: tables, Pareto sets, the best controllers, a summary.
+
+Studies are written by :mod:`tuner.search` into an Optuna RDB storage (e.g.
+``sqlite:///results/NAME.db``). Target ``c1`` or ``c2`` is one study named
+``NAME``; target ``both`` is two studies, ``NAME.c1`` (role C1) and ``NAME.c2``
+(role C2). Each study carries a ``"definition"`` user attr (role, structure,
+objectives, ...), and each complete trial the user attrs ``V_nom``, ``V1``,
+``V2``, ``V``, ``V_C2``, ``feasible``, ``n_violations``, ``measures``,
+``controller``, ``role`` and ``source``.
+
+Only *feasible* complete trials (user attr ``feasible``) count as results:
+the best trial, the Pareto set and the exported controllers ignore the others,
+however low their objective values are.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+import pandas as pd
+
+from objectives import benchmark as bm
+from objectives.controller import Controller, ControllerError, from_dict, save
+
+TARGETS = ("c1", "c2", "both")
+ROLES = ("C1", "C2")
+MEASURE_SETS = ("nom", "M1", "M2")
+#: The benchmark numbers stored with every trial, as trials-frame columns.
+V_COLUMNS = ("V_nom", "V1", "V2", "V", "V_C2")
+#: Pareto criteria of a single-objective study, per role (all minimized).
+SINGLE_OBJECTIVE_CRITERIA = {"C2": ("V_nom", "V1", "V2")}
+
+_STATES = (("complete", optuna.trial.TrialState.COMPLETE),
+           ("failed", optuna.trial.TrialState.FAIL),
+           ("running", optuna.trial.TrialState.RUNNING),
+           ("pruned", optuna.trial.TrialState.PRUNED),
+           ("waiting", optuna.trial.TrialState.WAITING))
+
+
+class ExportError(Exception):
+    """A study that cannot be read or exported; the message is one line."""
+
+
+# --- Studies -------------------------------------------------------------------
+
+
+def study_names(name: str, target: str) -> dict[str, str]:
+    """Optuna study name per role for ``name`` and ``target``.
+
+    Parameters
+    ----------
+    name : str
+        The study definition's name.
+    target : str
+        ``"c1"``, ``"c2"`` or ``"both"``.
+
+    Returns
+    -------
+    dict[str, str]
+        ``{"C1": name}``, ``{"C2": name}`` or
+        ``{"C1": name + ".c1", "C2": name + ".c2"}``.
+    """
+    if target == "c1":
+        return {"C1": name}
+    if target == "c2":
+        return {"C2": name}
+    if target == "both":
+        return {"C1": f"{name}.c1", "C2": f"{name}.c2"}
+    raise ExportError(f"unknown target {target!r} (use one of {', '.join(TARGETS)})")
+
+
+def _sqlite_path(storage: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URL, ``None`` for other storages."""
+    prefix = "sqlite:///"
+    if not storage.startswith(prefix):
+        return None
+    path = storage[len(prefix):].split("?", 1)[0]
+    if path in ("", ":memory:"):
+        return None
+    return Path(path)
+
+
+def load_studies(storage: str, name: str, target: str) -> dict[str, optuna.Study]:
+    """Load the study (or, for target ``both``, the two studies) of a definition.
+
+    Parameters
+    ----------
+    storage : str
+        Optuna RDB storage URL, e.g. ``"sqlite:///results/NAME.db"``.
+    name : str
+        The study definition's name.
+    target : str
+        ``"c1"``, ``"c2"`` or ``"both"``.
+
+    Returns
+    -------
+    dict[str, optuna.Study]
+        The studies by role, in the order C1, C2.
+
+    Raises
+    ------
+    ExportError
+        For an unknown target, a missing database file (it is not created) or
+        a study that the storage does not hold.
+    """
+    names = study_names(name, target)
+    hint = "run `python -m tuner run FILE` first"
+    path = _sqlite_path(storage)
+    if path is not None and not path.exists():
+        raise ExportError(f"no study storage {storage} (file {path} does not exist); {hint}")
+    studies = {}
+    for role, study_name in names.items():
+        try:
+            studies[role] = optuna.load_study(study_name=study_name, storage=storage)
+        except KeyError:
+            try:
+                found = optuna.get_all_study_names(storage)
+            except Exception:  # the storage itself is unusable; the message below says enough
+                found = []
+            listing = f" (it holds: {', '.join(found)})" if found else " (it holds no studies)"
+            raise ExportError(f"no study named {study_name!r} in {storage}{listing}; {hint}") from None
+        except Exception as exc:  # bad URL, unreadable or foreign database, ...
+            problem = " ".join(str(exc).split()) or type(exc).__name__
+            raise ExportError(f"cannot open study {study_name!r} in {storage}: {problem}") from None
+    return studies
+
+
+def _definition(study: optuna.Study) -> dict[str, Any]:
+    definition = study.user_attrs.get("definition")
+    return definition if isinstance(definition, dict) else {}
+
+
+def objective_names(study: optuna.Study) -> list[str]:
+    """Names of the study's objectives, in ``trial.values`` order.
+
+    From the definition's ``objectives``; else Optuna's metric names; else
+    ``objective_0``, ``objective_1``, ...
+    """
+    names = _definition(study).get("objectives")
+    if isinstance(names, list) and len(names) == len(study.directions):
+        return [str(n) for n in names]
+    if study.metric_names is not None:
+        return list(study.metric_names)
+    return [f"objective_{i}" for i in range(len(study.directions))]
+
+
+def study_role(study: optuna.Study) -> str | None:
+    """``"C1"`` or ``"C2"``: from the definition, else from the first trial's ``role``."""
+    role = _definition(study).get("role")
+    if role in ROLES:
+        return role
+    for trial in study.get_trials(deepcopy=False):
+        if trial.user_attrs.get("role") in ROLES:
+            return trial.user_attrs["role"]
+    return None
+
+
+def _complete_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    return study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+
+
+def _is_feasible(trial: optuna.trial.FrozenTrial) -> bool:
+    return trial.user_attrs.get("feasible") is True
+
+
+def _float(value: Any) -> float:
+    """A stored number as float, NaN for ``None`` or anything not a number."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return math.nan
+    return float(value)
+
+
+# --- Tables --------------------------------------------------------------------
+
+
+def measure_columns() -> list[str]:
+    """The flattened measure columns, ``nom_e1`` .. ``M2_T_RMS``."""
+    return [f"{s}_{m}" for s in MEASURE_SETS for m in bm.MEASURE_NAMES]
+
+
+def trials_frame(study: optuna.Study) -> pd.DataFrame:
+    """One row per COMPLETE trial, by trial number.
+
+    Parameters
+    ----------
+    study : optuna.Study
+        A study written by :mod:`tuner.search`.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns, in order: ``number``, ``state``, ``datetime_start``,
+        ``duration_s``, ``source``, ``feasible``, ``n_violations``, one
+        ``value_<objective>`` per objective (``trial.values``), ``V_nom``,
+        ``V1``, ``V2``, ``V``, ``V_C2``, one ``param_<name>`` per parameter
+        seen in any trial, the measures as ``<set>_<measure>`` (``nom_e1`` ..
+        ``M2_T_RMS``) and ``controller`` (the controller file's JSON text).
+        Missing numbers are NaN.
+    """
+    trials = _complete_trials(study)
+    objectives = objective_names(study)
+    params: list[str] = []
+    for trial in trials:
+        params += [p for p in trial.params if p not in params]
+    columns = (["number", "state", "datetime_start", "duration_s", "source", "feasible",
+                "n_violations"] + [f"value_{o}" for o in objectives] + list(V_COLUMNS)
+               + [f"param_{p}" for p in params] + measure_columns() + ["controller"])
+    rows = []
+    for trial in trials:
+        attrs = trial.user_attrs
+        duration = (trial.datetime_complete - trial.datetime_start).total_seconds() \
+            if trial.datetime_start is not None and trial.datetime_complete is not None else math.nan
+        row: dict[str, Any] = {
+            "number": trial.number,
+            "state": trial.state.name,
+            "datetime_start": trial.datetime_start,
+            "duration_s": duration,
+            "source": attrs.get("source"),
+            "feasible": _is_feasible(trial),
+            "n_violations": attrs.get("n_violations"),
+        }
+        values = trial.values or []
+        for i, objective in enumerate(objectives):
+            row[f"value_{objective}"] = _float(values[i]) if i < len(values) else math.nan
+        for key in V_COLUMNS:
+            row[key] = _float(attrs.get(key))
+        for p in params:
+            row[f"param_{p}"] = trial.params.get(p, math.nan)
+        measures = attrs.get("measures") or {}
+        for s in MEASURE_SETS:
+            values_of_set = measures.get(s) or {}
+            for m in bm.MEASURE_NAMES:
+                row[f"{s}_{m}"] = _float(values_of_set.get(m))
+        controller = attrs.get("controller")
+        row["controller"] = json.dumps(controller) if controller is not None else None
+        rows.append(row)
+    frame = pd.DataFrame(rows, columns=columns)
+    frame["n_violations"] = frame["n_violations"].astype("Int64")
+    return frame.sort_values("number", kind="stable").reset_index(drop=True)
+
+
+def pareto_criteria(study: optuna.Study) -> tuple[list[str], list[float]]:
+    """The trials-frame columns the Pareto set is taken over, and their signs.
+
+    Returns
+    -------
+    (list[str], list[float])
+        Several objectives: all ``value_<objective>`` columns. One objective:
+        ``V_nom``, ``V1``, ``V2`` for a C2-role study, else the objective
+        itself (so the set is the best trial and its ties). The sign is +1
+        for a minimized column, -1 for a maximized one.
+    """
+    objectives = objective_names(study)
+    signs = [1.0 if d == optuna.study.StudyDirection.MINIMIZE else -1.0 for d in study.directions]
+    if len(objectives) == 1 and study_role(study) in SINGLE_OBJECTIVE_CRITERIA:
+        criteria = list(SINGLE_OBJECTIVE_CRITERIA[study_role(study)])
+        return criteria, [1.0] * len(criteria)
+    return [f"value_{o}" for o in objectives], signs
+
+
+def non_dominated(points: np.ndarray) -> np.ndarray:
+    """Mask of the rows of ``points`` that no other row dominates (all minimized).
+
+    Row ``j`` dominates row ``i`` if it is ``<=`` in every column and ``<`` in
+    at least one; equal rows do not dominate each other, so ties are all kept.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Shape ``(n, k)``, finite.
+
+    Returns
+    -------
+    numpy.ndarray
+        Boolean, shape ``(n,)``.
+    """
+    points = np.asarray(points, dtype=float)
+    keep = np.ones(len(points), dtype=bool)
+    for i, point in enumerate(points):
+        no_worse = np.all(points <= point, axis=1)
+        better = np.any(points < point, axis=1)
+        keep[i] = not np.any(no_worse & better)
+    return keep
+
+
+def pareto_frame(study: optuna.Study) -> pd.DataFrame:
+    """The non-dominated FEASIBLE complete trials, columns as :func:`trials_frame`.
+
+    The criteria are those of :func:`pareto_criteria`; trials with a missing
+    (NaN) criterion are left out. Sorted by the first criterion, then number.
+    """
+    frame = trials_frame(study)
+    criteria, signs = pareto_criteria(study)
+    candidates = frame[frame["feasible"] & frame[criteria].notna().all(axis=1)]
+    points = candidates[criteria].to_numpy(dtype=float) * np.array(signs)
+    pareto = candidates[non_dominated(points)]
+    return pareto.sort_values([criteria[0], "number"], kind="stable").reset_index(drop=True)
+
+
+def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
+    """The best FEASIBLE complete trial by the first objective, ``None`` if there is none.
+
+    Infeasible trials are ignored whatever their values; ties go to the lowest
+    trial number.
+    """
+    sign = 1.0 if study.directions[0] == optuna.study.StudyDirection.MINIMIZE else -1.0
+    best, best_value = None, math.inf
+    for trial in sorted(_complete_trials(study), key=lambda t: t.number):
+        value = _float(trial.values[0]) if trial.values else math.nan
+        if _is_feasible(trial) and math.isfinite(value) and sign * value < best_value:
+            best, best_value = trial, sign * value
+    return best
+
+
+# --- Export --------------------------------------------------------------------
+
+
+def _best_controller(study: optuna.Study, storage: str) -> tuple[optuna.trial.FrozenTrial, Controller]:
+    trial = best_trial(study)
+    if trial is None:
+        n = len(_complete_trials(study))
+        raise ExportError(f"no feasible trial yet in study {study.study_name!r} in {storage} "
+                          f"({n} complete trial{'s' if n != 1 else ''}); nothing exported")
+    try:
+        controller = from_dict(trial.user_attrs.get("controller"))
+    except ControllerError as exc:
+        raise ExportError(f"trial {trial.number} of study {study.study_name!r} holds no usable "
+                          f"controller: {exc}") from None
+    return trial, controller
+
+
+def total_v(c1_trial: optuna.trial.FrozenTrial, c2_trial: optuna.trial.FrozenTrial) -> float:
+    """Benchmark V of a C1/C2 pair: ``0.6 V_nom(C1) + V_C2(C2)`` (NaN if one is missing)."""
+    return bm.BETA_NOM * _float(c1_trial.user_attrs.get("V_nom")) \
+        + _float(c2_trial.user_attrs.get("V_C2"))
+
+
+def _repr_list(values: np.ndarray) -> str:
+    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+
+
+def coefficients_text(name: str, target: str, storage: str,
+                      exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial, Controller]]
+                      ) -> str:
+    """The text of ``coefficients.txt`` for the exported controllers (by role)."""
+    lines = [f"# tuner export of {name!r} (target {target}) from {storage}",
+             "# Each controller as a discrete transfer function in powers of z^-1,",
+             "# C(z) = (num[0] + num[1] z^-1 + ...) / (1 + den[1] z^-1 + ...), e -> u,",
+             "# ready for a discrete transfer-function block (Simulink 'Discrete Transfer Fcn'",
+             "# with the sample time Ts; Matlab: tf(num, den, Ts, 'Variable', 'z^-1')).",
+             "# The num/den/Ts lines are valid Python and Matlab; numbers at full precision."]
+    for role, (study, trial, controller) in exported.items():
+        num, den = controller.transfer_function()
+        lines += ["", f"[{role}]",
+                  f"role: {role}",
+                  f"structure: {controller.structure} (order {controller.order})",
+                  f"study: {study.study_name}",
+                  f"trial: {trial.number}",
+                  f"source: {trial.user_attrs.get('source')}"]
+        lines += [f"{key}: {_float(trial.user_attrs.get(key))!r}" for key in V_COLUMNS]
+        lines += [f"controller: {json.dumps(controller.to_dict())}",
+                  f"Ts = {bm.SAMPLE_TIME!r}",
+                  f"num = {_repr_list(num)}",
+                  f"den = {_repr_list(den)}"]
+    if set(exported) == set(ROLES):
+        c1, c2 = exported["C1"][1], exported["C2"][1]
+        lines += ["", f"# total V = {bm.BETA_NOM} * V_nom(C1 trial {c1.number}) "
+                  f"+ V_C2(C2 trial {c2.number}) = {total_v(c1, c2)!r}"]
+    return "\n".join(lines) + "\n"
+
+
+def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
+    """Write the best controller(s), the Pareto set(s) and the trial table(s).
+
+    Files in ``out_dir`` (created if needed), for target ``c1`` or ``c2``:
+    ``best_controller.json``, ``pareto.csv``, ``trials.csv``,
+    ``coefficients.txt``. For target ``both``: ``best_controller_c1.json``,
+    ``best_controller_c2.json``, ``best_controller.json`` (= the C2 one),
+    ``pareto_c1.csv``, ``pareto_c2.csv``, ``trials_c1.csv``,
+    ``trials_c2.csv``, ``coefficients.txt``.
+
+    Parameters
+    ----------
+    storage : str
+        Optuna RDB storage URL.
+    name : str
+        The study definition's name.
+    target : str
+        ``"c1"``, ``"c2"`` or ``"both"``.
+    out_dir : pathlib.Path
+        Output folder.
+
+    Returns
+    -------
+    list[pathlib.Path]
+        The written files, in the order above.
+
+    Raises
+    ------
+    ExportError
+        A missing study, or a study without a feasible trial; then nothing is
+        written.
+    """
+    studies = load_studies(storage, name, target)
+    exported = {role: (study, *_best_controller(study, storage)) for role, study in studies.items()}
+    tables = {role: (trials_frame(study), pareto_frame(study)) for role, study in studies.items()}
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    if target == "both":
+        for role in ROLES:
+            path = out_dir / f"best_controller_{role.lower()}.json"
+            save(exported[role][2], path)
+            written.append(path)
+        path = out_dir / "best_controller.json"
+        save(exported["C2"][2], path)
+        written.append(path)
+        for kind, index in (("pareto", 1), ("trials", 0)):
+            for role in ROLES:
+                path = out_dir / f"{kind}_{role.lower()}.csv"
+                tables[role][index].to_csv(path, index=False)
+                written.append(path)
+    else:
+        (role,) = studies
+        path = out_dir / "best_controller.json"
+        save(exported[role][2], path)
+        written.append(path)
+        for kind, index in (("pareto", 1), ("trials", 0)):
+            path = out_dir / f"{kind}.csv"
+            tables[role][index].to_csv(path, index=False)
+            written.append(path)
+    path = out_dir / "coefficients.txt"
+    path.write_text(coefficients_text(name, target, storage, exported))
+    written.append(path)
+    return written
+
+
+# --- Summary -------------------------------------------------------------------
+
+
+def _number(value: Any, digits: int = 4) -> str:
+    value = _float(value)
+    return "-" if math.isnan(value) else f"{value:.{digits}f}"
+
+
+def summary(storage: str, name: str, target: str) -> str:
+    """A few aligned lines per study, for ``python -m tuner show``.
+
+    Per study: trials by state, the feasible share of the complete trials,
+    the best feasible trial (objectives, V_nom/V1/V2/V, V_C2 for role C2,
+    number, source) and the Pareto size; for target ``both`` also the total
+    V of the best pair.
+
+    Raises
+    ------
+    ExportError
+        A missing study.
+    """
+    studies = load_studies(storage, name, target)
+    lines = [f"{name} (target {target}) in {storage}"]
+    best = {}
+    for role, study in studies.items():
+        definition = _definition(study)
+        trials = study.get_trials(deepcopy=False)
+        counts = {label: sum(t.state == state for t in trials) for label, state in _STATES}
+        shown = [f"{counts[label]} {label}" for label, _ in _STATES
+                 if label != "waiting" or counts[label]]
+        complete = counts["complete"]
+        n_feasible = sum(_is_feasible(t) for t in _complete_trials(study))
+        share = f" ({100 * n_feasible / complete:.0f} %)" if complete else ""
+        objectives = objective_names(study)
+        lines += ["", f"study {study.study_name}: role {role}, "
+                  f"structure {definition.get('structure', '?')}, "
+                  f"objectives {', '.join(objectives)}",
+                  f"  {'trials':<10}{', '.join(shown)}",
+                  f"  {'feasible':<10}{n_feasible}/{complete} feasible{share}"]
+        trial = best_trial(study)
+        if trial is None:
+            lines.append(f"  {'best':<10}no feasible trial yet")
+            continue
+        best[role] = trial
+        values = ", ".join(f"{o} = {_number(v)}" for o, v in zip(objectives, trial.values))
+        keys = ("V_nom", "V1", "V2", "V") + (("V_C2",) if role == "C2" else ())
+        attrs = ", ".join(f"{k} = {_number(trial.user_attrs.get(k))}" for k in keys)
+        lines += [f"  {'best':<10}{values}  (trial {trial.number}, {trial.user_attrs.get('source')})",
+                  f"  {'':<10}{attrs}",
+                  f"  {'pareto':<10}{len(pareto_frame(study))} trials "
+                  f"(over {', '.join(pareto_criteria(study)[0])})"]
+    if len(studies) == 2:
+        if set(best) == set(ROLES):
+            lines += ["", f"total V = {bm.BETA_NOM} * V_nom(C1 trial {best['C1'].number}) + "
+                      f"V_C2(C2 trial {best['C2'].number}) = {_number(total_v(best['C1'], best['C2']))}"]
+        else:
+            lines += ["", "total V: - (needs a feasible trial in both studies)"]
+    return "\n".join(lines)

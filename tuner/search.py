@@ -1,0 +1,375 @@
+"""Running a study: Optuna search over a structure's parameters.
+
+Each trial samples a controller, scores it with the full evaluation of its
+role (C1 or C2; the runs in parallel threads, the compiled rollout reused
+for every trial), and stores every measure, V, the violations and the
+controller as user attributes, so optuna-dashboard shows them. Infeasible
+trials are kept; Optuna's ``constraints_func`` makes the samplers prefer
+feasible ones.
+
+Storage is any Optuna RDB URL; SQLite files get WAL journaling and a busy
+timeout so a dashboard can read the live file. Trials send heartbeats: a run
+killed mid-trial leaves a RUNNING trial that a later run marks failed and
+retries (Optuna's stale-trial handling with ``RetryFailedTrialCallback``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import sqlite3
+import time
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.storages import RDBStorage, RetryFailedTrialCallback
+from optuna.trial import FrozenTrial, TrialState
+
+from objectives import benchmark as bm
+from objectives.controller import Controller
+from objectives.evaluate import Evaluation, Evaluator
+from tuner.spaces import suggest
+from tuner.study import LoadedStudy, Study, StudyFileError, sqlite_path
+
+log = logging.getLogger("tuner.run")
+
+#: Objective value standing in for a V that does not exist (a diverged run).
+DIVERGED_VALUE = 1e4
+#: Constraint value per violation whose amount is not finite.
+DIVERGED_EXCESS = 100.0
+_CONSTRAINT_ATTR = "constraint"
+_SQLITE_TIMEOUT_S = 60
+
+
+# --- Storage -------------------------------------------------------------------
+
+def open_storage(study: Study) -> RDBStorage:
+    """The study's RDB storage, creating SQLite files in WAL mode."""
+    url = study.storage_url
+    engine_kwargs: dict[str, Any] = {}
+    database = sqlite_path(url)
+    if database is not None:
+        database.parent.mkdir(parents=True, exist_ok=True)
+        # WAL is a property of the file, kept across connections: readers
+        # (the dashboard) no longer block the writer. The busy timeout makes
+        # a writer wait for a lock instead of failing at once.
+        with sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S) as connection:
+            connection.execute("PRAGMA journal_mode=WAL")
+        engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}}
+    return RDBStorage(url, engine_kwargs=engine_kwargs,
+                      heartbeat_interval=study.heartbeat_interval,
+                      grace_period=study.grace_period_s,
+                      failed_trial_callback=RetryFailedTrialCallback(max_retry=3))
+
+
+def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
+    """Stored definitions of the file's studies, read without writing anything."""
+    study = loaded.study
+    database = sqlite_path(study.storage_url)
+    result: dict[str, dict | None] = {role: None for role in study.roles}
+    if database is not None and not database.exists():
+        return result
+    try:
+        storage = optuna.storages.get_storage(study.storage_url) if database is None else \
+            RDBStorage(study.storage_url, skip_table_creation=True,
+                       engine_kwargs={"connect_args": {"timeout": _SQLITE_TIMEOUT_S}})
+        names = {s.study_name: s for s in storage.get_all_studies()}
+    except Exception as exc:  # noqa: BLE001 - any database failure is the user's storage
+        raise StudyFileError(f"{loaded.path}: field 'storage': cannot open "
+                             f"{study.storage_url} ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+    for role in study.roles:
+        stored = names.get(study.study_name(role))
+        if stored is not None:
+            result[role] = stored.user_attrs.get("definition", {})
+    return result
+
+
+def check_resumable(loaded: LoadedStudy) -> None:
+    """A stored study must have been made by an equivalent study file."""
+    for role, stored in existing_definitions(loaded).items():
+        if stored is None:
+            continue
+        wanted = loaded.study.definition(role, loaded.space)
+        for key in ("target", "role", "structure", "space", "objectives"):
+            if stored.get(key) != wanted[key]:
+                field = "space" if key == "space" else ("target" if key == "role" else key)
+                raise StudyFileError(
+                    f"{loaded.path}: field '{field}': the stored study "
+                    f"'{loaded.study.study_name(role)}' in {loaded.study.storage_url} was made with "
+                    f"{key} = {stored.get(key)!r}, this file says {wanted[key]!r} (use another "
+                    "name or storage, or restore the file)")
+
+
+# --- Objective -------------------------------------------------------------------
+
+def objective_value(evaluation: Evaluation, name: str) -> float | None:
+    """One objective of an evaluation: a V, or a measure's worst over the scored sets."""
+    if name in ("V_nom", "V1", "V2", "V", "V_C2"):
+        return getattr(evaluation, name)
+    values = [m[name] for m in evaluation.measures.values() if m is not None]
+    scored_sets = [r.spec.model.set_name for r in evaluation.runs if r.spec.scored]
+    complete = len(values) == len({s for s in scored_sets})
+    return max(values) if values and complete else None
+
+
+def constraint_value(evaluation: Evaluation) -> float:
+    """<= 0 when feasible; else the summed relative excess of the violations."""
+    if evaluation.feasible:
+        return 0.0
+    excess = 0.0
+    for v in evaluation.violations:
+        excess += DIVERGED_EXCESS if v.amount is None else abs(v.amount) / max(abs(v.limit), 1e-12)
+    return max(excess, 1e-9)
+
+
+def trial_attributes(evaluation: Evaluation, controller: Controller, role: str) -> dict[str, Any]:
+    """Everything a trial stores for the dashboard and ``export``."""
+    return {"V_nom": evaluation.V_nom, "V1": evaluation.V1, "V2": evaluation.V2,
+            "V": evaluation.V, "V_C2": evaluation.V_C2, "feasible": evaluation.feasible,
+            "n_violations": len(evaluation.violations),
+            "violations": [v.to_dict() for v in evaluation.violations[:50]],
+            "measures": evaluation.measures, "controller": controller.to_dict(), "role": role}
+
+
+def _constraints(trial: FrozenTrial) -> list[float]:
+    return [trial.user_attrs.get(_CONSTRAINT_ATTR, DIVERGED_EXCESS)]
+
+
+class Objective:
+    """The Optuna objective of one role: sample, evaluate, store."""
+
+    def __init__(self, loaded: LoadedStudy, role: str, evaluator: Evaluator):
+        self.loaded = loaded
+        self.role = role
+        self.evaluator = evaluator
+        self.names = loaded.study.objective_names(role)
+        self.distributions = loaded.structure.distributions(loaded.space)
+        self.penalize = loaded.study.sampler == "cmaes"  # CMA-ES takes no constraints_func
+
+    def values(self, trial: optuna.Trial | None, controller: Controller) -> tuple[list[float], dict]:
+        evaluation = self.evaluator.evaluate_role(controller, self.role)
+        attrs = trial_attributes(evaluation, controller, self.role)
+        attrs[_CONSTRAINT_ATTR] = constraint_value(evaluation)
+        values = []
+        for name in self.names:
+            value = objective_value(evaluation, name)
+            value = DIVERGED_VALUE if value is None or not math.isfinite(value) else value
+            if self.penalize and not evaluation.feasible:
+                value += DIVERGED_VALUE * min(1.0, attrs[_CONSTRAINT_ATTR])
+            values.append(value)
+        return values, attrs
+
+    def __call__(self, trial: optuna.Trial) -> list[float] | float:
+        params = suggest(trial, self.distributions)
+        controller = self.loaded.structure.controller(params, self.loaded.space)
+        values, attrs = self.values(trial, controller)
+        for key, value in attrs.items():
+            trial.set_user_attr(key, value)
+        trial.set_user_attr("source", trial.user_attrs.get("source", "sampled"))
+        return values[0] if len(values) == 1 else values
+
+
+# --- Samplers ----------------------------------------------------------------------
+
+def make_sampler(study: Study) -> optuna.samplers.BaseSampler:
+    seed = study.seed
+    if study.sampler == "tpe":
+        return optuna.samplers.TPESampler(seed=seed, constraints_func=_constraints)
+    if study.sampler == "nsga2":
+        return optuna.samplers.NSGAIISampler(seed=seed, constraints_func=_constraints)
+    if study.sampler == "cmaes":
+        return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+    return optuna.samplers.RandomSampler(seed=seed)
+
+
+# --- Progress ----------------------------------------------------------------------
+
+class Progress:
+    """Terminal progress and the run log: trials, best feasible, rate, ETA."""
+
+    def __init__(self, label: str, total: int | None, names: list[str]):
+        from tqdm import tqdm
+
+        self.names = names
+        self.started = time.monotonic()
+        self.new = 0
+        self.bar = tqdm(total=total, initial=0, desc=label, unit="trial", dynamic_ncols=True,
+                        bar_format="{desc}: {n_fmt}/{total_fmt} trials |{bar}| "
+                                   "{elapsed}<{remaining}{postfix}" if total else
+                                   "{desc}: {n_fmt} trials, {elapsed}{postfix}")
+        self.best: list[float] | None = None
+
+    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        if trial.state == TrialState.COMPLETE:
+            feasible = trial.user_attrs.get("feasible", False)
+            if feasible and (self.best is None or trial.values[0] < self.best[0]):
+                self.best = list(trial.values)
+            log.info("trial %d: %s = %s, feasible %s, V = %s, violations %s, params %s",
+                     trial.number, "/".join(self.names),
+                     ", ".join(f"{v:.4f}" for v in trial.values), feasible,
+                     trial.user_attrs.get("V"), trial.user_attrs.get("n_violations"), trial.params)
+        else:
+            log.info("trial %d: %s", trial.number, trial.state.name.lower())
+        self.new += 1
+        minutes = (time.monotonic() - self.started) / 60
+        best = "none yet" if self.best is None else ", ".join(f"{v:.2f}" for v in self.best)
+        self.bar.set_postfix_str(f"best feasible {'/'.join(self.names)}: {best}, "
+                                 f"{self.new / max(minutes, 1e-9):.0f}/min", refresh=False)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _setup_log(results_dir: Path) -> logging.Handler:
+    results_dir.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(results_dir / "run.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    for name in ("tuner", "optuna", "objectives"):
+        logger = logging.getLogger(name)
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+    # Optuna's per-trial lines go to the log file, not over the progress bar.
+    optuna.logging.disable_default_handler()
+    return handler
+
+
+class _StopOnInterrupt:
+    """First Ctrl-C: finish the current trial, then stop. Second: stop now."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self):
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._previous)
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nstopping after the current trial (Ctrl-C again to stop now)", flush=True)
+
+    def callback(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        if self.requested:
+            study.stop()
+
+
+# --- Run ---------------------------------------------------------------------------
+
+def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective) -> None:
+    """Evaluate the study file's controllers first (once, when the study is new)."""
+    for entry, controller in loaded.enqueued:
+        source = f"enqueued: {entry}"
+        params = loaded.structure.params_of(controller)
+        if params is not None:
+            study.enqueue_trial(params, user_attrs={"source": source}, skip_if_exists=True)
+            continue
+        # Not expressible in this structure's parameters: stored as a finished
+        # trial without parameters, so it still counts as a result.
+        values, attrs = objective.values(None, controller)
+        attrs["source"] = source
+        study.add_trial(optuna.trial.create_trial(
+            values=values, user_attrs=attrs,
+            system_attrs={"constraints": [attrs[_CONSTRAINT_ATTR]]}))
+
+
+def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
+             stopper: _StopOnInterrupt) -> optuna.Study:
+    """Create or continue the Optuna study of one role and optimize it."""
+    settings = loaded.study
+    names = settings.objective_names(role)
+    study_name = settings.study_name(role)
+    new = study_name not in {s.study_name for s in storage.get_all_studies()}
+    study = optuna.create_study(study_name=study_name, storage=storage, load_if_exists=True,
+                                sampler=make_sampler(settings),
+                                directions=["minimize"] * len(names))
+    objective = Objective(loaded, role, evaluator)
+    if new:
+        study.set_user_attr("definition", settings.definition(role, loaded.space))
+        _enqueue(study, loaded, objective)
+
+    complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
+    remaining = None if settings.n_trials is None else max(settings.n_trials - complete, 0)
+    if remaining == 0:
+        print(f"{study_name}: already has {complete} complete trials (n_trials = "
+              f"{settings.n_trials}); raise n_trials in {loaded.path} to continue")
+        return study
+    if complete:
+        print(f"{study_name}: continuing with {complete} complete trials")
+    progress = Progress(study_name, remaining, names)
+    try:
+        study.optimize(objective, n_trials=remaining, timeout=settings.timeout,
+                       callbacks=[progress, stopper.callback], gc_after_trial=False)
+    finally:
+        progress.close()
+    return study
+
+
+def run_study(loaded: LoadedStudy) -> int:
+    """Run (or continue) every search of a study file; returns the exit code."""
+    check_resumable(loaded)
+    settings = loaded.study
+    handler = _setup_log(settings.results_dir)
+    try:
+        storage = open_storage(settings)
+        evaluator = Evaluator(n_jobs=settings.n_jobs)
+        log.info("run %s: target %s, structure %s, sampler %s, storage %s", settings.name,
+                 settings.target, settings.structure, settings.sampler, settings.storage_url)
+        studies = {}
+        with _StopOnInterrupt() as stopper:
+            for role in settings.roles:
+                studies[role] = run_role(loaded, role, storage, evaluator, stopper)
+                if stopper.requested:
+                    break
+        _print_summary(loaded, studies)
+        if stopper.requested:
+            print("interrupted: every completed trial is saved; run the same command to continue")
+            return 130
+        return 0
+    except KeyboardInterrupt:
+        print("\ninterrupted: completed trials are saved, the current one is marked failed; "
+              "run the same command to continue")
+        return 130
+    finally:
+        for name in ("tuner", "optuna", "objectives"):
+            logging.getLogger(name).removeHandler(handler)
+        handler.close()
+
+
+def best_feasible(study: optuna.Study) -> FrozenTrial | None:
+    """The feasible complete trial with the smallest first objective."""
+    trials = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+              if t.user_attrs.get("feasible")]
+    return min(trials, key=lambda t: t.values[0], default=None)
+
+
+def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> None:
+    settings = loaded.study
+    best = {}
+    for role, study in studies.items():
+        trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        feasible = sum(1 for t in trials if t.user_attrs.get("feasible"))
+        best[role] = best_feasible(study)
+        line = f"{study.study_name}: {len(trials)} complete trials, {feasible} feasible"
+        if best[role] is not None:
+            names = settings.objective_names(role)
+            values = ", ".join(f"{n} = {v:.3f}" for n, v in zip(names, best[role].values))
+            line += f"; best feasible: trial {best[role].number}, {values}"
+        print(line)
+    if settings.target == "both" and all(best.get(r) for r in ("C1", "C2")):
+        total = bm.BETA_NOM * best["C1"].user_attrs["V_nom"] + best["C2"].user_attrs["V_C2"]
+        print(f"total V (best C1 with best C2) = {total:.3f}")
+    print(f"stored in {settings.storage_url}; watch: optuna-dashboard {settings.storage_url}; "
+          f"export: python -m tuner export {loaded.path}")
+
+
+__all__ = ["Objective", "best_feasible", "check_resumable", "constraint_value", "make_sampler",
+           "objective_value", "open_storage", "run_role", "run_study", "trial_attributes"]

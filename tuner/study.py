@@ -1,0 +1,201 @@
+"""Study files (TOML): what to tune, how, and where to store it.
+
+A study file is validated completely before anything runs or touches the
+storage; every problem is a :class:`StudyFileError` with one line naming the
+file and the field.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+from urllib.parse import unquote
+
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError, field_validator, model_validator
+
+from objectives import benchmark as bm
+from objectives.controller import Controller, ControllerFileError, load
+from tuner.spaces import SpaceError, Structure, get_structure
+
+TARGETS = ("c1", "c2", "both")
+SAMPLERS = ("tpe", "cmaes", "nsga2", "random")
+#: Objective names per role; a measure name means its worst value over the role's scored runs.
+OBJECTIVES = {"C1": ("V_nom",) + bm.MEASURE_NAMES,
+              "C2": ("V_C2", "V", "V_nom", "V1", "V2") + bm.MEASURE_NAMES}
+DEFAULT_OBJECTIVE = {"C1": "V_nom", "C2": "V_C2"}
+
+
+class StudyFileError(Exception):
+    """A study file that cannot be used; the message is one line."""
+
+
+class Study(BaseModel):
+    """The contents of a study file."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", max_length=100)
+    storage: str | None = None
+    target: Literal["c1", "c2", "both"] = "c2"
+    structure: str = "pid"
+    space: dict[str, Any] = Field(default_factory=dict)
+    sampler: Literal["tpe", "cmaes", "nsga2", "random"] = "tpe"
+    seed: int | None = None
+    n_trials: PositiveInt | None = None
+    timeout: PositiveFloat | None = None          # seconds, per search
+    n_jobs: PositiveInt | None = None             # threads per evaluation (default: all cores)
+    objectives: list[str] | None = None
+    enqueue: list[str] = Field(default_factory=list)
+    heartbeat_interval: PositiveInt = 10          # seconds between trial heartbeats
+    grace_period: PositiveInt | None = None       # seconds before a silent trial is failed
+
+    @field_validator("structure")
+    @classmethod
+    def _known_structure(cls, value: str) -> str:
+        get_structure(value)  # raises SpaceError, reported with the field
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Study":
+        if self.n_trials is None and self.timeout is None:
+            raise ValueError("set n_trials or timeout (or both) so the study ends")
+        if self.objectives is not None:
+            if self.target == "both":
+                raise ValueError("'objectives' needs target c1 or c2 (target both runs two "
+                                 "single-objective searches)")
+            if not self.objectives:
+                raise ValueError("'objectives' must name at least one objective")
+            if len(set(self.objectives)) != len(self.objectives):
+                raise ValueError(f"'objectives' repeats a name: {self.objectives}")
+            allowed = OBJECTIVES[self.roles[0]]
+            unknown = [o for o in self.objectives if o not in allowed]
+            if unknown:
+                raise ValueError(f"unknown objective {unknown[0]!r} for target {self.target} "
+                                 f"(use {', '.join(allowed)})")
+        if self.sampler == "cmaes" and self.objectives and len(self.objectives) > 1:
+            raise ValueError("sampler cmaes is single-objective; use nsga2 or tpe for "
+                             "several objectives")
+        return self
+
+    # --- derived settings -------------------------------------------------------
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        """Controllers this study tunes: ("C1",), ("C2",) or ("C1", "C2")."""
+        return {"c1": ("C1",), "c2": ("C2",), "both": ("C1", "C2")}[self.target]
+
+    def objective_names(self, role: str) -> list[str]:
+        return list(self.objectives) if self.objectives else [DEFAULT_OBJECTIVE[role]]
+
+    def study_name(self, role: str) -> str:
+        """The Optuna study name in the storage."""
+        return self.name if self.target != "both" else f"{self.name}.{role.lower()}"
+
+    @property
+    def storage_url(self) -> str:
+        return self.storage or f"sqlite:///results/{self.name}.db"
+
+    @property
+    def results_dir(self) -> Path:
+        return Path("results") / self.name
+
+    @property
+    def grace_period_s(self) -> int:
+        return self.grace_period or 2 * self.heartbeat_interval
+
+    def definition(self, role: str, space: dict) -> dict[str, Any]:
+        """What must not change between runs of one stored study."""
+        return {"name": self.name, "target": self.target, "role": role,
+                "structure": self.structure, "space": space,
+                "objectives": self.objective_names(role),
+                "directions": ["minimize"] * len(self.objective_names(role))}
+
+
+class LoadedStudy:
+    """A validated study file with its structure, space and enqueued controllers."""
+
+    def __init__(self, path: Path, study: Study, structure: Structure, space: dict,
+                 enqueued: list[tuple[str, Controller]]):
+        self.path = path
+        self.study = study
+        self.structure = structure
+        self.space = space
+        self.enqueued = enqueued
+
+
+def _field(loc: tuple) -> str:
+    return ".".join(str(part) for part in loc) or "(file)"
+
+
+def load_study_file(path: str | Path) -> LoadedStudy:
+    """Read and validate a study file; raises :class:`StudyFileError`."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise StudyFileError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise StudyFileError(f"{path}: not a text file (expected a TOML study file)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyFileError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        study = Study.model_validate(raw)
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        cause = error.get("ctx", {}).get("error")
+        if isinstance(cause, SpaceError):
+            raise StudyFileError(f"{path}: field 'structure': {cause}") from None
+        message = error["msg"].removeprefix("Value error, ")
+        if error["type"] == "extra_forbidden":
+            message = f"unknown key (allowed: {', '.join(Study.model_fields)})"
+        elif error["type"] == "literal_error":
+            message = f"{message}, got {error['input']!r}"
+        where = f"field '{_field(error['loc'])}'" if error["loc"] else "study"
+        raise StudyFileError(f"{path}: {where}: {message}") from None
+
+    structure = get_structure(study.structure)
+    try:
+        space = structure.validate_space(dict(study.space))
+    except SpaceError as exc:
+        raise StudyFileError(f"{path}: field 'space.{exc.field}': {exc}") from None
+
+    enqueued = []
+    for i, entry in enumerate(study.enqueue):
+        candidate = Path(entry)
+        if not candidate.is_absolute() and not candidate.exists() and (path.parent / entry).exists():
+            candidate = path.parent / entry  # relative to the study file
+        try:
+            enqueued.append((entry, load(candidate)))
+        except ControllerFileError as exc:
+            raise StudyFileError(f"{path}: field 'enqueue[{i}]': {exc}") from None
+    _check_storage(path, study.storage_url)
+    return LoadedStudy(path, study, structure, space, enqueued)
+
+
+def sqlite_path(url: str) -> Path | None:
+    """The file of a ``sqlite:///`` URL (None for other databases or in-memory)."""
+    if not url.startswith("sqlite:///"):
+        return None
+    name = unquote(url[len("sqlite:///"):].split("?")[0])
+    return None if name in ("", ":memory:") else Path(name)
+
+
+def _check_storage(path: Path, url: str) -> None:
+    """Fail early, and without writing, if the storage cannot be written."""
+    if "://" not in url:
+        raise StudyFileError(f"{path}: field 'storage': {url!r} is not a database URL "
+                             "(e.g. sqlite:///results/NAME.db)")
+    database = sqlite_path(url)
+    if database is None:
+        return
+    folder = database.parent
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise StudyFileError(f"{path}: field 'storage': cannot write {folder} "
+                             f"(check the path and its permissions)")
+    if database.exists() and (database.is_dir() or not os.access(database, os.R_OK | os.W_OK)):
+        raise StudyFileError(f"{path}: field 'storage': cannot write {database}")
