@@ -4,8 +4,8 @@ Each trial samples a controller, scores it with the full evaluation of its
 role (C1 or C2; the runs in parallel threads, the compiled rollout reused
 for every trial), and stores every measure, V, the violations and the
 controller as user attributes, so optuna-dashboard shows them. Infeasible
-trials are kept; Optuna's ``constraints_func`` makes the samplers prefer
-feasible ones.
+trials are kept; the constraint set with ``Trial.set_constraint`` (Optuna's
+successor of ``constraints_func``) makes the samplers prefer feasible ones.
 
 Storage is any Optuna RDB URL; SQLite files get WAL journaling and a busy
 timeout so a dashboard can read the live file. Trials send heartbeats: a run
@@ -20,11 +20,12 @@ import math
 import signal
 import sqlite3
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
 import optuna
-from optuna.storages import RDBStorage, RetryFailedTrialCallback
+from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 
 from objectives import benchmark as bm
@@ -39,7 +40,7 @@ log = logging.getLogger("tuner.run")
 DIVERGED_VALUE = 1e4
 #: Constraint value per violation whose amount is not finite.
 DIVERGED_EXCESS = 100.0
-_CONSTRAINT_ATTR = "constraint"
+_CONSTRAINT_ATTR = "violation"  # Optuna constraint key and user attribute
 _SQLITE_TIMEOUT_S = 60
 
 
@@ -61,7 +62,7 @@ def open_storage(study: Study) -> RDBStorage:
     return RDBStorage(url, engine_kwargs=engine_kwargs,
                       heartbeat_interval=study.heartbeat_interval,
                       grace_period=study.grace_period_s,
-                      failed_trial_callback=RetryFailedTrialCallback(max_retry=3))
+                      heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
 
 
 def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
@@ -133,10 +134,6 @@ def trial_attributes(evaluation: Evaluation, controller: Controller, role: str) 
             "measures": evaluation.measures, "controller": controller.to_dict(), "role": role}
 
 
-def _constraints(trial: FrozenTrial) -> list[float]:
-    return [trial.user_attrs.get(_CONSTRAINT_ATTR, DIVERGED_EXCESS)]
-
-
 class Objective:
     """The Optuna objective of one role: sample, evaluate, store."""
 
@@ -167,6 +164,8 @@ class Objective:
         values, attrs = self.values(trial, controller)
         for key, value in attrs.items():
             trial.set_user_attr(key, value)
+        # Feasible when <= 0; TPE and NSGA-II prefer feasible trials.
+        trial.set_constraint(_CONSTRAINT_ATTR, attrs[_CONSTRAINT_ATTR])
         trial.set_user_attr("source", trial.user_attrs.get("source", "sampled"))
         return values[0] if len(values) == 1 else values
 
@@ -176,9 +175,9 @@ class Objective:
 def make_sampler(study: Study) -> optuna.samplers.BaseSampler:
     seed = study.seed
     if study.sampler == "tpe":
-        return optuna.samplers.TPESampler(seed=seed, constraints_func=_constraints)
+        return optuna.samplers.TPESampler(seed=seed)
     if study.sampler == "nsga2":
-        return optuna.samplers.NSGAIISampler(seed=seed, constraints_func=_constraints)
+        return optuna.samplers.NSGAIISampler(seed=seed)
     if study.sampler == "cmaes":
         return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
     return optuna.samplers.RandomSampler(seed=seed)
@@ -278,7 +277,7 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective) -> 
         attrs["source"] = source
         study.add_trial(optuna.trial.create_trial(
             values=values, user_attrs=attrs,
-            system_attrs={"constraints": [attrs[_CONSTRAINT_ATTR]]}))
+            constraints={_CONSTRAINT_ATTR: attrs[_CONSTRAINT_ATTR]}))
 
 
 def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
@@ -315,6 +314,9 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
 
 def run_study(loaded: LoadedStudy) -> int:
     """Run (or continue) every search of a study file; returns the exit code."""
+    # Heartbeats and the retry callback are flagged experimental; they are
+    # the documented way to recover killed trials, so say it once in docs.
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     check_resumable(loaded)
     settings = loaded.study
     handler = _setup_log(settings.results_dir)
