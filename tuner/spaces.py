@@ -491,7 +491,7 @@ class _Prototype:
                 gain *= factor if zero else 1 / factor
         if self.integrator:
             # Tustin: 1/s -> (Ts/2)(z + 1)/(z - 1); matched: Ts/(z - 1). Pole exactly 1.
-            gain *= Ts if method == "tustin" else Ts
+            gain *= Ts / 2 if method == "tustin" else Ts
             poles.append((1.0,))
         if method == "tustin":
             # Each pole factor (and the integrator) brings a (z + 1) above, each
