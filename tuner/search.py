@@ -15,6 +15,7 @@ retries (Optuna's stale-trial handling with ``RetryFailedTrialCallback``).
 
 from __future__ import annotations
 
+import datetime
 import logging
 import math
 import signal
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import optuna
+import sqlalchemy
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 
@@ -280,6 +282,32 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective) -> 
             constraints={_CONSTRAINT_ATTR: attrs[_CONSTRAINT_ATTR]}))
 
 
+def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_s: float) -> list[int]:
+    """Fail (and retry) RUNNING trials killed before their first heartbeat.
+
+    Optuna's stale-trial check only sees trials with a heartbeat; a run
+    killed between creating a trial and its first heartbeat would leave the
+    trial RUNNING for ever. Such a trial older than the grace period has no
+    live process behind it (a live trial beats at once).
+    """
+    cutoff = datetime.datetime.now() - datetime.timedelta(seconds=grace_period_s)
+    query = sqlalchemy.text(
+        "SELECT t.trial_id FROM trials t LEFT JOIN trial_heartbeats h ON h.trial_id = t.trial_id "
+        "WHERE t.study_id = :study AND t.state = 'RUNNING' AND h.trial_id IS NULL")
+    with storage.engine.connect() as connection:
+        study_id = storage.get_study_id_from_name(study.study_name)
+        ids = {row[0] for row in connection.execute(query, {"study": study_id})}
+    failed = []
+    callback = storage.get_heartbeat_stale_trial_callback()
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if trial._trial_id in ids and trial.datetime_start and trial.datetime_start < cutoff:
+            if storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
+                failed.append(trial.number)
+                if callback is not None:
+                    callback(study, storage.get_trial(trial._trial_id))
+    return failed
+
+
 def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
              stopper: _StopOnInterrupt) -> optuna.Study:
     """Create or continue the Optuna study of one role and optimize it."""
@@ -295,6 +323,9 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
         study.set_user_attr("definition", settings.definition(role, loaded.space))
         _enqueue(study, loaded, objective)
 
+    else:
+        for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
+            log.info("trial %d: left RUNNING by a killed run, marked failed and retried", number)
     complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
     remaining = None if settings.n_trials is None else max(settings.n_trials - complete, 0)
     if remaining == 0:

@@ -47,7 +47,7 @@ class Study(BaseModel):
     timeout: PositiveFloat | None = None          # seconds, per search
     n_jobs: PositiveInt | None = None             # threads per evaluation (default: all cores)
     objectives: list[str] | None = None
-    enqueue: list[str] = Field(default_factory=list)
+    enqueue: list[str] = Field(default_factory=list)   # controller files, relative to this file
     heartbeat_interval: PositiveInt = 10          # seconds between trial heartbeats
     grace_period: PositiveInt | None = None       # seconds before a silent trial is failed
 
@@ -163,11 +163,8 @@ def load_study_file(path: str | Path) -> LoadedStudy:
 
     enqueued = []
     for i, entry in enumerate(study.enqueue):
-        candidate = Path(entry)
-        if not candidate.is_absolute() and not candidate.exists() and (path.parent / entry).exists():
-            candidate = path.parent / entry  # relative to the study file
-        try:
-            enqueued.append((entry, load(candidate)))
+        try:  # relative paths are relative to the study file's folder
+            enqueued.append((entry, load(path.parent / entry)))
         except ControllerFileError as exc:
             raise StudyFileError(f"{path}: field 'enqueue[{i}]': {exc}") from None
     _check_storage(path, study.storage_url)

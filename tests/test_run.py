@@ -1,0 +1,225 @@
+"""Tuning studies end to end: run, resume, export, evaluate; kill -9; live readers."""
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from conftest import ROOT
+
+REFERENCE = ROOT / "studies" / "reference_pid.json"
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def write_study(folder, name="tiny", n_trials=8, extra=""):
+    path = folder / f"{name}.toml"
+    path.write_text(
+        f'name = "{name}"\nstorage = "sqlite:///{folder}/{name}.db"\ntarget = "c2"\n'
+        f'structure = "pid"\nsampler = "tpe"\nseed = 3\nn_trials = {n_trials}\nn_jobs = 1\n'
+        f'heartbeat_interval = 1\ngrace_period = 2\nenqueue = ["{REFERENCE}"]\n{extra}\n'
+        "[space]\nKp = [5.0, 100.0]\nKi = [5.0, 1000.0]\nKd = [0.3, 10.0]\nTf = [0.001, 0.02]\n")
+    return path
+
+
+def tuner(folder, *args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "tuner", *map(str, args)], cwd=folder, env=ENV,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def load(folder, name="tiny"):
+    return optuna.load_study(study_name=name, storage=f"sqlite:///{folder}/{name}.db")
+
+
+def test_run_resume_export_evaluate(tmp_path):
+    study_file = write_study(tmp_path, n_trials=8)
+    first = tuner(tmp_path, "run", study_file)
+    assert first.returncode == 0, first.stderr
+    study = load(tmp_path)
+    trials = study.get_trials(states=(TrialState.COMPLETE,))
+    assert len(trials) == 8
+    assert trials[0].user_attrs["source"].startswith("enqueued")
+    assert trials[0].params == {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042}
+    assert trials[0].user_attrs["V"] == pytest.approx(151.4218, abs=1e-3)
+    for t in trials:
+        assert set(t.user_attrs) >= {"V_nom", "V1", "V2", "V", "V_C2", "feasible", "violations",
+                                     "measures", "controller", "role", "source"}
+        assert set(t.user_attrs["measures"]) == {"nom", "M1", "M2"}
+        assert t.values[0] == pytest.approx(t.user_attrs["V_C2"]) or not t.user_attrs["feasible"]
+    assert (tmp_path / "results" / "tiny" / "run.log").read_text().count("trial ") >= 8
+
+    # Running the same file again continues: nothing re-run, nothing lost.
+    again = tuner(tmp_path, "run", study_file)
+    assert again.returncode == 0 and "already has 8 complete trials" in again.stdout
+    assert len(load(tmp_path).trials) == 8
+    # A larger n_trials continues the same study.
+    write_study(tmp_path, n_trials=11)
+    more = tuner(tmp_path, "run", study_file)
+    assert more.returncode == 0, more.stderr
+    after = load(tmp_path).get_trials(states=(TrialState.COMPLETE,))
+    assert len(after) == 11
+    assert [(t.number, t.values) for t in after[:8]] == [(t.number, t.values) for t in trials]
+
+    exported = tuner(tmp_path, "export", study_file)
+    assert exported.returncode == 0, exported.stderr
+    out = tmp_path / "results" / "tiny"
+    for name in ("best_controller.json", "pareto.csv", "trials.csv", "coefficients.txt"):
+        assert (out / name).stat().st_size > 0
+    best = min((t for t in after if t.user_attrs["feasible"]), key=lambda t: t.values[0])
+    assert json.loads((out / "best_controller.json").read_text()) == best.user_attrs["controller"]
+
+    # evaluate reproduces the stored V's exactly
+    evaluated = tuner(tmp_path, "evaluate", out / "best_controller.json", "--json")
+    assert evaluated.returncode == 0, evaluated.stderr
+    result = json.loads(evaluated.stdout)
+    for key in ("V_nom", "V1", "V2", "V"):
+        assert result[key] == best.user_attrs[key], key
+    assert result["measures"] == best.user_attrs["measures"]
+
+    shown = tuner(tmp_path, "show", study_file)
+    assert shown.returncode == 0 and "11 complete" in shown.stdout and f"trial {best.number}" in shown.stdout
+
+
+def test_changed_search_space_is_refused_without_writing(tmp_path):
+    study_file = write_study(tmp_path, n_trials=2)
+    assert tuner(tmp_path, "run", study_file).returncode == 0
+    database = tmp_path / "tiny.db"
+    before = {p.name: p.read_bytes() for p in tmp_path.glob("tiny.db*")}
+    study_file.write_text(study_file.read_text().replace("Kp = [5.0, 100.0]", "Kp = [1.0, 100.0]"))
+    changed = tuner(tmp_path, "run", study_file)
+    assert changed.returncode == 2
+    assert "field 'space'" in changed.stderr and str(study_file) in changed.stderr
+    assert len(changed.stderr.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in tmp_path.glob("tiny.db*")} == before
+    assert database.exists()
+
+
+def _wait_for(predicate, timeout=120.0, interval=0.02):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError("timed out waiting")
+
+
+def _states(folder):
+    try:
+        with sqlite3.connect(f"file:{folder}/tiny.db?mode=ro", uri=True, timeout=30) as db:
+            return dict(db.execute("SELECT state, COUNT(*) FROM trials GROUP BY state").fetchall())
+    except sqlite3.OperationalError:  # not created yet
+        return {}
+
+
+def _running_with_heartbeat(folder):
+    with sqlite3.connect(f"file:{folder}/tiny.db?mode=ro", uri=True, timeout=30) as db:
+        return db.execute("SELECT COUNT(*) FROM trials t JOIN trial_heartbeats h ON "
+                          "h.trial_id = t.trial_id WHERE t.state = 'RUNNING'").fetchone()[0]
+
+
+@pytest.mark.parametrize("moment", ["evaluating", "just_created"])
+def test_sigkill_mid_trial_loses_nothing_and_retries(tmp_path, moment):
+    """kill -9 while a trial evaluates (it has a heartbeat: Optuna's stale-trial
+    check), or right after it was created (no heartbeat yet: our own check)."""
+    study_file = write_study(tmp_path, n_trials=1000)
+    process = subprocess.Popen([sys.executable, "-m", "tuner", "run", str(study_file)], cwd=tmp_path,
+                               env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_for(lambda: _states(tmp_path).get("COMPLETE", 0) >= 4)
+        if moment == "evaluating":
+            _wait_for(lambda: _running_with_heartbeat(tmp_path) == 1, interval=0.001)
+        else:
+            _wait_for(lambda: _states(tmp_path).get("RUNNING", 0) == 1, interval=0.0002)
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    killed = load(tmp_path)
+    running = [t for t in killed.trials if t.state == TrialState.RUNNING]
+    complete = {t.number: t.values for t in killed.trials if t.state == TrialState.COMPLETE}
+    assert len(running) == 1 and len(complete) >= 4
+    stale = running[0].number
+
+    time.sleep(2.5)  # past the grace period: the killed trial's heartbeat is stale
+    write_study(tmp_path, n_trials=len(complete) + 3)
+    resumed = tuner(tmp_path, "run", study_file)
+    assert resumed.returncode == 0, resumed.stderr
+    trials = load(tmp_path).trials
+    by_number = {t.number: t for t in trials}
+    assert by_number[stale].state == TrialState.FAIL
+    assert not [t for t in trials if t.state == TrialState.RUNNING]
+    retried = [t for t in trials if t.system_attrs.get("failed_trial") == stale]
+    assert len(retried) == 1 and retried[0].state == TrialState.COMPLETE
+    # the retry re-runs whatever parameters the killed trial had sampled
+    assert {k: retried[0].params[k] for k in running[0].params} == running[0].params
+    for number, values in complete.items():  # completed trials untouched
+        assert by_number[number].state == TrialState.COMPLETE and by_number[number].values == values
+
+
+def test_dashboard_style_readers_do_not_fail_the_run(tmp_path):
+    """Readers holding read transactions on the live file, as optuna-dashboard does."""
+    study_file = write_study(tmp_path, n_trials=25)
+    process = subprocess.Popen([sys.executable, "-m", "tuner", "run", str(study_file)], cwd=tmp_path,
+                               env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+    reads = []
+    errors = []
+
+    def reader():
+        storage = None
+        while not stop.is_set():
+            try:
+                if storage is None and (tmp_path / "tiny.db").exists():
+                    storage = optuna.storages.RDBStorage(f"sqlite:///{tmp_path}/tiny.db",
+                                                         skip_table_creation=True)
+                if storage is not None:
+                    for summary in optuna.get_all_study_summaries(storage):
+                        optuna.load_study(study_name=summary.study_name, storage=storage).trials
+                    with sqlite3.connect(tmp_path / "tiny.db", timeout=30) as db:
+                        db.execute("BEGIN")
+                        db.execute("SELECT * FROM trial_user_attributes").fetchall()
+                        time.sleep(0.2)  # a long-held read transaction
+                        db.rollback()
+                    reads.append(1)
+            except Exception as exc:  # noqa: BLE001 - any failure fails the test below
+                if storage is not None:
+                    errors.append(repr(exc))
+            time.sleep(0.01)
+
+    threads = [threading.Thread(target=reader) for _ in range(2)]
+    for t in threads:
+        t.start()
+    try:
+        out, err = process.communicate(timeout=300)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+    assert process.returncode == 0, err
+    assert "locked" not in err
+    assert len(reads) >= 10 and not errors, errors[:3]
+    assert len(load(tmp_path).get_trials(states=(TrialState.COMPLETE,))) == 25
+    with sqlite3.connect(tmp_path / "tiny.db") as db:
+        assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_ctrl_c_stops_after_the_current_trial(tmp_path):
+    study_file = write_study(tmp_path, n_trials=1000)
+    process = subprocess.Popen([sys.executable, "-m", "tuner", "run", str(study_file)], cwd=tmp_path,
+                               env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: _states(tmp_path).get("COMPLETE", 0) >= 3)
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err
+    assert "stopping after the current trial" in out and "Traceback" not in err
+    states = _states(tmp_path)
+    assert states.get("RUNNING", 0) == 0 and states.get("FAIL", 0) == 0 and states["COMPLETE"] >= 3
