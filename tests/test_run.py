@@ -34,8 +34,8 @@ def tuner(folder, *args, timeout=300):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def load(folder, name="tiny"):
-    return optuna.load_study(study_name=name, storage=f"sqlite:///{folder}/{name}.db")
+def load(folder, name="tiny", database=None):
+    return optuna.load_study(study_name=name, storage=f"sqlite:///{folder}/{database or name}.db")
 
 
 def test_run_resume_export_evaluate(tmp_path):
@@ -85,6 +85,26 @@ def test_run_resume_export_evaluate(tmp_path):
 
     shown = tuner(tmp_path, "show", study_file)
     assert shown.returncode == 0 and "11 complete" in shown.stdout and f"trial {best.number}" in shown.stdout
+
+
+def test_target_both_runs_two_searches_and_exports_both(tmp_path):
+    study_file = write_study(tmp_path, name="pair", n_trials=3)
+    study_file.write_text(study_file.read_text().replace('target = "c2"', 'target = "both"'))
+    ran = tuner(tmp_path, "run", study_file)
+    assert ran.returncode == 0, ran.stderr
+    assert "total V (best C1 with best C2)" in ran.stdout
+    c1, c2 = load(tmp_path, "pair.c1", "pair"), load(tmp_path, "pair.c2", "pair")
+    assert c1.metric_names == ["V_nom"] and c2.metric_names == ["V_C2"]
+    assert {t.user_attrs["role"] for t in c1.trials} == {"C1"}
+    assert tuner(tmp_path, "export", study_file).returncode == 0
+    out = tmp_path / "results" / "pair"
+    evaluated = tuner(tmp_path, "evaluate", out / "best_controller_c2.json", "--c1",
+                      out / "best_controller_c1.json", "--json")
+    result = json.loads(evaluated.stdout)
+    best_c1 = min((t for t in c1.trials if t.user_attrs["feasible"]), key=lambda t: t.values[0])
+    best_c2 = min((t for t in c2.trials if t.user_attrs["feasible"]), key=lambda t: t.values[0])
+    assert result["V_nom"] == best_c1.user_attrs["V_nom"]
+    assert result["V1"] == best_c2.user_attrs["V1"] and result["V2"] == best_c2.user_attrs["V2"]
 
 
 def test_changed_search_space_is_refused_without_writing(tmp_path):

@@ -321,6 +321,7 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
     objective = Objective(loaded, role, evaluator)
     if new:
         study.set_user_attr("definition", settings.definition(role, loaded.space))
+        study.set_metric_names(names)  # the dashboard's axis labels
         _enqueue(study, loaded, objective)
 
     else:
