@@ -15,12 +15,11 @@ from pathlib import Path
 from objectives import benchmark as bm
 from objectives.controller import ControllerFileError, load
 from objectives.evaluate import Evaluation, Evaluator
+from tuner.errors import InputError
 
 EXIT_INPUT_ERROR = 2
 
 
-class InputError(Exception):
-    """Bad user input; the message is the one line shown."""
 
 
 def _number(value: float | None, digits: int = 3) -> str:
@@ -82,35 +81,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_study(path: str):
-    from tuner.study import StudyFileError, load_study_file
-
-    try:
-        return load_study_file(path)
-    except StudyFileError as exc:
-        raise InputError(str(exc)) from None
-
+# Study commands import optuna, pandas and pydantic only when used, so that
+# `evaluate` starts fast.
 
 def cmd_run(args: argparse.Namespace) -> int:
     from tuner.search import run_study
-    from tuner.study import StudyFileError
+    from tuner.study import load_study_file
 
-    loaded = _load_study(args.study)
-    try:
-        return run_study(loaded)
-    except StudyFileError as exc:
-        raise InputError(str(exc)) from None
+    return run_study(load_study_file(args.study))
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from tuner.export import ExportError, export
+    from tuner.export import export
+    from tuner.study import load_study_file
 
-    loaded = _load_study(args.study)
-    study = loaded.study
+    study = load_study_file(args.study).study
     out_dir = Path(args.out) if args.out else study.results_dir
     try:
         written = export(study.storage_url, study.name, study.target, out_dir)
-    except ExportError as exc:
+    except InputError as exc:
         raise InputError(f"{args.study}: {exc}") from None
     for path in written:
         print(path)
@@ -118,13 +107,13 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from tuner.export import ExportError, summary
+    from tuner.export import summary
+    from tuner.study import load_study_file
 
-    loaded = _load_study(args.study)
-    study = loaded.study
+    study = load_study_file(args.study).study
     try:
         print(summary(study.storage_url, study.name, study.target))
-    except ExportError as exc:
+    except InputError as exc:
         raise InputError(f"{args.study}: {exc}") from None
     return 0
 

@@ -26,8 +26,9 @@ import pandas as pd
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerError, from_dict, save
+from tuner.errors import InputError
+from tuner.study import sqlite_path, study_names
 
-TARGETS = ("c1", "c2", "both")
 ROLES = ("C1", "C2")
 MEASURE_SETS = ("nom", "M1", "M2")
 #: The benchmark numbers stored with every trial, as trials-frame columns.
@@ -42,47 +43,11 @@ _STATES = (("complete", optuna.trial.TrialState.COMPLETE),
            ("waiting", optuna.trial.TrialState.WAITING))
 
 
-class ExportError(Exception):
+class ExportError(InputError):
     """A study that cannot be read or exported; the message is one line."""
 
 
 # --- Studies -------------------------------------------------------------------
-
-
-def study_names(name: str, target: str) -> dict[str, str]:
-    """Optuna study name per role for ``name`` and ``target``.
-
-    Parameters
-    ----------
-    name : str
-        The study definition's name.
-    target : str
-        ``"c1"``, ``"c2"`` or ``"both"``.
-
-    Returns
-    -------
-    dict[str, str]
-        ``{"C1": name}``, ``{"C2": name}`` or
-        ``{"C1": name + ".c1", "C2": name + ".c2"}``.
-    """
-    if target == "c1":
-        return {"C1": name}
-    if target == "c2":
-        return {"C2": name}
-    if target == "both":
-        return {"C1": f"{name}.c1", "C2": f"{name}.c2"}
-    raise ExportError(f"unknown target {target!r} (use one of {', '.join(TARGETS)})")
-
-
-def _sqlite_path(storage: str) -> Path | None:
-    """The database file of a ``sqlite:///`` URL, ``None`` for other storages."""
-    prefix = "sqlite:///"
-    if not storage.startswith(prefix):
-        return None
-    path = storage[len(prefix):].split("?", 1)[0]
-    if path in ("", ":memory:"):
-        return None
-    return Path(path)
 
 
 def load_studies(storage: str, name: str, target: str) -> dict[str, optuna.Study]:
@@ -108,9 +73,12 @@ def load_studies(storage: str, name: str, target: str) -> dict[str, optuna.Study
         For an unknown target, a missing database file (it is not created) or
         a study that the storage does not hold.
     """
-    names = study_names(name, target)
+    try:
+        names = study_names(name, target)
+    except ValueError as exc:
+        raise ExportError(str(exc)) from None
     hint = "run `python -m tuner run FILE` first"
-    path = _sqlite_path(storage)
+    path = sqlite_path(storage)
     if path is not None and not path.exists():
         raise ExportError(f"no study storage {storage} (file {path} does not exist); {hint}")
     studies = {}

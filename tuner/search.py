@@ -33,6 +33,7 @@ from optuna.trial import FrozenTrial, TrialState
 from objectives import benchmark as bm
 from objectives.controller import Controller
 from objectives.evaluate import Evaluation, Evaluator
+from tuner.export import best_trial
 from tuner.spaces import suggest
 from tuner.study import LoadedStudy, Study, StudyFileError, sqlite_path
 
@@ -378,20 +379,13 @@ def run_study(loaded: LoadedStudy) -> int:
         handler.close()
 
 
-def best_feasible(study: optuna.Study) -> FrozenTrial | None:
-    """The feasible complete trial with the smallest first objective."""
-    trials = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-              if t.user_attrs.get("feasible")]
-    return min(trials, key=lambda t: t.values[0], default=None)
-
-
 def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> None:
     settings = loaded.study
     best = {}
     for role, study in studies.items():
         trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
         feasible = sum(1 for t in trials if t.user_attrs.get("feasible"))
-        best[role] = best_feasible(study)
+        best[role] = best_trial(study)
         line = f"{study.study_name}: {len(trials)} complete trials, {feasible} feasible"
         if best[role] is not None:
             names = settings.objective_names(role)
@@ -405,5 +399,5 @@ def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> Non
           f"export: python -m tuner export {loaded.path}")
 
 
-__all__ = ["Objective", "best_feasible", "check_resumable", "constraint_value", "make_sampler",
+__all__ = ["Objective", "check_resumable", "constraint_value", "make_sampler",
            "objective_value", "open_storage", "run_role", "run_study", "trial_attributes"]

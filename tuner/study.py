@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, V
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerFileError, load
+from tuner.errors import InputError
 from tuner.spaces import SpaceError, Structure, get_structure
 
 TARGETS = ("c1", "c2", "both")
@@ -27,7 +28,17 @@ OBJECTIVES = {"C1": ("V_nom",) + bm.MEASURE_NAMES,
 DEFAULT_OBJECTIVE = {"C1": "V_nom", "C2": "V_C2"}
 
 
-class StudyFileError(Exception):
+def study_names(name: str, target: str) -> dict[str, str]:
+    """The Optuna study name per role: ``{"C1": name}``, ``{"C2": name}``, or
+    ``{"C1": name + ".c1", "C2": name + ".c2"}`` for target ``both``."""
+    if target not in TARGETS:
+        raise ValueError(f"unknown target {target!r} (use one of {', '.join(TARGETS)})")
+    if target == "both":
+        return {"C1": f"{name}.c1", "C2": f"{name}.c2"}
+    return {"C1" if target == "c1" else "C2": name}
+
+
+class StudyFileError(InputError):
     """A study file that cannot be used; the message is one line."""
 
 
@@ -91,7 +102,7 @@ class Study(BaseModel):
 
     def study_name(self, role: str) -> str:
         """The Optuna study name in the storage."""
-        return self.name if self.target != "both" else f"{self.name}.{role.lower()}"
+        return study_names(self.name, self.target)[role]
 
     @property
     def storage_url(self) -> str:
