@@ -243,3 +243,23 @@ def test_ctrl_c_stops_after_the_current_trial(tmp_path):
     assert "stopping after the current trial" in out and "Traceback" not in err
     states = _states(tmp_path)
     assert states.get("RUNNING", 0) == 0 and states.get("FAIL", 0) == 0 and states["COMPLETE"] >= 3
+
+
+@pytest.mark.parametrize("name", ["c1_pid", "c2_leadlag", "c2_order5", "pareto_pid"])
+def test_shipped_studies_run(tmp_path, name):
+    """Each shipped study, cut to three trials, runs and exports."""
+    import tomllib
+
+    settings = tomllib.loads((ROOT / "studies" / f"{name}.toml").read_text())
+    settings.update(storage=f"sqlite:///{tmp_path}/{name}.db", n_trials=3, n_jobs=1,
+                    enqueue=[str(REFERENCE)])
+    settings.pop("timeout", None)
+    lines = [f"{k} = {json.dumps(v)}" for k, v in settings.items() if k != "space"]
+    lines += ["[space]"] + [f"{k} = {json.dumps(v)}" for k, v in settings.get("space", {}).items()]
+    study_file = tmp_path / f"{name}.toml"
+    study_file.write_text("\n".join(lines) + "\n")
+    ran = tuner(tmp_path, "run", study_file)
+    assert ran.returncode == 0, ran.stderr
+    assert "3 complete trials" in ran.stdout
+    assert tuner(tmp_path, "export", study_file).returncode == 0
+    assert (tmp_path / "results" / name / "best_controller.json").exists()
