@@ -91,6 +91,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     return run_study(load_study_file(args.study))
 
 
+def cmd_refine(args: argparse.Namespace) -> int:
+    from tuner.refine import refine_study
+    from tuner.study import load_study_file
+
+    return refine_study(load_study_file(args.study), top=args.top, max_iterations=args.iterations)
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from tuner.export import export
     from tuner.study import load_study_file
@@ -143,6 +150,18 @@ def build_parser() -> argparse.ArgumentParser:
                     "stored study; Ctrl-C stops after the current trial.")
     run.add_argument("study", metavar="STUDY.toml", help="study file, e.g. studies/quick.toml")
     run.set_defaults(handler=cmd_run)
+
+    refine = commands.add_parser(
+        "refine", help="polish the best trials by gradients of a smooth surrogate",
+        description="L-BFGS-B on the smooth surrogate of the study's objective from its best "
+                    "feasible trials; a result is kept, as a new trial, only if it is feasible "
+                    "and better under the true evaluator.")
+    refine.add_argument("study", metavar="STUDY.toml")
+    refine.add_argument("--top", type=_positive_int, default=3, metavar="K",
+                        help="how many of the best feasible trials (default 3)")
+    refine.add_argument("--iterations", type=_positive_int, default=30, metavar="N",
+                        help="L-BFGS-B iterations per trial at most (default 30)")
+    refine.set_defaults(handler=cmd_refine)
 
     export = commands.add_parser(
         "export", help="write the best controller, Pareto and trial tables of a study",

@@ -365,6 +365,10 @@ def run_study(loaded: LoadedStudy) -> int:
                 if stopper.requested:
                     break
         _print_summary(loaded, studies)
+        if settings.refine_top and not stopper.requested:
+            from tuner.refine import refine_study
+
+            refine_study(loaded, top=settings.refine_top)
         if stopper.requested:
             print("interrupted: every completed trial is saved; run the same command to continue")
             return 130

@@ -228,11 +228,14 @@ class Structure:
         """
         raise NotImplementedError
 
-    def controller(self, params: dict[str, float],
-                   space: dict[str, Any] | None = None) -> Controller:
+    def controller(self, params: dict[str, float], space: dict[str, Any] | None = None,
+                   form: str | None = None) -> Controller:
         """The controller of one sample ``params`` (e.g. ``trial.params``).
 
-        Raises :class:`SpaceError` naming a missing or non-numeric parameter.
+        ``form`` ("tf" or "ss") forces the realization where a structure has a
+        choice: refinement differentiates one realization across neighbouring
+        parameters. Raises :class:`SpaceError` naming a missing or non-numeric
+        parameter.
         """
         raise NotImplementedError
 
@@ -266,7 +269,7 @@ class PIDStructure(Structure):
         space = self.validate_space(space)
         return {key: _log_float(space[key]) for key in self.PARAMETERS}
 
-    def controller(self, params, space=None):
+    def controller(self, params, space=None, form=None):
         values = {key: _parameter(params, key, self.name) for key in self.PARAMETERS}
         return from_dict({"type": "pid", **values, "description": "pid structure"})
 
@@ -301,13 +304,15 @@ class _TransferFunctionStructure(Structure):
             return _check_choice(key, value, DISCRETIZATIONS)
         raise AssertionError(key)  # validate_space rejected unknown keys already
 
-    def _realize(self, prototype: _Prototype, space: dict[str, Any]) -> Controller:
+    def _realize(self, prototype: _Prototype, space: dict[str, Any],
+                 form: str | None = None) -> Controller:
         """A ``tf`` controller if its coefficients hold the designed poles and
-        zeros, else (high orders, poles near z = 1) a cascade ``ss`` one."""
+        zeros, else (high orders, poles near z = 1) a cascade ``ss`` one;
+        ``form`` forces either."""
         discrete = prototype.discretize(space["discretization"])
         description = f"{self.name} structure: {self.formula(space)}, {space['discretization']}"
         num, den = discrete.transfer_function()
-        if discrete.holds(num, den):
+        if form == "tf" or (form is None and discrete.holds(num, den)):
             return from_dict({"type": "tf", "num": num.tolist(), "den": den.tolist(),
                               "description": description})
         # The float64 coefficients of a high-order polynomial with clustered
@@ -345,7 +350,7 @@ class LeadLagStructure(_TransferFunctionStructure):
     def formula(self, space):
         return "K (1 + w_i/s) (s/w_z + 1)/(s/w_p + 1)"
 
-    def controller(self, params, space=None):
+    def controller(self, params, space=None, form=None):
         space = self.validate_space(space)
         gain = _parameter(params, "gain", self.name)
         f_i, f_z, f_p = (_parameter(params, key, self.name) for key in self.FREQUENCIES)
@@ -354,7 +359,7 @@ class LeadLagStructure(_TransferFunctionStructure):
         prototype.add_real(f_i, zero=True)
         prototype.add_real(f_z, zero=True)
         prototype.add_real(f_p, zero=False)
-        return self._realize(prototype, space)
+        return self._realize(prototype, space, form)
 
 
 class OrderStructure(_TransferFunctionStructure):
@@ -421,7 +426,7 @@ class OrderStructure(_TransferFunctionStructure):
         return (f"K{'/s' if space['integrator'] else ''} * zeros ({factors(zero_pairs, real_zero)})"
                 f" / poles ({factors(pole_pairs, real_pole)})")
 
-    def controller(self, params, space=None):
+    def controller(self, params, space=None, form=None):
         space = self.validate_space(space)
         prototype = _Prototype(_parameter(params, "gain", self.name), space["integrator"])
         for name in self.parameter_names(space["integrator"]):
@@ -435,7 +440,7 @@ class OrderStructure(_TransferFunctionStructure):
             else:
                 damping = _parameter(params, f"{kind}{index}_damping", self.name)
                 prototype.add_pair(frequency, damping, zero=kind == "zero")
-        return self._realize(prototype, space)
+        return self._realize(prototype, space, form)
 
 
 # --- Continuous prototype, discretization, realization -----------------------

@@ -59,6 +59,7 @@ class Study(BaseModel):
     n_jobs: PositiveInt | None = None             # threads per evaluation (default: all cores)
     objectives: list[str] | None = None
     enqueue: list[str] = Field(default_factory=list)   # controller files, relative to this file
+    refine_top: int = Field(default=0, ge=0)      # refine the K best trials after the run
     heartbeat_interval: PositiveInt = 10          # seconds between trial heartbeats
     grace_period: PositiveInt | None = None       # seconds before a silent trial is failed
 

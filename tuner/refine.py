@@ -1,0 +1,184 @@
+"""Gradient refinement: polish a study's best trials on the smooth surrogate.
+
+For each of the K best feasible trials: L-BFGS-B over the structure's
+parameters (log-scaled where the search space is log-uniform, within its
+bounds) on :class:`objectives.surrogate.Surrogate`, whose gradient with
+respect to the controller's realization is exact (CasADi AD through the
+rollouts). The chain rule to the structure's parameters uses central
+differences of the cheap parameter-to-realization map. The result is then
+re-evaluated with the true piecewise-linear evaluator and kept only if it is
+feasible and its true objective is better; it is stored as a new trial of the
+same study (``source`` says from which trial), so the dashboard, ``show`` and
+``export`` see it. Every failure is one line; the original trial stays.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import optuna
+import scipy.optimize
+from optuna.distributions import FloatDistribution
+from optuna.trial import FrozenTrial, TrialState
+
+from objectives.controller import Controller
+from objectives.evaluate import Evaluator
+from tuner.errors import InputError
+from tuner.export import load_studies
+from tuner.search import Objective, open_storage
+from tuner.study import DEFAULT_OBJECTIVE, LoadedStudy
+
+#: Relative step of the central differences of the parameter-to-realization map.
+_STEP = 1e-6
+
+
+@dataclass
+class Outcome:
+    """What refining one trial did."""
+
+    trial: int
+    surrogate_before: float
+    surrogate_after: float
+    true_before: float
+    true_after: float | None
+    kept: bool
+    new_trial: int | None
+    message: str
+
+    def line(self, objective: str) -> str:
+        after = "-" if self.true_after is None else f"{self.true_after:.4f}"
+        return (f"trial {self.trial}: surrogate {self.surrogate_before:.4f} -> "
+                f"{self.surrogate_after:.4f}, true {objective} {self.true_before:.4f} -> {after}: "
+                f"{self.message}")
+
+
+class _Problem:
+    """The surrogate as a function of scaled structure parameters."""
+
+    def __init__(self, loaded: LoadedStudy, trial: FrozenTrial, surrogate, form: str | None):
+        from objectives.surrogate import realization
+
+        self.loaded = loaded
+        self.surrogate = surrogate
+        self.form = form
+        self.realization = realization
+        self.names = list(trial.distributions)
+        self.log = [isinstance(d, FloatDistribution) and d.log for d in trial.distributions.values()]
+        self.bounds = [(math.log(d.low), math.log(d.high)) if log else (d.low, d.high)
+                       for d, log in zip(trial.distributions.values(), self.log)]
+        self.evaluations = 0
+
+    def params(self, u: np.ndarray) -> dict[str, float]:
+        return {n: float(math.exp(x) if log else x) for n, x, log in zip(self.names, u, self.log)}
+
+    def scaled(self, params: dict[str, float]) -> np.ndarray:
+        return np.array([math.log(params[n]) if log else params[n]
+                         for n, log in zip(self.names, self.log)])
+
+    def controller(self, u: np.ndarray) -> Controller:
+        return self.loaded.structure.controller(self.params(u), self.loaded.space, form=self.form)
+
+    def value_and_gradient(self, u: np.ndarray) -> tuple[float, np.ndarray]:
+        self.evaluations += 1
+        value, gradient = self.surrogate.value_and_gradient(self.controller(u))
+        if not math.isfinite(value) or not np.all(np.isfinite(gradient)):
+            raise FloatingPointError("the surrogate diverged" if not math.isfinite(value)
+                                     else "the gradient is not finite")
+        jacobian = np.empty((gradient.size, u.size))
+        for i in range(u.size):
+            h = _STEP * max(1.0, abs(u[i]))
+            up, down = u.copy(), u.copy()
+            up[i] += h
+            down[i] -= h
+            jacobian[:, i] = (self.realization(self.controller(up))
+                              - self.realization(self.controller(down))) / (2 * h)
+        return float(value), jacobian.T @ gradient
+
+
+def best_trials(study: optuna.Study, k: int) -> list[FrozenTrial]:
+    """The K feasible complete trials with the smallest first objective that
+    carry all their parameters (trials added from files without them are skipped)."""
+    trials = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+              if t.user_attrs.get("feasible") and t.distributions]
+    return sorted(trials, key=lambda t: t.values[0])[:k]
+
+
+def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, role: str,
+                 surrogate, objective: Objective, max_iterations: int) -> Outcome:
+    """Refine one trial; store the result as a new trial if it is better."""
+    name = DEFAULT_OBJECTIVE[role]
+    true_before = trial.user_attrs[name]
+    start_controller = loaded.structure.controller(trial.params, loaded.space)
+    form = start_controller.structure if start_controller.structure in ("tf", "ss") else None
+    problem = _Problem(loaded, trial, surrogate, form)
+    u0 = np.clip(problem.scaled(trial.params), *np.array(problem.bounds).T)
+    nan = float("nan")
+    try:
+        before, _ = problem.value_and_gradient(u0)
+    except FloatingPointError as exc:
+        return Outcome(trial.number, nan, nan, true_before, None, False, None,
+                       f"kept the original: {exc} at the start")
+    try:
+        result = scipy.optimize.minimize(problem.value_and_gradient, u0, jac=True,
+                                         method="L-BFGS-B", bounds=problem.bounds,
+                                         options={"maxiter": max_iterations})
+    except FloatingPointError as exc:
+        return Outcome(trial.number, before, nan, true_before, None, False, None,
+                       f"kept the original: {exc} during the search")
+    except Exception as exc:  # noqa: BLE001 - an optimizer failure is a result, not a crash
+        return Outcome(trial.number, before, nan, true_before, None, False, None,
+                       f"kept the original: L-BFGS-B failed ({type(exc).__name__}: {exc})")
+    after = float(result.fun)
+    if not after < before:
+        return Outcome(trial.number, before, after, true_before, None, False, None,
+                       f"kept the original: the surrogate did not improve ({result.message})")
+
+    params = problem.params(result.x)
+    controller = loaded.structure.controller(params, loaded.space)
+    values, attrs = objective.values(None, controller)
+    true_after = attrs[name]
+    if not attrs["feasible"]:
+        return Outcome(trial.number, before, after, true_before, true_after, False, None,
+                       f"kept the original: the refined controller is infeasible "
+                       f"({attrs['n_violations']} violations)")
+    if true_after is None or not true_after < true_before:
+        return Outcome(trial.number, before, after, true_before, true_after, False, None,
+                       "kept the original: the true objective did not improve")
+    attrs.update(source=f"refined from trial {trial.number}", refined_from=trial.number,
+                 surrogate_before=before, surrogate_after=after,
+                 surrogate_evaluations=problem.evaluations)
+    study.add_trial(optuna.trial.create_trial(
+        params=params, distributions=trial.distributions, values=values, user_attrs=attrs,
+        constraints={"violation": attrs["violation"]}))
+    number = study.get_trials(deepcopy=False)[-1].number
+    return Outcome(trial.number, before, after, true_before, true_after, True, number,
+                   f"kept as trial {number}")
+
+
+def refine_study(loaded: LoadedStudy, top: int, max_iterations: int = 30) -> int:
+    """Refine the ``top`` best feasible trials of every search of a study file."""
+    from objectives.surrogate import Surrogate
+
+    settings = loaded.study
+    studies = load_studies(settings.storage_url, settings.name, settings.target)
+    storage = open_storage(settings)
+    evaluator = Evaluator(n_jobs=settings.n_jobs)
+    for role, stored in studies.items():
+        study = optuna.load_study(study_name=stored.study_name, storage=storage)
+        name = DEFAULT_OBJECTIVE[role]
+        candidates = best_trials(study, top)
+        if not candidates:
+            raise InputError(f"{loaded.path}: study '{study.study_name}' has no feasible trial "
+                             "with parameters to refine; run it first")
+        surrogate = Surrogate(role, name, n_jobs=settings.n_jobs)
+        objective = Objective(loaded, role, evaluator)
+        print(f"{study.study_name}: refining {len(candidates)} trial(s) on the surrogate "
+              f"of {name} (L-BFGS-B, at most {max_iterations} iterations each)")
+        for trial in candidates:
+            started = time.monotonic()
+            outcome = refine_trial(loaded, study, trial, role, surrogate, objective, max_iterations)
+            print(f"  {outcome.line(name)} ({time.monotonic() - started:.0f} s)", flush=True)
+    return 0
