@@ -33,6 +33,12 @@ from tuner.study import DEFAULT_OBJECTIVE, LoadedStudy
 
 #: Relative step of the central differences of the parameter-to-realization map.
 _STEP = 1e-6
+#: Scale of the search variables: a unit step changes log-parameters by this
+#: much (about 10 %), so L-BFGS-B's first steps stay near the start.
+_SCALE = 0.1
+#: Surrogate value standing in for a diverged rollout during the search; the
+#: line search then backs off.
+_DIVERGED = 1e6
 
 
 @dataclass
@@ -67,16 +73,25 @@ class _Problem:
         self.realization = realization
         self.names = list(trial.distributions)
         self.log = [isinstance(d, FloatDistribution) and d.log for d in trial.distributions.values()]
-        self.bounds = [(math.log(d.low), math.log(d.high)) if log else (d.low, d.high)
-                       for d, log in zip(trial.distributions.values(), self.log)]
+        # u = log(p) / scale for log-uniform parameters, p / (scale * width) otherwise
+        self.unit = [_SCALE if log else _SCALE * (d.high - d.low)
+                     for d, log in zip(trial.distributions.values(), self.log)]
+        self.bounds = [(self._to_u(d.low, log, unit), self._to_u(d.high, log, unit))
+                       for d, log, unit in zip(trial.distributions.values(), self.log, self.unit)]
         self.evaluations = 0
+        self.diverged = 0
+
+    @staticmethod
+    def _to_u(p: float, log: bool, unit: float) -> float:
+        return (math.log(p) if log else p) / unit
 
     def params(self, u: np.ndarray) -> dict[str, float]:
-        return {n: float(math.exp(x) if log else x) for n, x, log in zip(self.names, u, self.log)}
+        return {n: float(math.exp(x * unit) if log else x * unit)
+                for n, x, log, unit in zip(self.names, u, self.log, self.unit)}
 
     def scaled(self, params: dict[str, float]) -> np.ndarray:
-        return np.array([math.log(params[n]) if log else params[n]
-                         for n, log in zip(self.names, self.log)])
+        return np.array([self._to_u(params[n], log, unit)
+                         for n, log, unit in zip(self.names, self.log, self.unit)])
 
     def controller(self, u: np.ndarray) -> Controller:
         return self.loaded.structure.controller(self.params(u), self.loaded.space, form=self.form)
@@ -85,8 +100,11 @@ class _Problem:
         self.evaluations += 1
         value, gradient = self.surrogate.value_and_gradient(self.controller(u))
         if not math.isfinite(value) or not np.all(np.isfinite(gradient)):
-            raise FloatingPointError("the surrogate diverged" if not math.isfinite(value)
-                                     else "the gradient is not finite")
+            if self.evaluations == 1:
+                raise FloatingPointError("the surrogate diverged" if not math.isfinite(value)
+                                         else "the gradient is not finite")
+            self.diverged += 1  # a step too far: a high value makes the line search back off
+            return _DIVERGED, np.zeros_like(u)
         jacobian = np.empty((gradient.size, u.size))
         for i in range(u.size):
             h = _STEP * max(1.0, abs(u[i]))
@@ -125,13 +143,13 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
         result = scipy.optimize.minimize(problem.value_and_gradient, u0, jac=True,
                                          method="L-BFGS-B", bounds=problem.bounds,
                                          options={"maxiter": max_iterations})
-    except FloatingPointError as exc:
-        return Outcome(trial.number, before, nan, true_before, None, False, None,
-                       f"kept the original: {exc} during the search")
     except Exception as exc:  # noqa: BLE001 - an optimizer failure is a result, not a crash
         return Outcome(trial.number, before, nan, true_before, None, False, None,
                        f"kept the original: L-BFGS-B failed ({type(exc).__name__}: {exc})")
     after = float(result.fun)
+    if problem.diverged:
+        print(f"  trial {trial.number}: {problem.diverged} of {problem.evaluations} surrogate "
+              "evaluations diverged (steps too far; the line search backed off)")
     if not after < before:
         return Outcome(trial.number, before, after, true_before, None, False, None,
                        f"kept the original: the surrogate did not improve ({result.message})")

@@ -1,0 +1,107 @@
+"""Refinement: it improves a poor start under the true evaluator, and every
+failure is a one-line result that keeps the original trial."""
+
+import json
+import math
+
+import numpy as np
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from conftest import ROOT
+from test_run import load, tuner
+from tuner.refine import refine_trial
+from tuner.search import Objective
+from objectives.evaluate import Evaluator
+from tuner.study import load_study_file
+
+POOR_PID = {"type": "pid", "Kp": 15.0, "Ki": 60.0, "Kd": 1.8, "Tf": 0.005}
+
+
+def poor_study(folder, n_trials=1):
+    (folder / "poor.json").write_text(json.dumps(POOR_PID))
+    path = folder / "tiny.toml"
+    path.write_text(
+        f'name = "tiny"\nstorage = "sqlite:///{folder}/tiny.db"\ntarget = "c2"\n'
+        f'structure = "pid"\nsampler = "tpe"\nseed = 3\nn_trials = {n_trials}\nn_jobs = 2\n'
+        'enqueue = ["poor.json"]\n'
+        "[space]\nKp = [5.0, 100.0]\nKi = [5.0, 1000.0]\nKd = [0.3, 10.0]\nTf = [0.001, 0.02]\n")
+    return path
+
+
+def test_refine_improves_the_true_objective(tmp_path):
+    study_file = poor_study(tmp_path)
+    assert tuner(tmp_path, "run", study_file).returncode == 0
+    refined = tuner(tmp_path, "refine", study_file, "--top", "1", "--iterations", "6", timeout=900)
+    assert refined.returncode == 0, refined.stderr
+    assert "trial 0: surrogate" in refined.stdout and "kept as trial 1" in refined.stdout, refined.stdout
+    trials = load(tmp_path).get_trials(states=(TrialState.COMPLETE,))
+    start, new = trials[0], trials[1]
+    assert new.user_attrs["source"] == "refined from trial 0" and new.user_attrs["feasible"]
+    assert new.user_attrs["V_C2"] < start.user_attrs["V_C2"]
+    assert new.user_attrs["surrogate_after"] < new.user_attrs["surrogate_before"]
+    # export sees it, evaluate reproduces it
+    assert tuner(tmp_path, "export", study_file).returncode == 0
+    best = json.loads((tmp_path / "results" / "tiny" / "best_controller.json").read_text())
+    assert best == new.user_attrs["controller"]
+
+
+def test_refine_without_feasible_trials_is_an_input_error(tmp_path):
+    study_file = poor_study(tmp_path)
+    (tmp_path / "poor.json").write_text(json.dumps({**POOR_PID, "Kp": -5.0}))
+    assert tuner(tmp_path, "run", study_file).returncode == 0
+    refused = tuner(tmp_path, "refine", study_file)
+    assert refused.returncode == 2
+    assert "no feasible trial" in refused.stderr and len(refused.stderr.strip().splitlines()) == 1
+
+
+class FakeSurrogate:
+    """Stands in for the surrogate to drive the failure paths: a constant
+    value, or ``slope . realization`` with its exact gradient."""
+
+    def __init__(self, value=None, gradient_scale=1.0, slope=None):
+        self.value, self.gradient_scale, self.slope = value, gradient_scale, slope
+
+    def value_and_gradient(self, controller):
+        from objectives.surrogate import realization
+
+        r = realization(controller)
+        if self.slope is not None:
+            return float(self.slope * np.sum(r)), np.full(r.size, self.slope)
+        return self.value, np.full(r.size, self.gradient_scale)
+
+
+@pytest.fixture()
+def stored(tmp_path, monkeypatch):
+    study_file = poor_study(tmp_path)
+    assert tuner(tmp_path, "run", study_file).returncode == 0
+    monkeypatch.chdir(tmp_path)
+    loaded = load_study_file(study_file)
+    study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{tmp_path}/tiny.db")
+    return loaded, study, study.trials[0]
+
+
+@pytest.mark.parametrize("surrogate, message", [
+    (FakeSurrogate(math.inf), "the surrogate diverged at the start"),
+    (FakeSurrogate(1.0, gradient_scale=math.nan), "the gradient is not finite at the start"),
+    (FakeSurrogate(1.0, gradient_scale=0.0), "the surrogate did not improve"),
+])
+def test_failures_keep_the_original(stored, surrogate, message):
+    loaded, study, trial = stored
+    objective = Objective(loaded, "C2", Evaluator(n_jobs=1))
+    outcome = refine_trial(loaded, study, trial, "C2", surrogate, objective, max_iterations=3)
+    assert not outcome.kept and message in outcome.message
+    assert len(outcome.line("V_C2").splitlines()) == 1
+    assert len(study.trials) == 1  # nothing added, the original kept
+
+
+def test_a_worse_true_result_is_not_kept(stored):
+    # A surrogate that rewards large Kp: it improves, the true cost does not.
+    loaded, study, trial = stored
+    objective = Objective(loaded, "C2", Evaluator(n_jobs=1))
+    outcome = refine_trial(loaded, study, trial, "C2", FakeSurrogate(slope=-1.0),
+                           objective, max_iterations=3)
+    assert not outcome.kept and outcome.true_after is not None
+    assert "infeasible" in outcome.message or "did not improve" in outcome.message
+    assert len(study.trials) == 1
