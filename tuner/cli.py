@@ -125,6 +125,23 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from tuner.report import report_controller_files, report_study_file
+
+    if Path(args.input).suffix.lower() == ".toml":
+        if args.c1:
+            raise InputError(f"{args.input}: --c1 is for controller files; a study report shows "
+                             "the study's own best controllers")
+        report = report_study_file(args.input, args.out)
+    else:
+        report = report_controller_files(args.input, args.c1, args.out)
+    for path in report.files:
+        print(path)
+    for note in report.notes:
+        print(f"note: {note}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m tuner",
@@ -174,6 +191,20 @@ def build_parser() -> argparse.ArgumentParser:
     show = commands.add_parser("show", help="summarize a study: trials, feasible share, best")
     show.add_argument("study", metavar="STUDY.toml")
     show.set_defaults(handler=cmd_show)
+
+    report = commands.add_parser(
+        "report", help="figures, tables and an HTML page for a controller or a study",
+        description="Write paper-style PNG figures (time responses, controller Bode plot, loop "
+                    "gain with margins, plant responses; for a study also the optimization "
+                    "history, Pareto set and parameter importances), tables.md and index.html. "
+                    "A study file (.toml) is reported through its best feasible controller(s).")
+    report.add_argument("input", metavar="C2.json|STUDY.toml",
+                        help="controller file (C2, and C1 unless --c1) or study file")
+    report.add_argument("--c1", metavar="C1.json", help="controller file for C1 (default: C2)")
+    report.add_argument("--out", metavar="DIR",
+                        help="output folder (default results/<name>/report, <name> the study "
+                             "name or the controller file's stem)")
+    report.set_defaults(handler=cmd_report)
 
     bench = commands.add_parser(
         "bench", help="measure full evaluations per second",

@@ -62,10 +62,14 @@ def open_storage(study: Study) -> RDBStorage:
         with sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S) as connection:
             connection.execute("PRAGMA journal_mode=WAL")
         engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}}
-    return RDBStorage(url, engine_kwargs=engine_kwargs,
-                      heartbeat_interval=study.heartbeat_interval,
-                      grace_period=study.grace_period_s,
-                      heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+    # Heartbeats and the retry callback are flagged experimental; they are
+    # Optuna's documented way to recover killed trials.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        return RDBStorage(url, engine_kwargs=engine_kwargs,
+                          heartbeat_interval=study.heartbeat_interval,
+                          grace_period=study.grace_period_s,
+                          heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
 
 
 def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
@@ -347,9 +351,6 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
 
 def run_study(loaded: LoadedStudy) -> int:
     """Run (or continue) every search of a study file; returns the exit code."""
-    # Heartbeats and the retry callback are flagged experimental; they are
-    # the documented way to recover killed trials, so say it once in docs.
-    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     check_resumable(loaded)
     settings = loaded.study
     handler = _setup_log(settings.results_dir)
