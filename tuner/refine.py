@@ -80,6 +80,8 @@ class _Problem:
                        for d, log, unit in zip(trial.distributions.values(), self.log, self.unit)]
         self.evaluations = 0
         self.diverged = 0
+        self.best: tuple[float, np.ndarray] | None = None  # L-BFGS-B may end on a worse point
+        self.progress = None
 
     @staticmethod
     def _to_u(p: float, log: bool, unit: float) -> float:
@@ -93,6 +95,13 @@ class _Problem:
         return np.array([self._to_u(params[n], log, unit)
                          for n, log, unit in zip(self.names, self.log, self.unit)])
 
+    def _show(self, value: float | None) -> None:
+        if self.progress is not None:
+            best = "-" if self.best is None else f"{self.best[0]:.4f}"
+            self.progress.set_postfix_str(f"surrogate {'diverged' if value is None else f'{value:.4f}'}"
+                                          f", best {best}", refresh=False)
+            self.progress.update(1)
+
     def controller(self, u: np.ndarray) -> Controller:
         return self.loaded.structure.controller(self.params(u), self.loaded.space, form=self.form)
 
@@ -104,7 +113,11 @@ class _Problem:
                 raise FloatingPointError("the surrogate diverged" if not math.isfinite(value)
                                          else "the gradient is not finite")
             self.diverged += 1  # a step too far: a high value makes the line search back off
+            self._show(None)
             return _DIVERGED, np.zeros_like(u)
+        if self.best is None or value < self.best[0]:
+            self.best = (float(value), u.copy())
+        self._show(value)
         jacobian = np.empty((gradient.size, u.size))
         for i in range(u.size):
             h = _STEP * max(1.0, abs(u[i]))
@@ -139,6 +152,10 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
     except FloatingPointError as exc:
         return Outcome(trial.number, nan, nan, true_before, None, False, None,
                        f"kept the original: {exc} at the start")
+    from tqdm import tqdm
+
+    problem.progress = tqdm(desc=f"  trial {trial.number}", unit="gradient", leave=False,
+                            dynamic_ncols=True)
     try:
         result = scipy.optimize.minimize(problem.value_and_gradient, u0, jac=True,
                                          method="L-BFGS-B", bounds=problem.bounds,
@@ -146,7 +163,9 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
     except Exception as exc:  # noqa: BLE001 - an optimizer failure is a result, not a crash
         return Outcome(trial.number, before, nan, true_before, None, False, None,
                        f"kept the original: L-BFGS-B failed ({type(exc).__name__}: {exc})")
-    after = float(result.fun)
+    finally:
+        problem.progress.close()
+    after, u_best = problem.best
     if problem.diverged:
         print(f"  trial {trial.number}: {problem.diverged} of {problem.evaluations} surrogate "
               "evaluations diverged (steps too far; the line search backed off)")
@@ -154,7 +173,7 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
         return Outcome(trial.number, before, after, true_before, None, False, None,
                        f"kept the original: the surrogate did not improve ({result.message})")
 
-    params = problem.params(result.x)
+    params = problem.params(u_best)
     controller = loaded.structure.controller(params, loaded.space)
     values, attrs = objective.values(None, controller)
     true_after = attrs[name]

@@ -171,8 +171,8 @@ class Objective:
         values, attrs = self.values(trial, controller)
         for key, value in attrs.items():
             trial.set_user_attr(key, value)
-        # Feasible when <= 0; TPE and NSGA-II prefer feasible trials.
-        trial.set_constraint(_CONSTRAINT_ATTR, attrs[_CONSTRAINT_ATTR])
+        if not self.penalize:  # feasible when <= 0; TPE and NSGA-II prefer feasible trials
+            trial.set_constraint(_CONSTRAINT_ATTR, attrs[_CONSTRAINT_ATTR])
         trial.set_user_attr("source", trial.user_attrs.get("source", "sampled"))
         return values[0] if len(values) == 1 else values
 
