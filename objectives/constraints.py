@@ -52,7 +52,7 @@ def violation(constraint: str, model: str, controller: str, case: str,
 
 
 @lru_cache(maxsize=256)
-def _discrete_plant(parameters: tuple[float, ...], slope: str) -> tuple[np.ndarray, np.ndarray]:
+def discrete_plant(parameters: tuple[float, ...], slope: str) -> tuple[np.ndarray, np.ndarray]:
     """ZOH discretization (Phi, Gamma) from motor torque to state, at a gear slope."""
     A, B, _, _, _ = linearize(np.array(parameters), slope)
     n = A.shape[0]
@@ -66,7 +66,7 @@ def _discrete_plant(parameters: tuple[float, ...], slope: str) -> tuple[np.ndarr
 def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller, slope: str,
                        gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES) -> np.ndarray:
     """Linear discrete closed loop, states ``[x (8), delay line (d), xc]``."""
-    phi, gamma = _discrete_plant(parameters, slope)
+    phi, gamma = discrete_plant(parameters, slope)
     nx, d, nc = phi.shape[0], delay_samples, controller.order
     size = nx + d + nc
     M = np.zeros((size, size))

@@ -78,7 +78,7 @@ class Response:
     torque: np.ndarray          # u_k after saturation [Nm]
 
 
-def _controller_part(order: int):
+def controller_part(order: int):
     """Symbols and expressions of one sample, all but the plant update.
 
     Returns the step's inputs ``state, inputs, params`` (with the layout of
@@ -118,7 +118,7 @@ def step_function(order: int, smooth_width: float | None = None) -> ca.Function:
     ``inputs = [w_k, v_k, n_k]`` and ``params`` = plant parameters, then
     ``vec(Ac), Bc, Cc, Dc``, the delay-tap selector (4) and the loop gain.
     """
-    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = _controller_part(order)
+    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = controller_part(order)
     f = rhs_function(smooth_width)
     x_next = rk4_step(f, x, motor_torque, v, p, bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)
     return ca.Function(
@@ -249,7 +249,7 @@ def discretization(model_parameters: np.ndarray) -> np.ndarray:
 
 def segment_function(order: int) -> ca.Function:
     """``segment(state, params) -> s``: the gear segment of the loop state."""
-    state, _, params, x, _, _, p, _, _ = _controller_part(order)
+    state, _, params, x, _, _, p, _, _ = controller_part(order)
     return ca.Function(f"tuner_loop_segment_n{order}", [state, params],
                        [gear_segment(x[0] - x[1], p[_K1_POS])], ["state", "params"], ["segment"])
 
@@ -262,7 +262,7 @@ def zoh_function(order: int) -> ca.Function:
     the start of the sample, ``s_end`` the segment at its end. Exact when
     ``s_end`` is that segment (the deflection is smooth within a sample).
     """
-    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = _controller_part(order)
+    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = controller_part(order)
     block = ca.SX.sym("block", _SEGMENT_SIZE)
     x_next = ca.mtimes(ca.reshape(block, N_STATES, _SEGMENT_COLUMNS),
                        ca.vertcat(x, motor_torque, v, 1))
@@ -404,13 +404,13 @@ def cache_dir() -> Path:
     return Path(root)
 
 
-def _fill(template: str, **values) -> str:
+def fill_template(template: str, **values) -> str:
     for key, value in values.items():
         template = template.replace("{" + key + "}", str(value))
     return template
 
 
-def _compile(name: str, functions: list[ca.Function], driver: str) -> Path | None:
+def compile_library(name: str, functions: list[ca.Function], driver: str) -> Path | None:
     """Build ``functions`` and a rollout driver into a cached shared library.
 
     The library exports ``<name>_rollout``; ``driver`` is its C source.
@@ -426,7 +426,7 @@ def _compile(name: str, functions: list[ca.Function], driver: str) -> Path | Non
         works = ", ".join(f"{f.name()}_work" for f in functions)
         source = ("#include <stdlib.h>\n#include <string.h>\n"
                   + Path(tmp, f"{name}.c").read_text()
-                  + _fill(_WORK, prefix=name, works=works) + driver)
+                  + fill_template(_WORK, prefix=name, works=works) + driver)
         digest = hashlib.sha256((source + compiler + " ".join(_COMPILE_FLAGS)).encode()).hexdigest()
         target = cache_dir() / f"{name}_{digest[:16]}.so"
         if target.exists():
@@ -452,14 +452,14 @@ def _compile_rollout(order: int, method: str) -> tuple[Path, str] | None:
     nstate = step.size1_in(0)
     if method == "rk4":
         name = step.name()
-        library = _compile(name, [step], _fill(_DRIVER_RK4, step=name, nstate=nstate))
+        library = compile_library(name, [step], fill_template(_DRIVER_RK4, step=name, nstate=nstate))
     else:
         zoh, segment = zoh_function(order), segment_function(order)
         name = f"tuner_loop_exact_n{order}"
-        driver = _fill(_DRIVER_EXACT, exact=name, zoh=zoh.name(), step=step.name(),
+        driver = fill_template(_DRIVER_EXACT, exact=name, zoh=zoh.name(), step=step.name(),
                        segment=segment.name(), nstate=nstate, nsegments=N_SEGMENTS,
                        blocksize=_SEGMENT_SIZE)
-        library = _compile(name, [zoh, step, segment], driver)
+        library = compile_library(name, [zoh, step, segment], driver)
     return None if library is None else (library, f"{name}_rollout")
 
 

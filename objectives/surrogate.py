@@ -273,7 +273,7 @@ def step_function(order: int) -> ca.Function:
     ``state, inputs, params`` as in :func:`objectives.loop.step_function`
     (built from the same pieces), which for a fixed ``gear_width`` it equals.
     """
-    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = loop._controller_part(order)
+    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = loop.controller_part(order)
     width = ca.SX.sym("gear_width")
     rhs = lambda x_, um, v_, p_: plant_rhs(x_, um, v_, p_, width)  # noqa: E731
     x_next = rk4_step(rhs, x, motor_torque, v, p, bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)
@@ -386,10 +386,10 @@ class Engine:
         self.name = f"tuner_surrogate_n{order}"
         library = None
         if compiled:
-            driver = loop._fill(_DRIVER, name=self.name, step=self.step.name(),
+            driver = loop.fill_template(_DRIVER, name=self.name, step=self.step.name(),
                                 adjoint=self.adjoint_step.name(), ns=self.n_state, nr=self.n_real,
                                 zbound=repr(float(bm.Z_BOUND)))
-            library = loop._compile(self.name, [self.step, self.adjoint_step], driver)
+            library = loop.compile_library(self.name, [self.step, self.adjoint_step], driver)
         self.compiled = library is not None
         if self.compiled:
             lib = ctypes.CDLL(str(library))
@@ -659,7 +659,7 @@ def spectral_radius_and_gradient(parameters: tuple[float, ...], controller: Cont
     nx, d, nc = N_STATES, delay_samples, controller.order
     xc = slice(nx + d, nx + d + nc)
     measured = nx + d - 1
-    _, gamma = constraints._discrete_plant(parameters, slope)
+    _, gamma = constraints.discrete_plant(parameters, slope)
     dA = G[xc, xc]                                             # d lambda / d A_ij
     dB = -G[xc, measured]
     dC = gain * (gamma @ G[:nx, xc])
