@@ -216,7 +216,7 @@ def test_missing_study_and_storage(storage, tmp_path, multi):
         export(storage, "multi", "both", tmp_path / "nothing")
     assert not (tmp_path / "nothing").exists()
     missing = tmp_path / "missing.db"
-    with pytest.raises(ExportError, match="does not exist.*python -m tuner run FILE"):
+    with pytest.raises(ExportError, match="does not exist.*python -m tuner run <study file>"):
         load_studies(f"sqlite:///{missing}", "multi", "c2")
     assert not missing.exists()   # not created by looking
     with pytest.raises(ExportError, match="unknown target"):

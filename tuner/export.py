@@ -77,7 +77,7 @@ def load_studies(storage: str, name: str, target: str) -> dict[str, optuna.Study
         names = study_names(name, target)
     except ValueError as exc:
         raise ExportError(str(exc)) from None
-    hint = "run `python -m tuner run FILE` first"
+    hint = "run the study first (python -m tuner run <study file>)"
     path = sqlite_path(storage)
     if path is not None and not path.exists():
         raise ExportError(f"no study storage {storage} (file {path} does not exist); {hint}")
