@@ -9,7 +9,7 @@ import pytest
 import scipy.signal
 
 from conftest import ROOT
-from objectives.controller import ControllerFileError, from_dict, load, save
+from objectives.controller import from_dict, load, save
 from objectives.disturbances import disturbances
 from objectives.loop import simulate
 from objectives.models import NOMINAL

@@ -9,7 +9,6 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from conftest import ROOT
 from test_run import load, tuner
 from tuner.refine import refine_trial
 from tuner.search import Objective
