@@ -101,3 +101,15 @@ def test_every_shipped_study_file_is_valid():
         loaded = load_study_file(ROOT / "studies" / name)
         assert loaded.study.name == name.removesuffix(".toml")
         assert loaded.enqueued, f"{name} should start from the reference PID"
+
+
+def test_unwritable_export_folder_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    study = tmp_path / "study.toml"
+    study.write_text(study_text(tmp_path))
+    # no stored study yet: the missing storage is reported first, without writing
+    assert main(["export", str(study), "--out", str(blocker / "sub")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(study) in err and "does not exist" in err
+    assert not (tmp_path / "tiny.db").exists()

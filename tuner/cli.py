@@ -226,6 +226,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_INPUT_ERROR
+    except OSError as exc:  # a path the user gave cannot be written or read
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"{parser.prog} {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
     except KeyboardInterrupt:
         print(f"{parser.prog} {args.command}: interrupted", file=sys.stderr)
         return 130
