@@ -84,16 +84,13 @@ def _number(spec: dict, key: str) -> float:
     return float(value)
 
 
-def _array(spec: dict, key: str, ndim: int) -> np.ndarray:
+def _array(spec: dict, key: str) -> np.ndarray:
     value = spec[key]
-    if ndim == 0 and isinstance(value, list):
-        value = value[0][0] if value and isinstance(value[0], list) and len(value) == 1 \
-            and len(value[0]) == 1 else value
     try:
         array = np.array(value, dtype=float)
     except (TypeError, ValueError):
         raise ControllerError(f"'{key}' must hold numbers only, got {json.dumps(value)}") from None
-    if array.dtype == object or any(isinstance(v, bool) for v in np.ravel(np.array(value, dtype=object))):
+    if any(isinstance(v, bool) for v in np.ravel(np.array(value, dtype=object))):
         raise ControllerError(f"'{key}' must hold numbers only, got {json.dumps(value)}")
     if not np.all(np.isfinite(array)):
         raise ControllerError(f"'{key}' must hold finite numbers, got {json.dumps(value)}")
@@ -157,7 +154,7 @@ def from_dict(spec: Any) -> Controller:
         clean = {"type": "pid", "Kp": Kp, "Ki": Ki, "Kd": Kd, "Tf": Tf}
         A, B, C, D = pid_state_space(Kp, Ki, Kd, Tf)
     elif kind == "tf":
-        num, den = _array(spec, "num", 1), _array(spec, "den", 1)
+        num, den = _array(spec, "num"), _array(spec, "den")
         for key, array in (("num", num), ("den", den)):
             if array.ndim != 1 or array.size == 0:
                 raise ControllerError(f"'{key}' must be a non-empty list of numbers")
@@ -167,8 +164,8 @@ def from_dict(spec: Any) -> Controller:
         clean = {"type": "tf", "num": num.tolist(), "den": den.tolist()}
         A, B, C, D = tf_state_space(num, den)
     else:
-        A = _array(spec, "A", 2)
-        B, C, D_arr = _array(spec, "B", 1).ravel(), _array(spec, "C", 1).ravel(), _array(spec, "D", 0)
+        A = _array(spec, "A")
+        B, C, D_arr = _array(spec, "B").ravel(), _array(spec, "C").ravel(), _array(spec, "D")
         n = B.size
         if A.size == 0 and n == 0:
             A = np.zeros((0, 0))

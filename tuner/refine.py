@@ -175,7 +175,7 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
 
     params = problem.params(u_best)
     controller = loaded.structure.controller(params, loaded.space)
-    values, attrs = objective.values(None, controller)
+    values, attrs = objective.values(controller)
     true_after = attrs[name]
     if not attrs["feasible"]:
         return Outcome(trial.number, before, after, true_before, true_after, False, None,

@@ -152,7 +152,8 @@ class Objective:
         self.distributions = loaded.structure.distributions(loaded.space)
         self.penalize = loaded.study.sampler == "cmaes"  # CMA-ES takes no constraints_func
 
-    def values(self, trial: optuna.Trial | None, controller: Controller) -> tuple[list[float], dict]:
+    def values(self, controller: Controller) -> tuple[list[float], dict]:
+        """Objective values and trial attributes of one controller."""
         evaluation = self.evaluator.evaluate_role(controller, self.role)
         attrs = trial_attributes(evaluation, controller, self.role)
         attrs[_CONSTRAINT_ATTR] = constraint_value(evaluation)
@@ -168,7 +169,7 @@ class Objective:
     def __call__(self, trial: optuna.Trial) -> list[float] | float:
         params = suggest(trial, self.distributions)
         controller = self.loaded.structure.controller(params, self.loaded.space)
-        values, attrs = self.values(trial, controller)
+        values, attrs = self.values(controller)
         for key, value in attrs.items():
             trial.set_user_attr(key, value)
         if not self.penalize:  # feasible when <= 0; TPE and NSGA-II prefer feasible trials
@@ -280,7 +281,7 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective) -> 
             continue
         # Not expressible in this structure's parameters: stored as a finished
         # trial without parameters, so it still counts as a result.
-        values, attrs = objective.values(None, controller)
+        values, attrs = objective.values(controller)
         attrs["source"] = source
         study.add_trial(optuna.trial.create_trial(
             values=values, user_attrs=attrs,
