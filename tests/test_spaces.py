@@ -14,7 +14,8 @@ import scipy.optimize
 from conftest import ROOT
 from objectives import benchmark as bm
 from objectives.controller import from_dict, load
-from tuner.spaces import (NYQUIST_HZ, STRUCTURE_NAMES, SpaceError, get_structure, suggest)
+from tuner.spaces import (NYQUIST_HZ, STRUCTURE_NAMES, SpaceError, get_structure, structure_help,
+                          suggest)
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -404,9 +405,21 @@ def test_bad_space_is_a_space_error_naming_the_key(case):
         structure.distributions(space)
 
 
-@pytest.mark.parametrize("name", ["order14", "order0", "foo", "PID", "order", "order05"])
+@pytest.mark.parametrize("name", ["order0", "foo", "PID", "order", "order05", "pid+", "pid+foo",
+                                  "pid++notch", "notch"])
 def test_unknown_structure(name):
     with pytest.raises(SpaceError) as info:
         get_structure(name)
     assert info.value.field == "structure"
-    assert str(info.value) == f"unknown structure '{name}' (use pid, leadlag or order1..order13)"
+    # The message lists the families from the registry, one line.
+    assert str(info.value) == f"unknown structure '{name}' (use {structure_help()})"
+    assert "pid+<section>" in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("name, fragment", [("order14", "order must be 1..13, got 14"),
+                                            ("pid+notch+notch+notch+notch+notch+notch",
+                                             "order 14 is above 13")])
+def test_structure_too_high_order(name, fragment):
+    with pytest.raises(SpaceError) as info:
+        get_structure(name)
+    assert str(info.value) == f"structure '{name}': {fragment}"

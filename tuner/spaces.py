@@ -41,32 +41,23 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import optuna
-import scipy.optimize
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, from_dict
+from objectives.design import DISCRETIZATIONS, Prototype, realize, series
 
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
-           "STRUCTURE_NAMES", "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure",
-           "suggest"]
+           "PIDSectionsStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
+           "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure", "suggest"]
 
 MAX_ORDER = 13
-STRUCTURE_NAMES: tuple[str, ...] = ("pid", "leadlag") + tuple(
-    f"order{n}" for n in range(1, MAX_ORDER + 1))
-DISCRETIZATIONS: tuple[str, ...] = ("tustin", "matched")
 #: Frequencies of the prototype must stay below this [Hz] (1000 Hz at Ts = 0.5 ms).
 NYQUIST_HZ = 0.5 / bm.SAMPLE_TIME
-
-# A tf controller must realize every designed pole and zero r to within this
-# fraction of its distance to the unit circle (which sets the peak sensitivity
-# of |z - r| on it), and no closer than 1e-4 of it: the integrator to 1e-10.
-# Otherwise the controller is written as a cascade state space.
-_ROOT_TOLERANCE = 1e-6
 
 
 class SpaceError(ValueError):
@@ -239,11 +230,15 @@ class Structure:
         """
         raise NotImplementedError
 
-    def params_of(self, controller: Controller) -> dict[str, float] | None:
+    def params_of(self, controller: Controller, space: dict[str, Any] | None = None
+                  ) -> dict[str, float] | None:
         """The parameters of ``controller`` in this structure, or None.
 
-        For enqueueing a controller file as a trial (``study.enqueue_trial``).
-        Only a ``pid`` controller in the ``pid`` structure has them.
+        For enqueueing a controller file as a trial (``study.enqueue_trial``)
+        and for warm starts: ``self.controller(self.params_of(c, space), space)``
+        has the transfer function of ``c``. A ``pid`` controller has them in
+        ``pid`` and every ``pid+...`` structure (its sections at their identity
+        point, placed within ``space``).
         """
         return None
 
@@ -273,13 +268,189 @@ class PIDStructure(Structure):
         values = {key: _parameter(params, key, self.name) for key in self.PARAMETERS}
         return from_dict({"type": "pid", **values, "description": "pid structure"})
 
-    def params_of(self, controller):
+    def params_of(self, controller, space=None):
         if controller.structure != "pid":
             return None
         params = {key: float(controller.spec[key]) for key in self.PARAMETERS}
         # A log range cannot hold 0 (e.g. a PI with Kd = 0, or Tf = 0).
         if any(value <= 0 for value in params.values()):
             return None
+        return params
+
+
+@dataclass(frozen=True)
+class SectionKind:
+    """One kind of extra section of a ``pid+...`` structure.
+
+    ``parameters`` are the suffixes of its Optuna parameters (``notch1_hz``,
+    ..), each drawn from the space key ``<kind>_<range>``; ``identity`` gives,
+    for one section, the parameter values at which it equals 1, from the
+    space and the section's place ``i`` of ``k`` (identity frequencies are
+    spread log-evenly so the sections of a warm start are not alike).
+    """
+
+    name: str
+    order: int
+    parameters: tuple[tuple[str, str], ...]      # (parameter suffix, space key suffix)
+    default_space: dict[str, list[float]]
+    formula: str
+    prototype: Callable[[dict[str, float]], Prototype]
+    identity: Callable[[dict[str, Any], int, int], dict[str, float]]
+
+
+def _spread(bounds: list[float], i: int, k: int) -> float:
+    """The ``i``-th of ``k`` log-even points inside ``bounds`` (never on them)."""
+    low, high = math.log(bounds[0]), math.log(bounds[1])
+    return math.exp(low + (high - low) * (i + 1) / (k + 1))
+
+
+def _middle(bounds: list[float]) -> float:
+    return math.sqrt(bounds[0] * bounds[1])
+
+
+def _one_inside(bounds: list[float], key: str) -> float:
+    """1.0, the identity ratio, which the range must hold."""
+    if not bounds[0] < 1.0 < bounds[1]:
+        raise SpaceError(key, f"'{key}' must hold 1 (the identity) strictly inside, got "
+                              f"[{bounds[0]:g}, {bounds[1]:g}] (e.g. {key} = [0.3, 20.0])")
+    return 1.0
+
+
+def _notch(p: dict[str, float]) -> Prototype:
+    prototype = Prototype(1.0, integrator=False)
+    prototype.add_pair(p["hz"], p["zeta_zero"], zero=True)
+    prototype.add_pair(p["hz"], p["zeta_pole"], zero=False)
+    return prototype
+
+
+def _lowpass(p: dict[str, float]) -> Prototype:
+    prototype = Prototype(1.0, integrator=False)
+    prototype.add_pair(p["hz"] * p["ratio"], p["zeta"], zero=True)
+    prototype.add_pair(p["hz"], p["zeta"], zero=False)
+    return prototype
+
+
+def _lead(p: dict[str, float]) -> Prototype:
+    prototype = Prototype(1.0, integrator=False)
+    prototype.add_real(p["hz"] * p["ratio"], zero=True)
+    prototype.add_real(p["hz"], zero=False)
+    return prototype
+
+
+#: The section kinds of ``pid+...`` structures, by name.
+SECTION_KINDS: dict[str, SectionKind] = {kind.name: kind for kind in (
+    SectionKind(
+        "notch", 2, (("hz", "hz"), ("zeta_zero", "damping"), ("zeta_pole", "damping")),
+        {"notch_hz": [2.0, 300.0], "notch_damping": [0.01, 1.0]},
+        "(s^2/w^2 + 2 zeta_zero s/w + 1)/(s^2/w^2 + 2 zeta_pole s/w + 1): a notch "
+        "(zeta_zero < zeta_pole) or a resonance peak (zeta_zero > zeta_pole)",
+        _notch,
+        lambda space, i, k: {"hz": _spread(space["notch_hz"], i, k),
+                             "zeta_zero": _middle(space["notch_damping"]),
+                             "zeta_pole": _middle(space["notch_damping"])}),
+    SectionKind(
+        "lowpass", 2, (("hz", "hz"), ("ratio", "ratio"), ("zeta", "damping")),
+        {"lowpass_hz": [20.0, 900.0], "lowpass_ratio": [0.3, 30.0],
+         "lowpass_damping": [0.2, 1.5]},
+        "(s^2/(r w)^2 + 2 zeta s/(r w) + 1)/(s^2/w^2 + 2 zeta s/w + 1): a second-order "
+        "roll-off above w of depth r^2 (r > 1) or a boost (r < 1)",
+        _lowpass,
+        lambda space, i, k: {"hz": _spread(space["lowpass_hz"], i, k),
+                             "ratio": _one_inside(space["lowpass_ratio"], "lowpass_ratio"),
+                             "zeta": _middle(space["lowpass_damping"])}),
+    SectionKind(
+        "lead", 1, (("hz", "hz"), ("ratio", "ratio")),
+        {"lead_hz": [1.0, 900.0], "lead_ratio": [0.05, 20.0]},
+        "(s/(r w) + 1)/(s/w + 1): a lead (r < 1) or a lag (r > 1)",
+        _lead,
+        lambda space, i, k: {"hz": _spread(space["lead_hz"], i, k),
+                             "ratio": _one_inside(space["lead_ratio"], "lead_ratio")}),
+)}
+
+
+class PIDSectionsStructure(Structure):
+    """The benchmark PID in cascade with extra sections: ``pid+notch+lowpass``, ..
+
+    ``C(z) = PID(z) prod S_j(z)``: the PID exactly as the ``pid`` structure
+    (parameters ``Kp``, ``Ki``, ``Kd``, ``Tf``) and each section ``S_j`` a
+    unit-DC-gain continuous prototype (see :data:`SECTION_KINDS`) mapped by
+    Tustin (default) or pole-zero matching. Sections are numbered per kind:
+    ``notch1_hz``, ``notch1_zeta_zero``, ``notch1_zeta_pole``,
+    ``notch2_hz``, .., ``lowpass1_hz``, ``lowpass1_ratio``, ``lowpass1_zeta``,
+    ``lead1_hz``, ``lead1_ratio``; every parameter is log-uniform. Each
+    section has an identity point inside its space, so every PID with
+    parameters in the space is a point of the structure (:meth:`params_of`).
+
+    Realized as a cascade ``ss`` (the PID's states last): its poles are the
+    PID's (1 and ``Tf/(Tf + Ts)``) and the sections' (strictly inside the unit
+    disk), exactly.
+    """
+
+    def __init__(self, kinds: tuple[str, ...]):
+        unknown = [k for k in kinds if k not in SECTION_KINDS]
+        if not kinds or unknown:
+            raise ValueError(f"unknown section kind(s) {unknown} (use {', '.join(SECTION_KINDS)})")
+        self.kinds = tuple(kinds)
+        self.name = "+".join(("pid",) + self.kinds)
+        self.order = PIDStructure.order + sum(SECTION_KINDS[k].order for k in self.kinds)
+        if self.order > MAX_ORDER:
+            raise ValueError(f"order {self.order} is above {MAX_ORDER}")
+
+    def sections(self) -> list[tuple[str, SectionKind, int, int]]:
+        """``(prefix, kind, i, k)`` per section: ``("notch2", .., 1, 2)``."""
+        counts = {name: self.kinds.count(name) for name in self.kinds}
+        seen: dict[str, int] = {}
+        result = []
+        for name in self.kinds:
+            i = seen.get(name, 0)
+            seen[name] = i + 1
+            result.append((f"{name}{i + 1}", SECTION_KINDS[name], i, counts[name]))
+        return result
+
+    def default_space(self):
+        space = PIDStructure().default_space()
+        for name in dict.fromkeys(self.kinds):
+            space.update({key: list(value) for key, value in SECTION_KINDS[name].default_space.items()})
+        space["discretization"] = "tustin"
+        return space
+
+    def _check_value(self, key, value):
+        if key == "discretization":
+            return _check_choice(key, value, DISCRETIZATIONS)
+        bounds = _check_range(key, value, positive=True)
+        if key.endswith("_ratio"):
+            _one_inside(bounds, key)  # the section's identity point
+        return bounds
+
+    def distributions(self, space=None):
+        space = self.validate_space(space)
+        result = {key: _log_float(space[key]) for key in PIDStructure.PARAMETERS}
+        for prefix, kind, _, _ in self.sections():
+            for suffix, range_key in kind.parameters:
+                result[f"{prefix}_{suffix}"] = _log_float(space[f"{kind.name}_{range_key}"])
+        return result
+
+    def controller(self, params, space=None, form=None):
+        space = self.validate_space(space)
+        pid = PIDStructure().controller(params)
+        parts = []
+        for prefix, kind, _, _ in self.sections():
+            values = {suffix: _parameter(params, f"{prefix}_{suffix}", self.name)
+                      for suffix, _ in kind.parameters}
+            parts.append(realize(kind.prototype(values), space["discretization"], "", form="ss"))
+        description = (f"{self.name} structure: the benchmark PID times "
+                       + "; ".join(f"{prefix} {kind.formula}" for prefix, kind, _, _ in self.sections())
+                       + f"; {space['discretization']}")
+        return series(pid, *parts, description=description)
+
+    def params_of(self, controller, space=None):
+        params = PIDStructure().params_of(controller)
+        if params is None:
+            return None
+        space = self.validate_space(space)
+        for prefix, kind, i, k in self.sections():
+            params.update({f"{prefix}_{suffix}": value
+                           for suffix, value in kind.identity(space, i, k).items()})
         return params
 
 
@@ -304,23 +475,10 @@ class _TransferFunctionStructure(Structure):
             return _check_choice(key, value, DISCRETIZATIONS)
         raise AssertionError(key)  # validate_space rejected unknown keys already
 
-    def _realize(self, prototype: _Prototype, space: dict[str, Any],
+    def _realize(self, prototype: Prototype, space: dict[str, Any],
                  form: str | None = None) -> Controller:
-        """A ``tf`` controller if its coefficients hold the designed poles and
-        zeros, else (high orders, poles near z = 1) a cascade ``ss`` one;
-        ``form`` forces either."""
-        discrete = prototype.discretize(space["discretization"])
         description = f"{self.name} structure: {self.formula(space)}, {space['discretization']}"
-        num, den = discrete.transfer_function()
-        if form == "tf" or (form is None and discrete.holds(num, den)):
-            return from_dict({"type": "tf", "num": num.tolist(), "den": den.tolist(),
-                              "description": description})
-        # The float64 coefficients of a high-order polynomial with clustered
-        # roots near z = 1 have other roots, often unstable ones.
-        A, B, C, D = discrete.state_space()
-        return from_dict({"type": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": D,
-                          "description": description + " (cascade state space: the transfer "
-                                         "function's coefficients would move its poles)"})
+        return realize(prototype, space["discretization"], description, form)
 
     def formula(self, space: dict[str, Any]) -> str:
         """The continuous prototype, in words (for the controller description)."""
@@ -355,7 +513,7 @@ class LeadLagStructure(_TransferFunctionStructure):
         gain = _parameter(params, "gain", self.name)
         f_i, f_z, f_p = (_parameter(params, key, self.name) for key in self.FREQUENCIES)
         # 1 + w_i/s = (s/w_i + 1) / (s/w_i): an integrator with gain w_i and a real zero.
-        prototype = _Prototype(gain * 2 * math.pi * f_i, integrator=True)
+        prototype = Prototype(gain * 2 * math.pi * f_i, integrator=True)
         prototype.add_real(f_i, zero=True)
         prototype.add_real(f_z, zero=True)
         prototype.add_real(f_p, zero=False)
@@ -428,7 +586,7 @@ class OrderStructure(_TransferFunctionStructure):
 
     def controller(self, params, space=None, form=None):
         space = self.validate_space(space)
-        prototype = _Prototype(_parameter(params, "gain", self.name), space["integrator"])
+        prototype = Prototype(_parameter(params, "gain", self.name), space["integrator"])
         for name in self.parameter_names(space["integrator"]):
             match = re.fullmatch(r"(pole|zero)(\d+|_real)_hz", name)
             if match is None:
@@ -443,205 +601,42 @@ class OrderStructure(_TransferFunctionStructure):
         return self._realize(prototype, space, form)
 
 
-# --- Continuous prototype, discretization, realization -----------------------
-
-class _Prototype:
-    """``gain (1/s if integrator) prod(1 - s/z) / prod(1 - s/p)``, kept as roots.
-
-    Roots are kept in groups: ``(r,)`` for a factor ``s/w + 1`` (``r = -w``)
-    and ``(r1, r2)`` for ``s^2/w^2 + 2 zeta s/w + 1``. Each factor ``1 - s/r``
-    has unit DC gain, so the discrete gain is a product of well-scaled terms.
-    """
-
-    def __init__(self, gain: float, integrator: bool):
-        self.gain = gain
-        self.integrator = integrator
-        self.zeros: list[tuple[complex, ...]] = []
-        self.poles: list[tuple[complex, ...]] = []
-
-    def add_real(self, frequency_hz: float, zero: bool) -> None:
-        """The factor ``s/w + 1``, ``w = 2 pi f``."""
-        (self.zeros if zero else self.poles).append((complex(-2 * math.pi * frequency_hz),))
-
-    def add_pair(self, frequency_hz: float, damping: float, zero: bool) -> None:
-        """The factor ``s^2/w^2 + 2 zeta s/w + 1`` (two real roots if ``zeta >= 1``)."""
-        w = 2 * math.pi * frequency_hz
-        if damping < 1:
-            root = w * complex(-damping, math.sqrt(1 - damping**2))
-            group = (root, root.conjugate())
-        else:
-            # The small root as w / (zeta + sqrt(..)): no cancellation for large zeta.
-            spread = math.sqrt(damping**2 - 1)
-            group = (complex(-w * (damping + spread)), complex(-w / (damping + spread)))
-        (self.zeros if zero else self.poles).append(group)
-
-    def discretize(self, method: str, Ts: float = bm.SAMPLE_TIME) -> _Discrete:
-        """The discrete zeros, poles and gain of ``C(z) = k prod(z - z_i)/prod(z - p_i)``.
-
-        ``"tustin"``: ``s = (2/Ts)(z - 1)/(z + 1)`` exactly, so the discrete
-        response at ``w`` is the prototype's at ``(2/Ts) tan(w Ts/2)``.
-        ``"matched"``: ``z = exp(s Ts)`` for every root, each factor keeping
-        its unit DC gain; the integrator ``1/s`` becomes ``Ts/(z - 1)``.
-        """
-        if method not in DISCRETIZATIONS:
-            raise ValueError(f"unknown discretization {method!r} (use tustin or matched)")
-        gain = self.gain
-        zeros, poles = [], []
-        for groups, out, zero in ((self.zeros, zeros, True), (self.poles, poles, False)):
-            for group in groups:
-                mapped = [_discrete_factor(r, method, Ts) for r in group]
-                out.append(_root_group([root for root, _ in mapped]))
-                # A pair's two gains are conjugates: their product is real.
-                factor = np.prod([g for _, g in mapped]).real
-                gain *= factor if zero else 1 / factor
-        if self.integrator:
-            # Tustin: 1/s -> (Ts/2)(z + 1)/(z - 1); matched: Ts/(z - 1). Pole exactly 1.
-            gain *= Ts / 2 if method == "tustin" else Ts
-            poles.append((1.0,))
-        if method == "tustin":
-            # Each pole factor (and the integrator) brings a (z + 1) above, each
-            # zero factor one below; the rest are roots at z = -1.
-            extra = sum(map(len, poles)) - sum(map(len, zeros))
-            zeros += [(-1.0,)] * max(extra, 0)
-            poles += [(-1.0,)] * max(-extra, 0)
-        return _Discrete(zeros, poles, float(gain))
-
-
-def _discrete_factor(r: complex, method: str, Ts: float) -> tuple[complex, complex]:
-    """``(root, g)`` with ``1 - s/r  ->  g (z - root) / (z + 1 if tustin else 1)``."""
-    if method == "tustin":
-        c = 2.0 / Ts
-        return (c + r) / (c - r), 1 - c / r
-    # Matched: the root exp(r Ts), and g keeps the factor's unit DC gain.
-    root = complex(np.exp(r * Ts))
-    return root, 1 / (1 - root)
-
-
-def _root_group(roots: list[complex]) -> tuple:
-    """Real roots as floats, a complex pair as exact conjugates."""
-    if all(r.imag == 0 for r in roots):
-        return tuple(float(r.real) for r in roots)
-    return (roots[0], roots[0].conjugate())
-
-
-@dataclass
-class _Discrete:
-    """``C(z) = gain prod(z - z_i)/prod(z - p_i)``, roots in groups of one or two."""
-
-    zeros: list[tuple]
-    poles: list[tuple]
-    gain: float
-
-    def roots(self, zero: bool) -> np.ndarray:
-        return np.array([r for group in (self.zeros if zero else self.poles) for r in group],
-                        dtype=complex)
-
-    def transfer_function(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(num, den)`` in powers of z^-1, ``den[0] = 1``, equal length."""
-        num = self.gain * _real_poly(self.roots(zero=True))
-        den = _real_poly(self.roots(zero=False))
-        # Padded to equal length, powers of z become powers of z^-1 (divide by z^n).
-        return np.concatenate([np.zeros(len(den) - len(num)), num]), den
-
-    def holds(self, num: np.ndarray, den: np.ndarray) -> bool:
-        """Whether ``num/den`` (float coefficients) still has these poles and
-        zeros (see ``_ROOT_TOLERANCE``), with every pole but the integrator
-        strictly inside the unit disk."""
-        designed = self.roots(zero=False)
-        poles = _match(designed, np.roots(den))
-        zeros = _match(self.roots(zero=True), np.roots(num))
-        if poles is None or zeros is None:
-            return False
-        return bool(np.all(np.abs(poles[np.abs(designed) < 1]) < 1))
-
-    def state_space(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """A cascade of first- and second-order sections, upper block triangular.
-
-        The eigenvalues of ``A`` are those of its diagonal blocks, each
-        holding at most two poles exactly (a real pole, or the integrator, as
-        a diagonal entry), so the realization is as stable as the design.
-        """
-        A, B, C, D = np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0
-        for zeros, poles in zip(_chunks(self.zeros), _chunks(self.poles), strict=True):
-            As, Bs, Cs, Ds = _section(zeros, poles)
-            # Series connection, the new section's states first: A stays upper
-            # block triangular (quasi-triangular, so eigvals reads its blocks).
-            n, m = len(Bs), len(B)
-            A = np.block([[As, np.outer(Bs, C)], [np.zeros((m, n)), A]])
-            B = np.concatenate([Bs * D, B])
-            C = np.concatenate([Cs, Ds * C])
-            D = Ds * D
-        # The gain at the output, so that the states do not scale with it.
-        return A, B, self.gain * C, self.gain * D
-
-
-def _match(designed: np.ndarray, realized: np.ndarray) -> np.ndarray | None:
-    """``realized`` in the order of ``designed``, or None if some root is off."""
-    if designed.size != realized.size:
-        return None
-    distance = np.abs(designed[:, None] - realized[None, :])
-    rows, cols = scipy.optimize.linear_sum_assignment(distance)
-    tolerance = _ROOT_TOLERANCE * np.maximum(1 - np.abs(designed), 1e-4)
-    if np.any(distance[rows, cols] > tolerance[rows]):
-        return None
-    return realized[cols]
-
-
-def _real_poly(roots: np.ndarray) -> np.ndarray:
-    """Monic polynomial with these (conjugate-closed) roots, real coefficients."""
-    coefficients = np.atleast_1d(np.poly(roots))
-    if np.iscomplexobj(coefficients):
-        # np.poly keeps complex type when the pairs are not exact conjugates.
-        scale = max(1.0, float(np.max(np.abs(coefficients))))
-        if np.max(np.abs(coefficients.imag)) > 1e-12 * scale:
-            raise AssertionError(f"roots are not conjugate-closed: {roots}")
-        coefficients = coefficients.real
-    return coefficients.astype(float)
-
-
-def _chunks(groups: list[tuple]) -> list[tuple]:
-    """Root groups as chunks of two roots (pairs first, then real roots two by
-    two) and at most one single real root, last."""
-    pairs = [group for group in groups if len(group) == 2]
-    singles = [group[0] for group in groups if len(group) == 1]
-    return pairs + [tuple(singles[i:i + 2]) for i in range(0, len(singles), 2)]
-
-
-def _section(zeros: tuple, poles: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """State space of ``prod(z - z_i)/prod(z - p_i)`` for one or two roots each."""
-    if len(poles) == 1:
-        # (z - z0)/(z - p) = 1 + (p - z0)/(z - p)
-        return np.array([[poles[0]]]), np.array([1.0]), np.array([poles[0] - zeros[0]]), 1.0
-    p1, p2 = poles
-    if isinstance(p1, complex):
-        # A complex pair s +- jw: A = [[s, 1], [-w^2, s]].
-        a, b, q = p1.real, p1.real, p1.imag**2
-    else:
-        # Two real poles on the diagonal, exactly: A = [[p1, 1], [0, p2]].
-        a, b, q = p1, p2, 0.0
-    A = np.array([[a, 1.0], [-q, b]])
-    # det(zI - A) = z^2 + a1 z + a2; the numerator z^2 + b1 z + b2.
-    a1, a2 = -(a + b), a * b + q
-    b1, b2 = -(zeros[0] + zeros[1]).real, (zeros[0] * zeros[1]).real
-    # 1 + (r1 z + r0)/det with B = [0, 1]: C adj(zI - A) B = c2 z + (c1 - a c2).
-    r1, r0 = b1 - a1, b2 - a2
-    return A, np.array([0.0, 1.0]), np.array([r0 + a * r1, r1]), 1.0
-
-
 # --- Lookup and sampling ------------------------------------------------------
 
+#: Structure families: (name pattern, what it is, factory from the regex match).
+#: The study file's allowed names, the CLI help and the error messages read this table.
+STRUCTURES: tuple[tuple[str, str, Callable[[re.Match], Structure]], ...] = (
+    (r"pid", "the benchmark PID (Kp, Ki, Kd, Tf)", lambda m: PIDStructure()),
+    (r"pid((?:\+(?:" + "|".join(SECTION_KINDS) + r"))+)",
+     "pid+<section>+..: the PID times sections " + ", ".join(SECTION_KINDS)
+     + " (e.g. pid+notch+notch+lowpass); holds every PID",
+     lambda m: PIDSectionsStructure(tuple(m.group(1).split("+")[1:]))),
+    (r"leadlag", "a PI times one lead or lag", lambda m: LeadLagStructure()),
+    (r"order([1-9]\d*)", f"order1..order{MAX_ORDER}: n poles and n zeros in time-constant form",
+     lambda m: OrderStructure(int(m.group(1)))),
+)
+#: Names of the fixed-name structures and of the orders (``pid+...`` combines freely).
+STRUCTURE_NAMES: tuple[str, ...] = ("pid", "leadlag") + tuple(
+    f"order{n}" for n in range(1, MAX_ORDER + 1))
+
+
+def structure_help() -> str:
+    """One line per structure family, for the CLI help and error messages."""
+    return "; ".join(text for _, text, _ in STRUCTURES)
+
+
 def get_structure(name: str) -> Structure:
-    """The structure called ``name``: ``pid``, ``leadlag`` or ``order1`` .. ``order13``."""
-    if name == "pid":
-        return PIDStructure()
-    if name == "leadlag":
-        return LeadLagStructure()
-    match = re.fullmatch(r"order([1-9]\d*)", name) if isinstance(name, str) else None
-    if match and 1 <= int(match.group(1)) <= MAX_ORDER:
-        return OrderStructure(int(match.group(1)))
+    """The structure called ``name`` (see :data:`STRUCTURES`)."""
+    if isinstance(name, str):
+        for pattern, _, factory in STRUCTURES:
+            match = re.fullmatch(pattern, name)
+            if match:
+                try:
+                    return factory(match)
+                except ValueError as exc:
+                    raise SpaceError("structure", f"structure '{name}': {exc}") from None
     shown = f"'{name}'" if isinstance(name, str) else _show(name)
-    raise SpaceError("structure", f"unknown structure {shown} "
-                                  f"(use pid, leadlag or order1..order{MAX_ORDER})")
+    raise SpaceError("structure", f"unknown structure {shown} (use {structure_help()})")
 
 
 def suggest(trial: optuna.trial.BaseTrial,
