@@ -174,13 +174,16 @@ class Evaluator:
         return self._evaluate(run_specs(same), {"C1": c1, "C2": c2, "C1=C2": c2})
 
     def _evaluate(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> Evaluation:
+        by_spec = {id(r.spec): r for r in self._run(specs, chosen)}
+        return summarize([by_spec[id(s)] for s in specs])
+
+    def _run(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> list[RunResult]:
         # One task per thread, each a strided share of the runs: dispatching
         # runs one by one costs joblib more than a run takes.
         shares = [specs[i::self.n_jobs] for i in range(min(self.n_jobs, len(specs)))]
         done = joblib.Parallel(n_jobs=len(shares), prefer="threads")(
             joblib.delayed(self._run_share)(share, chosen) for share in shares)
-        by_spec = {id(r.spec): r for share in done for r in share}
-        return summarize([by_spec[id(s)] for s in specs])
+        return [r for share in done for r in share]
 
     def evaluate_role(self, controller: Controller, role: str) -> Evaluation:
         """Evaluate one controller alone as C1 or C2 (:func:`role_specs`).
@@ -188,6 +191,52 @@ class Evaluator:
         Sets a role does not run have ``None`` measures and V.
         """
         return self._evaluate(role_specs(role), {role: controller})
+
+    def evaluate_role_until(self, controller: Controller, role: str, objective: str,
+                            stop_above: float, first: tuple[str, ...] = ()
+                            ) -> Evaluation | Stopped:
+        """:meth:`evaluate_role`, stopped as soon as ``objective`` cannot be
+        ``<= stop_above``.
+
+        V_nom, V1 and V2 are weighted sums of per-measure maxima over models,
+        with non-negative weights and measures, so the runs done so far give a
+        lower bound of each V (:func:`lower_bound`). The runs go in stages:
+        the models named in ``first`` (e.g. the incumbent's worst ones), the
+        other runs that enter ``objective``, then those that only carry
+        constraints (robustness runs, and for V_C2 the Mnom run). After each
+        stage but the last, a bound above ``stop_above`` (or a diverged run)
+        stops the evaluation. Otherwise the result is the full evaluation,
+        identical to :meth:`evaluate_role`'s.
+
+        Parameters
+        ----------
+        objective : {"V_C2", "V", "V_nom", "V1", "V2"}
+            The quantity to bound.
+        stop_above : float
+            The incumbent: a design whose ``objective`` is surely above it
+            cannot win.
+        first : tuple of str
+            Model names (``Mnom``, ``M1[3]``, ..) to run first.
+        """
+        specs = role_specs(role)
+        sets = OBJECTIVE_SETS[objective]
+        enters = [s for s in specs if s.scored and s.model.set_name in sets]
+        stages = [[s for s in enters if s.model.name in first],
+                  [s for s in enters if s.model.name not in first],
+                  [s for s in specs if s not in enters]]
+        chosen = {role: controller}
+        done: list[RunResult] = []
+        for stage in stages[:-1]:
+            if not stage:
+                continue
+            done += self._run(stage, chosen)
+            bound = lower_bound(done, objective)
+            if bound > stop_above:
+                diverged = [r.spec.model.name for r in done if r.measures is None and r.spec.regular]
+                return Stopped(bound, stop_above, len(done), len(specs), diverged)
+        done += self._run(stages[-1], chosen)
+        by_spec = {id(r.spec): r for r in done}
+        return summarize([by_spec[id(s)] for s in specs])
 
     def _run_share(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> list[RunResult]:
         return [run_one(s, chosen[s.controller], self.compiled, self.method) for s in specs]
@@ -207,6 +256,70 @@ def summarize(results: list[RunResult]) -> Evaluation:
     violations = [x for r in results for x in r.violations]
     return Evaluation(v["nom"], v["M1"], v["M2"], total, not violations, violations, table,
                       list(results))
+
+
+#: The model sets whose measures enter each V.
+OBJECTIVE_SETS: dict[str, tuple[str, ...]] = {
+    "V_nom": ("nom",), "V1": ("M1",), "V2": ("M2",), "V_C2": ("M1", "M2"), "V": SET_NAMES}
+
+
+@dataclass(frozen=True)
+class Stopped:
+    """An evaluation stopped early: its objective is surely above the incumbent.
+
+    ``lower_bound`` is a true lower bound of the objective (``inf`` when a
+    run diverged, so the design has no V and is infeasible); it is not the
+    objective's value.
+    """
+
+    lower_bound: float
+    stop_above: float
+    runs_done: int
+    runs_total: int
+    diverged: list[str]
+
+    @property
+    def reason(self) -> str:
+        if self.diverged:
+            return f"stopped after {self.runs_done} of {self.runs_total} runs: {self.diverged[0]} diverged"
+        return (f"stopped after {self.runs_done} of {self.runs_total} runs: lower bound "
+                f"{self.lower_bound:.4f} > incumbent {self.stop_above:.4f}")
+
+
+def lower_bound(results: list[RunResult], objective: str) -> float:
+    """A lower bound of ``objective`` from some of a design's scored runs.
+
+    Per set, the maxima over the models run so far are at most those over
+    the whole set; a set not run yet counts 0. ``inf`` if a regular run
+    diverged (no V exists).
+    """
+    table = {}
+    for name in OBJECTIVE_SETS[objective]:
+        rows = [r for r in results if r.spec.scored and r.spec.model.set_name == name]
+        if any(r.measures is None for r in rows):
+            return math.inf
+        table[name] = weighted_sum(worst_case([r.measures for r in rows])) if rows else 0.0
+    if objective == "V_C2":
+        return c2_share(table["M1"], table["M2"])
+    if objective == "V":
+        return total_cost(table["nom"], table["M1"], table["M2"])
+    return table[OBJECTIVE_SETS[objective][0]]
+
+
+def worst_models(evaluation: Evaluation, objective: str) -> tuple[str, ...]:
+    """The models that set some measure's maximum in ``objective``'s sets,
+    most weighted cost first: the likeliest to be worst for a neighbour too."""
+    weight = dict(zip(bm.MEASURE_NAMES, bm.WEIGHTS))
+    share: dict[str, float] = {}
+    for name in OBJECTIVE_SETS[objective]:
+        rows = [r for r in evaluation.runs
+                if r.spec.scored and r.spec.model.set_name == name and r.measures is not None]
+        for measure in bm.MEASURE_NAMES:
+            if rows:
+                worst = max(rows, key=lambda r: r.measures[measure])
+                share[worst.spec.model.name] = (share.get(worst.spec.model.name, 0.0)
+                                                + weight[measure] * worst.measures[measure])
+    return tuple(sorted(share, key=share.get, reverse=True))
 
 
 def evaluate(c2: Controller, c1: Controller | None = None, n_jobs: int | None = None) -> Evaluation:

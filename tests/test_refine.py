@@ -104,3 +104,23 @@ def test_a_worse_true_result_is_not_kept(stored):
     assert not outcome.kept and outcome.true_after is not None
     assert "infeasible" in outcome.message or "did not improve" in outcome.message
     assert len(study.trials) == 1
+
+
+def test_refine_starts_in_distinct_basins():
+    """The K starts are the best trials at least BASIN_DISTANCE apart, not the
+    K best of one basin."""
+    from tuner.refine import best_trials
+
+    study = optuna.create_study()
+    distributions = {"Kp": optuna.distributions.FloatDistribution(1.0, 100.0, log=True),
+                     "Tf": optuna.distributions.FloatDistribution(0.0, 1.0)}
+    # Trials 0-2 share a basin (Kp within 1 %), 3 is elsewhere, 4 is infeasible.
+    rows = [(10.0, 0.5, 1.0, True), (10.05, 0.5, 1.1, True), (9.97, 0.501, 1.2, True),
+            (50.0, 0.1, 1.5, True), (30.0, 0.9, 0.5, False)]
+    for kp, tf, value, feasible in rows:
+        study.add_trial(optuna.trial.create_trial(
+            params={"Kp": kp, "Tf": tf}, distributions=distributions, value=value,
+            user_attrs={"feasible": feasible}))
+    assert [t.number for t in best_trials(study, 2)] == [0, 3]
+    assert [t.number for t in best_trials(study, 5)] == [0, 3]
+    assert [t.number for t in best_trials(study, 3, distance=0.0)] == [0, 1, 2]

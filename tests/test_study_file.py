@@ -32,7 +32,14 @@ BAD = {
     "negative_trials": ({"n_trials": "-3"}, "field 'n_trials'"),
     "unknown_structure": ({"structure": '"fuzzy"'}, "field 'structure'"),
     "unknown_order": ({"structure": '"order14"', "space": ""}, "field 'structure'"),
-    "unknown_sampler": ({"sampler": '"annealing"'}, "field 'sampler'"),
+    "unknown_sampler": ({"sampler": '"annealing"'}, "field 'sampler': unknown sampler 'annealing' (use cmaes"),
+    "cmaes_two_objectives": ({"sampler": '"cmaes"', "objectives": '["V1", "V2"]'},
+                             "sampler cmaes is single-objective; use one of tpe, gp, nsga2, random"),
+    "sigma0_without_cmaes": ({"sigma0": "0.1"}, "'sigma0' is CMA-ES's step"),
+    "sigma0_too_big": ({"sampler": '"cmaes"', "sigma0": "2.0"}, "field 'sigma0'"),
+    "section_without_identity": ({"structure": '"pid+lowpass"', "space": "lowpass_ratio = [2.0, 9.0]"},
+                                 "field 'space.lowpass_ratio': 'lowpass_ratio' must hold 1"),
+    "unknown_section": ({"structure": '"pid+wobble"'}, "field 'structure': unknown structure 'pid+wobble'"),
     "unknown_target": ({"target": '"c3"'}, "field 'target'"),
     "bad_name": ({"name": '"my study"'}, "field 'name'"),
     "empty_range": ({"space": "Kp = [5.0, 5.0]"}, "field 'space.Kp'"),
@@ -96,7 +103,7 @@ def test_every_shipped_study_file_is_valid():
 
     names = sorted(p.name for p in (ROOT / "studies").glob("*.toml"))
     assert {"quick.toml", "c1_pid.toml", "c2_pid.toml", "c2_leadlag.toml", "c2_order5.toml",
-            "pareto_pid.toml"} <= set(names)
+            "pareto_pid.toml", "c2_best.toml", "both_best.toml"} <= set(names)
     for name in names:
         loaded = load_study_file(ROOT / "studies" / name)
         assert loaded.study.name == name.removesuffix(".toml")

@@ -161,10 +161,14 @@ def build_parser() -> argparse.ArgumentParser:
                           help="parallel runs (default: all cores)")
     evaluate.set_defaults(handler=cmd_evaluate)
 
+    from tuner.samplers import sampler_help
+    from tuner.spaces import structure_help
+
     run = commands.add_parser(
         "run", help="run (or continue) a tuning study",
         description="Run the Optuna search of a study file. Running it again continues the "
-                    "stored study; Ctrl-C stops after the current trial.")
+                    "stored study; Ctrl-C stops after the current trial. "
+                    f"Structures: {structure_help()}. Samplers: {sampler_help()}.")
     run.add_argument("study", metavar="STUDY.toml", help="study file, e.g. studies/quick.toml")
     run.set_defaults(handler=cmd_run)
 

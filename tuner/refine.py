@@ -1,6 +1,6 @@
 """Gradient refinement: polish a study's best trials on the smooth surrogate.
 
-For each of the K best feasible trials: L-BFGS-B over the structure's
+For each of K good feasible trials from distinct basins (:func:`best_trials`): L-BFGS-B over the structure's
 parameters (log-scaled where the search space is log-uniform, within its
 bounds) on :class:`objectives.surrogate.Surrogate`, whose gradient with
 respect to the controller's realization is exact (CasADi AD through the
@@ -129,12 +129,42 @@ class _Problem:
         return float(value), jacobian.T @ gradient
 
 
-def best_trials(study: optuna.Study, k: int) -> list[FrozenTrial]:
-    """The K feasible complete trials with the smallest first objective that
-    carry all their parameters (trials added from files without them are skipped)."""
-    trials = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-              if t.user_attrs.get("feasible") and t.distributions]
-    return sorted(trials, key=lambda t: t.values[0])[:k]
+#: Two trials are in distinct basins when their parameters, each scaled to its
+#: (log) range, are at least this far apart (root mean square over parameters).
+BASIN_DISTANCE = 0.05
+
+
+def _unit_point(trial: FrozenTrial) -> np.ndarray:
+    """The trial's parameters, each mapped to [0, 1] over its (log) range."""
+    point = []
+    for name, d in sorted(trial.distributions.items()):
+        value, low, high = trial.params[name], d.low, d.high
+        if isinstance(d, FloatDistribution) and d.log:
+            value, low, high = math.log(value), math.log(low), math.log(high)
+        point.append((value - low) / (high - low) if high > low else 0.0)
+    return np.array(point)
+
+
+def best_trials(study: optuna.Study, k: int, distance: float = BASIN_DISTANCE) -> list[FrozenTrial]:
+    """Up to K feasible complete trials from distinct basins, best first.
+
+    Greedy over the trials sorted by their first objective: a trial is taken
+    when it is at least ``distance`` (RMS over the parameters scaled to their
+    ranges) from every trial taken, so refinement starts in several basins
+    instead of K times in one. Trials added from files without parameters
+    are skipped.
+    """
+    trials = sorted((t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+                     if t.user_attrs.get("feasible") and t.distributions),
+                    key=lambda t: t.values[0])
+    chosen: list[tuple[FrozenTrial, np.ndarray]] = []
+    for trial in trials:
+        point = _unit_point(trial)
+        if all(np.sqrt(np.mean((point - p) ** 2)) >= distance for _, p in chosen):
+            chosen.append((trial, point))
+        if len(chosen) == k:
+            break
+    return [t for t, _ in chosen]
 
 
 def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, role: str,

@@ -1285,7 +1285,7 @@ def _summary_table(loaded, studies: dict[str, optuna.Study],
         trial = best[role]
         values = "-" if trial is None else ", ".join(
             f"{n} = {v:.4f}" for n, v in zip(objective_names(study), trial.values))
-        rows.append([study.study_name, role, loaded.study.structure, loaded.study.sampler,
+        rows.append([study.study_name, role, loaded.study.structure, loaded.study.sampler_name,
                      ", ".join(objective_names(study)),
                      ", ".join(f"{counts[k]} {k}" for k, _ in _STATES if counts[k] or k != "waiting"),
                      f"{feasible}/{len(complete)}{share}",

@@ -32,8 +32,9 @@ from optuna.trial import FrozenTrial, TrialState
 
 from objectives import benchmark as bm
 from objectives.controller import Controller
-from objectives.evaluate import Evaluation, Evaluator
+from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Stopped, worst_models
 from tuner.export import best_trial
+from tuner.samplers import SAMPLERS, make_sampler
 from tuner.spaces import suggest
 from tuner.study import LoadedStudy, Study, StudyFileError, sqlite_path
 
@@ -43,6 +44,10 @@ log = logging.getLogger("tuner.run")
 DIVERGED_VALUE = 1e4
 #: Constraint value per violation whose amount is not finite.
 DIVERGED_EXCESS = 100.0
+#: What a sampler without constraints (CMA-ES) sees for an infeasible design:
+#: V + base + per violation, so the ranking still prefers the nearly feasible.
+PENALTY_BASE = 50.0
+PENALTY_PER_VIOLATION = 10.0
 _CONSTRAINT_ATTR = "violation"  # Optuna constraint key and user attribute
 _SQLITE_TIMEOUT_S = 60
 
@@ -66,10 +71,19 @@ def open_storage(study: Study) -> RDBStorage:
     # Optuna's documented way to recover killed trials.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        return RDBStorage(url, engine_kwargs=engine_kwargs,
-                          heartbeat_interval=study.heartbeat_interval,
-                          grace_period=study.grace_period_s,
-                          heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+        storage = RDBStorage(url, engine_kwargs=engine_kwargs,
+                             heartbeat_interval=study.heartbeat_interval,
+                             grace_period=study.grace_period_s,
+                             heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+    if database is not None:
+        # Optuna commits every attribute on its own; with WAL, synchronous=NORMAL
+        # syncs at checkpoints instead of every commit: a killed process loses
+        # nothing (only a power cut may lose the last commits), and a trial's
+        # writes no longer cost as much as its evaluation.
+        sqlalchemy.event.listen(storage.engine, "connect",
+                                lambda connection, _: connection.execute("PRAGMA synchronous=NORMAL"))
+        storage.engine.dispose()  # reconnect with the setting
+    return storage
 
 
 def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
@@ -142,53 +156,102 @@ def trial_attributes(evaluation: Evaluation, controller: Controller, role: str) 
 
 
 class Objective:
-    """The Optuna objective of one role: sample, evaluate, store."""
+    """The Optuna objective of one role: sample, evaluate, store.
 
-    def __init__(self, loaded: LoadedStudy, role: str, evaluator: Evaluator):
+    With ``early_stopping`` (single objective V_*), a trial whose objective
+    is surely above the incumbent (the best feasible value stored) is
+    stopped as soon as its runs so far prove it, and recorded as PRUNED with
+    the lower bound as its intermediate value and the reason as user
+    attributes: never a made-up V. Completed trials are full evaluations.
+    """
+
+    def __init__(self, loaded: LoadedStudy, role: str, evaluator: Evaluator,
+                 study: optuna.Study | None = None):
         self.loaded = loaded
         self.role = role
         self.evaluator = evaluator
         self.names = loaded.study.objective_names(role)
         self.distributions = loaded.structure.distributions(loaded.space)
-        self.penalize = loaded.study.sampler == "cmaes"  # CMA-ES takes no constraints_func
+        self.penalize = SAMPLERS[loaded.study.sampler_name].penalized
+        self.early_stopping = (loaded.study.early_stopping_on and len(self.names) == 1
+                               and self.names[0] in OBJECTIVE_SETS)
+        self.incumbent: float | None = None
+        self.first: tuple[str, ...] = ()  # the incumbent's worst models, run first
+        if study is not None:
+            best = best_trial(study)
+            if best is not None and best.user_attrs.get(self.names[0]) is not None:
+                self.incumbent = best.user_attrs[self.names[0]]
+                self.first = tuple(best.user_attrs.get("worst_models", ()))
 
     def values(self, controller: Controller) -> tuple[list[float], dict]:
-        """Objective values and trial attributes of one controller."""
-        evaluation = self.evaluator.evaluate_role(controller, self.role)
+        """Objective values and trial attributes of one controller (full evaluation)."""
+        return self._values(self.evaluator.evaluate_role(controller, self.role), controller)
+
+    def _values(self, evaluation: Evaluation, controller: Controller) -> tuple[list[float], dict]:
         attrs = trial_attributes(evaluation, controller, self.role)
         attrs[_CONSTRAINT_ATTR] = constraint_value(evaluation)
+        if self.names[0] in OBJECTIVE_SETS:
+            attrs["worst_models"] = list(worst_models(evaluation, self.names[0])[:8])
         values = []
         for name in self.names:
             value = objective_value(evaluation, name)
             value = DIVERGED_VALUE if value is None or not math.isfinite(value) else value
-            if self.penalize and not evaluation.feasible:
-                value += DIVERGED_VALUE * min(1.0, attrs[_CONSTRAINT_ATTR])
+            if self.penalize and not evaluation.feasible and value < DIVERGED_VALUE:
+                value += PENALTY_BASE + PENALTY_PER_VIOLATION * len(evaluation.violations)
             values.append(value)
         return values, attrs
 
     def __call__(self, trial: optuna.Trial) -> list[float] | float:
         params = suggest(trial, self.distributions)
         controller = self.loaded.structure.controller(params, self.loaded.space)
-        values, attrs = self.values(controller)
+        if self.early_stopping and self.incumbent is not None:
+            # A few stages cost about 10 % more threads hand-offs than one
+            # full evaluation; the first stage alone decides most trials.
+            first = self.first[:max(self.evaluator.n_jobs, 4)]
+            result = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
+                                                        self.incumbent, first)
+        else:
+            result = self.evaluator.evaluate_role(controller, self.role)
+        if isinstance(result, Stopped):
+            # Few writes: a stopped trial costs less than Optuna's commits of many
+            # attributes. Its controller follows from its parameters.
+            trial.set_user_attr("stopped", result.reason)
+            trial.report(min(result.lower_bound, DIVERGED_VALUE), step=result.runs_done)
+            raise optuna.TrialPruned(result.reason)
+        values, attrs = self._values(result, controller)
         for key, value in attrs.items():
             trial.set_user_attr(key, value)
         if not self.penalize:  # feasible when <= 0; TPE and NSGA-II prefer feasible trials
             trial.set_constraint(_CONSTRAINT_ATTR, attrs[_CONSTRAINT_ATTR])
         trial.set_user_attr("source", trial.user_attrs.get("source", "sampled"))
+        if result.feasible and (self.incumbent is None or values[0] < self.incumbent):
+            self.incumbent = values[0]
+            self.first = tuple(attrs.get("worst_models", ()))
         return values[0] if len(values) == 1 else values
 
 
 # --- Samplers ----------------------------------------------------------------------
 
-def make_sampler(study: Study) -> optuna.samplers.BaseSampler:
-    seed = study.seed
-    if study.sampler == "tpe":
-        return optuna.samplers.TPESampler(seed=seed)
-    if study.sampler == "nsga2":
-        return optuna.samplers.NSGAIISampler(seed=seed)
-    if study.sampler == "cmaes":
-        return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
-    return optuna.samplers.RandomSampler(seed=seed)
+def warm_start(study: optuna.Study, loaded: LoadedStudy) -> dict[str, float] | None:
+    """Parameters of the best feasible stored trial, else of the first
+    enqueued controller the structure holds, else None."""
+    distributions = loaded.structure.distributions(loaded.space)
+    best = best_trial(study)
+    if best is not None and set(best.params) == set(distributions):
+        return dict(best.params)
+    for _, controller in loaded.enqueued:
+        params = loaded.structure.params_of(controller, loaded.space)
+        if params is not None and all(d.low <= params[k] <= d.high
+                                      for k, d in distributions.items()):
+            return params
+    return None
+
+
+def study_sampler(study: optuna.Study, loaded: LoadedStudy) -> optuna.samplers.BaseSampler:
+    """The study file's sampler, warm-started where it takes a start."""
+    settings = loaded.study
+    return make_sampler(settings.sampler_name, settings.seed, warm_start(study, loaded),
+                        settings.sigma0_value)
 
 
 # --- Progress ----------------------------------------------------------------------
@@ -275,7 +338,7 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective) -> 
     """Evaluate the study file's controllers first (once, when the study is new)."""
     for entry, controller in loaded.enqueued:
         source = f"enqueued: {entry}"
-        params = loaded.structure.params_of(controller)
+        params = loaded.structure.params_of(controller, loaded.space)
         if params is not None:
             study.enqueue_trial(params, user_attrs={"source": source}, skip_if_exists=True)
             continue
@@ -322,14 +385,14 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
     study_name = settings.study_name(role)
     new = study_name not in {s.study_name for s in storage.get_all_studies()}
     study = optuna.create_study(study_name=study_name, storage=storage, load_if_exists=True,
-                                sampler=make_sampler(settings),
+                                sampler=optuna.samplers.RandomSampler(settings.seed),
                                 directions=["minimize"] * len(names))
-    objective = Objective(loaded, role, evaluator)
+    study.sampler = study_sampler(study, loaded)
+    objective = Objective(loaded, role, evaluator, study)
     if new:
         study.set_user_attr("definition", settings.definition(role, loaded.space))
         study.set_metric_names(names)  # the dashboard's axis labels
         _enqueue(study, loaded, objective)
-
     else:
         for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
             log.info("trial %d: left RUNNING by a killed run, marked failed and retried", number)
@@ -359,7 +422,7 @@ def run_study(loaded: LoadedStudy) -> int:
         storage = open_storage(settings)
         evaluator = Evaluator(n_jobs=settings.n_jobs)
         log.info("run %s: target %s, structure %s, sampler %s, storage %s", settings.name,
-                 settings.target, settings.structure, settings.sampler, settings.storage_url)
+                 settings.target, settings.structure, settings.sampler_name, settings.storage_url)
         studies = {}
         with _StopOnInterrupt() as stopper:
             for role in settings.roles:
@@ -405,5 +468,5 @@ def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> Non
           f"export: python -m tuner export {loaded.path}")
 
 
-__all__ = ["Objective", "check_resumable", "constraint_value", "make_sampler",
+__all__ = ["Objective", "check_resumable", "constraint_value", "study_sampler", "warm_start",
            "objective_value", "open_storage", "run_role", "run_study", "trial_attributes"]

@@ -603,16 +603,17 @@ class OrderStructure(_TransferFunctionStructure):
 
 # --- Lookup and sampling ------------------------------------------------------
 
-#: Structure families: (name pattern, what it is, factory from the regex match).
-#: The study file's allowed names, the CLI help and the error messages read this table.
-STRUCTURES: tuple[tuple[str, str, Callable[[re.Match], Structure]], ...] = (
-    (r"pid", "the benchmark PID (Kp, Ki, Kd, Tf)", lambda m: PIDStructure()),
-    (r"pid((?:\+(?:" + "|".join(SECTION_KINDS) + r"))+)",
-     "pid+<section>+..: the PID times sections " + ", ".join(SECTION_KINDS)
-     + " (e.g. pid+notch+notch+lowpass); holds every PID",
+#: Structure families: (name pattern, label, what it is, factory from the regex
+#: match). The study file's allowed names, the CLI help and the error messages
+#: derive from this table.
+STRUCTURES: tuple[tuple[str, str, str, Callable[[re.Match], Structure]], ...] = (
+    (r"pid", "pid", "the benchmark PID (Kp, Ki, Kd, Tf)", lambda m: PIDStructure()),
+    (r"pid((?:\+(?:" + "|".join(SECTION_KINDS) + r"))+)", "pid+<section>+..",
+     "the PID times sections " + ", ".join(SECTION_KINDS)
+     + ", e.g. pid+notch+notch+lowpass; holds every PID",
      lambda m: PIDSectionsStructure(tuple(m.group(1).split("+")[1:]))),
-    (r"leadlag", "a PI times one lead or lag", lambda m: LeadLagStructure()),
-    (r"order([1-9]\d*)", f"order1..order{MAX_ORDER}: n poles and n zeros in time-constant form",
+    (r"leadlag", "leadlag", "a PI times one lead or lag", lambda m: LeadLagStructure()),
+    (r"order([1-9]\d*)", f"order1..order{MAX_ORDER}", "n poles and n zeros in time-constant form",
      lambda m: OrderStructure(int(m.group(1)))),
 )
 #: Names of the fixed-name structures and of the orders (``pid+...`` combines freely).
@@ -621,14 +622,14 @@ STRUCTURE_NAMES: tuple[str, ...] = ("pid", "leadlag") + tuple(
 
 
 def structure_help() -> str:
-    """One line per structure family, for the CLI help and error messages."""
-    return "; ".join(text for _, text, _ in STRUCTURES)
+    """``label: what it is`` for every structure family, one line."""
+    return "; ".join(f"{label}: {text}" for _, label, text, _ in STRUCTURES)
 
 
 def get_structure(name: str) -> Structure:
     """The structure called ``name`` (see :data:`STRUCTURES`)."""
     if isinstance(name, str):
-        for pattern, _, factory in STRUCTURES:
+        for pattern, _, _, factory in STRUCTURES:
             match = re.fullmatch(pattern, name)
             if match:
                 try:

@@ -18,10 +18,13 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, V
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerFileError, load
 from tuner.errors import InputError
+from tuner.samplers import SAMPLERS, sampler_help
 from tuner.spaces import SpaceError, Structure, get_structure
 
 TARGETS = ("c1", "c2", "both")
-SAMPLERS = ("tpe", "cmaes", "nsga2", "random")
+#: CMA-ES's default step, as a fraction of each parameter's (log) range; chosen
+#: by measurement on the shipped studies (README, *Search progress*).
+DEFAULT_SIGMA0 = 0.04
 #: Objective names per role; a measure name means its worst value over the role's scored runs.
 OBJECTIVES = {"C1": ("V_nom",) + bm.MEASURE_NAMES,
               "C2": ("V_C2", "V", "V_nom", "V1", "V2") + bm.MEASURE_NAMES}
@@ -52,7 +55,10 @@ class Study(BaseModel):
     target: Literal["c1", "c2", "both"] = "c2"
     structure: str = "pid"
     space: dict[str, Any] = Field(default_factory=dict)
-    sampler: Literal["tpe", "cmaes", "nsga2", "random"] = "tpe"
+    sampler: str | None = None                    # default: cmaes, or nsga2 for several objectives
+    sigma0: float | None = Field(default=None, gt=0, le=1)   # cmaes step, fraction of each range
+    early_stopping: bool | None = None            # stop trials that cannot beat the incumbent
+                                                  # (default: on for cmaes)
     seed: int | None = None
     n_trials: PositiveInt | None = None
     timeout: PositiveFloat | None = None          # seconds, per search
@@ -67,6 +73,13 @@ class Study(BaseModel):
     @classmethod
     def _known_structure(cls, value: str) -> str:
         get_structure(value)  # raises SpaceError, reported with the field
+        return value
+
+    @field_validator("sampler")
+    @classmethod
+    def _known_sampler(cls, value: str | None) -> str | None:
+        if value is not None and value not in SAMPLERS:
+            raise ValueError(f"unknown sampler {value!r} (use {sampler_help()})")
         return value
 
     @model_validator(mode="after")
@@ -86,12 +99,35 @@ class Study(BaseModel):
             if unknown:
                 raise ValueError(f"unknown objective {unknown[0]!r} for target {self.target} "
                                  f"(use {', '.join(allowed)})")
-        if self.sampler == "cmaes" and self.objectives and len(self.objectives) > 1:
-            raise ValueError("sampler cmaes is single-objective; use nsga2 or tpe for "
-                             "several objectives")
+        several = bool(self.objectives) and len(self.objectives) > 1
+        if several and not SAMPLERS[self.sampler_name].multi_objective:
+            allowed = ", ".join(k.name for k in SAMPLERS.values() if k.multi_objective)
+            raise ValueError(f"sampler {self.sampler_name} is single-objective; use one of "
+                             f"{allowed} for several objectives")
+        if self.sigma0 is not None and self.sampler_name != "cmaes":
+            raise ValueError(f"'sigma0' is CMA-ES's step; sampler {self.sampler_name} takes none "
+                             "(remove it or set sampler = \"cmaes\")")
         return self
 
     # --- derived settings -------------------------------------------------------
+
+    @property
+    def sampler_name(self) -> str:
+        """The sampler: as given, else cmaes (warm-started), or nsga2 for
+        several objectives."""
+        if self.sampler is not None:
+            return self.sampler
+        return "nsga2" if self.objectives and len(self.objectives) > 1 else "cmaes"
+
+    @property
+    def early_stopping_on(self) -> bool:
+        if self.early_stopping is not None:
+            return self.early_stopping
+        return SAMPLERS[self.sampler_name].learns_from_pruned
+
+    @property
+    def sigma0_value(self) -> float:
+        return DEFAULT_SIGMA0 if self.sigma0 is None else self.sigma0
 
     @property
     def roles(self) -> tuple[str, ...]:

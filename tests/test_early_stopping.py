@@ -1,0 +1,70 @@
+"""Early stopping against full evaluations: a completed staged evaluation is
+the full one, a stopped one's bound is a true lower bound above the
+incumbent, so no stopped design could have been the new best."""
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from objectives.controller import load
+from objectives.evaluate import Evaluator, Stopped, lower_bound, worst_models
+from tuner.spaces import get_structure
+
+
+@pytest.fixture(scope="module")
+def evaluator():
+    return Evaluator()
+
+
+def neighbours(n, seed, structure="pid+notch"):
+    """Random designs around the reference PID (log-normal, 15 %), the kind a
+    warm-started search meets: some better, most worse, some infeasible."""
+    structure = get_structure(structure)
+    space = structure.validate_space({})
+    start = structure.params_of(load(ROOT / "studies" / "reference_pid.json"), space)
+    rng = np.random.default_rng(seed)
+    return [structure.controller({k: v * math.exp(0.15 * rng.standard_normal())
+                                  for k, v in start.items()}, space) for _ in range(n)]
+
+
+@pytest.mark.parametrize("role, objective", [("C2", "V_C2"), ("C1", "V_nom")])
+def test_stopping_never_loses_a_better_design(evaluator, role, objective):
+    reference = load(ROOT / "studies" / "reference_pid.json")
+    full_reference = evaluator.evaluate_role(reference, role)
+    incumbent = getattr(full_reference, objective)
+    first = worst_models(full_reference, objective)[:4]
+    stopped = completed = 0
+    for controller in neighbours(24, seed=7):
+        full = evaluator.evaluate_role(controller, role)
+        staged = evaluator.evaluate_role_until(controller, role, objective, incumbent, first)
+        value = getattr(full, objective)
+        if isinstance(staged, Stopped):
+            stopped += 1
+            # Never stops a design that would have been the new best ...
+            assert value is None or value > incumbent
+            # ... and its bound is a true lower bound, above the incumbent.
+            assert staged.lower_bound > incumbent
+            assert value is None or staged.lower_bound <= value
+            assert staged.runs_done < staged.runs_total
+        else:
+            completed += 1
+            # A completed staged evaluation is the full evaluation, exactly.
+            assert getattr(staged, objective) == value
+            assert (staged.V_nom, staged.V1, staged.V2, staged.V) == (full.V_nom, full.V1, full.V2, full.V)
+            assert staged.feasible == full.feasible
+            assert [v.to_dict() for v in staged.violations] == [v.to_dict() for v in full.violations]
+            assert staged.measures == full.measures
+    # The sample has both kinds, so both branches were checked.
+    assert stopped and completed
+
+
+def test_lower_bound_grows_to_the_value(evaluator):
+    reference = load(ROOT / "studies" / "reference_pid.json")
+    full = evaluator.evaluate_role(reference, "C2")
+    runs = [r for r in full.runs if r.spec.scored and r.spec.model.set_name != "nom"]
+    bounds = [lower_bound(runs[:k], "V_C2") for k in range(len(runs) + 1)]
+    assert bounds[0] == 0.0
+    assert all(a <= b for a, b in zip(bounds, bounds[1:]))
+    assert bounds[-1] == pytest.approx(full.V_C2, rel=1e-12)
