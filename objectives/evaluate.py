@@ -193,7 +193,8 @@ class Evaluator:
         return self._evaluate(role_specs(role), {role: controller})
 
     def evaluate_role_until(self, controller: Controller, role: str, objective: str,
-                            stop_above: float, first: tuple[str, ...] = ()
+                            stop_above: float, first: tuple[str, ...] = (),
+                            violation_cost: tuple[float, float] | None = None
                             ) -> Evaluation | Stopped:
         """:meth:`evaluate_role`, stopped as soon as ``objective`` cannot be
         ``<= stop_above``.
@@ -217,6 +218,11 @@ class Evaluator:
             cannot win.
         first : tuple of str
             Model names (``Mnom``, ``M1[3]``, ..) to run first.
+        violation_cost : (base, per_violation) or None
+            For a search that ranks infeasible designs by ``objective + base +
+            per_violation * n_violations``: the bound then includes the
+            violations known so far, the linear stability checks of every run
+            (cheap: eigenvalues, no simulation) done before any simulation.
         """
         specs = role_specs(role)
         sets = OBJECTIVE_SETS[objective]
@@ -224,6 +230,11 @@ class Evaluator:
         stages = [[s for s in enters if s.model.name in first],
                   [s for s in enters if s.model.name not in first],
                   [s for s in specs if s not in enters]]
+        unstable = 0
+        if violation_cost is not None:
+            unstable = sum(not constraints.spectral_radius(
+                s.model.parameters, controller, slope, s.gain, s.delay_samples)
+                < bm.SPECTRAL_RADIUS_LIMIT for s in stages[2] for slope in constraints.GEAR_SLOPES)
         chosen = {role: controller}
         done: list[RunResult] = []
         for stage in stages[:-1]:
@@ -231,9 +242,12 @@ class Evaluator:
                 continue
             done += self._run(stage, chosen)
             bound = lower_bound(done, objective)
+            known = unstable + sum(len(r.violations) for r in done)
+            if violation_cost is not None and known:
+                bound += violation_cost[0] + violation_cost[1] * known
             if bound > stop_above:
                 diverged = [r.spec.model.name for r in done if r.measures is None and r.spec.regular]
-                return Stopped(bound, stop_above, len(done), len(specs), diverged)
+                return Stopped(bound, stop_above, len(done), len(specs), diverged, known)
         done += self._run(stages[-1], chosen)
         by_spec = {id(r.spec): r for r in done}
         return summarize([by_spec[id(s)] for s in specs])
@@ -267,8 +281,9 @@ OBJECTIVE_SETS: dict[str, tuple[str, ...]] = {
 class Stopped:
     """An evaluation stopped early: its objective is surely above the incumbent.
 
-    ``lower_bound`` is a true lower bound of the objective (``inf`` when a
-    run diverged, so the design has no V and is infeasible); it is not the
+    ``lower_bound`` is a true lower bound of the objective, or of the
+    penalized objective when ``violations_known`` (``inf`` when a run
+    diverged, so the design has no V and is infeasible); it is not the
     objective's value.
     """
 
@@ -277,13 +292,16 @@ class Stopped:
     runs_done: int
     runs_total: int
     diverged: list[str]
+    violations_known: int = 0
 
     @property
     def reason(self) -> str:
+        done = f"stopped after {self.runs_done} of {self.runs_total} runs"
         if self.diverged:
-            return f"stopped after {self.runs_done} of {self.runs_total} runs: {self.diverged[0]} diverged"
-        return (f"stopped after {self.runs_done} of {self.runs_total} runs: lower bound "
-                f"{self.lower_bound:.4f} > incumbent {self.stop_above:.4f}")
+            return f"{done}: {self.diverged[0]} diverged"
+        known = (f" (penalized, {self.violations_known} violation"
+                 f"{'s' if self.violations_known != 1 else ''} known)" if self.violations_known else "")
+        return f"{done}: lower bound {self.lower_bound:.4f}{known} > incumbent {self.stop_above:.4f}"
 
 
 def lower_bound(results: list[RunResult], objective: str) -> float:

@@ -29,17 +29,27 @@ def neighbours(n, seed, structure="pid+notch"):
                                   for k, v in start.items()}, space) for _ in range(n)]
 
 
-@pytest.mark.parametrize("role, objective", [("C2", "V_C2"), ("C1", "V_nom")])
-def test_stopping_never_loses_a_better_design(evaluator, role, objective):
+def penalized(evaluation, objective, cost):
+    """What a search with ``violation_cost = cost`` ranks (tuner.search's rule)."""
+    value = getattr(evaluation, objective)
+    if value is None or cost is None or evaluation.feasible:
+        return value
+    return value + cost[0] + cost[1] * len(evaluation.violations)
+
+
+@pytest.mark.parametrize("role, objective, cost, margin", [
+    ("C2", "V_C2", None, 0.0), ("C1", "V_nom", None, 0.0), ("C2", "V_C2", (50.0, 10.0), 3.0)])
+def test_stopping_never_loses_a_better_design(evaluator, role, objective, cost, margin):
     reference = load(ROOT / "studies" / "reference_pid.json")
     full_reference = evaluator.evaluate_role(reference, role)
-    incumbent = getattr(full_reference, objective)
+    # A margin above the reference lets some feasible neighbours complete.
+    incumbent = getattr(full_reference, objective) + margin
     first = worst_models(full_reference, objective)[:4]
     stopped = completed = 0
     for controller in neighbours(24, seed=7):
         full = evaluator.evaluate_role(controller, role)
-        staged = evaluator.evaluate_role_until(controller, role, objective, incumbent, first)
-        value = getattr(full, objective)
+        staged = evaluator.evaluate_role_until(controller, role, objective, incumbent, first, cost)
+        value = penalized(full, objective, cost)
         if isinstance(staged, Stopped):
             stopped += 1
             # Never stops a design that would have been the new best ...
@@ -51,7 +61,7 @@ def test_stopping_never_loses_a_better_design(evaluator, role, objective):
         else:
             completed += 1
             # A completed staged evaluation is the full evaluation, exactly.
-            assert getattr(staged, objective) == value
+            assert penalized(staged, objective, cost) == value
             assert (staged.V_nom, staged.V1, staged.V2, staged.V) == (full.V_nom, full.V1, full.V2, full.V)
             assert staged.feasible == full.feasible
             assert [v.to_dict() for v in staged.violations] == [v.to_dict() for v in full.violations]

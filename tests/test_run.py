@@ -263,3 +263,27 @@ def test_shipped_studies_run(tmp_path, name):
     assert "3 complete trials" in ran.stdout
     assert tuner(tmp_path, "export", study_file).returncode == 0
     assert (tmp_path / "results" / name / "best_controller.json").exists()
+
+
+@pytest.mark.parametrize("sampler", ["cmaes", "tpe", "gp", "nsga2", "random"])
+def test_every_sampler_runs_from_the_embedded_pid(tmp_path, sampler):
+    """Each sampler of the registry runs a few trials of a pid+notch study, whose
+    first trial is the enqueued reference PID as parameters of the structure."""
+    path = tmp_path / "tiny.toml"
+    path.write_text(
+        f'name = "tiny"\nstorage = "sqlite:///{tmp_path}/tiny.db"\nstructure = "pid+notch"\n'
+        f'sampler = "{sampler}"\nseed = 3\nn_trials = 12\nn_jobs = 1\nenqueue = ["{REFERENCE}"]\n')
+    result = tuner(tmp_path, "run", path)
+    assert result.returncode == 0, result.stderr
+    trials = load(tmp_path).get_trials()
+    assert len(trials) == 12
+    assert all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials)
+    first = trials[0]
+    assert first.user_attrs["source"].startswith("enqueued") and first.user_attrs["feasible"]
+    assert first.params["Kp"] == 22.9 and first.params["notch1_zeta_zero"] == first.params["notch1_zeta_pole"]
+    assert first.user_attrs["V_C2"] == pytest.approx(104.81535365, abs=1e-6)
+    stopped = [t for t in trials if t.state == TrialState.PRUNED]
+    # Early stopping is CMA-ES's default only, and a stopped trial says why.
+    assert all(t.user_attrs["stopped"].startswith("stopped after") for t in stopped)
+    if sampler != "cmaes":
+        assert not stopped

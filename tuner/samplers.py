@@ -14,14 +14,17 @@ small spaces and multi-objective studies, GP for short expensive studies
 
 from __future__ import annotations
 
-import copy
+import logging
+import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import cmaes
+import numpy as np
 import optuna
-from optuna.trial import FrozenTrial, TrialState
+from optuna.trial import TrialState
 
 __all__ = ["SamplerKind", "SAMPLERS", "make_sampler", "sampler_help"]
 
@@ -46,8 +49,8 @@ class SamplerKind:
         stopping is on by default only for these (TPE, measured, learns
         nothing from stopped trials and stalls).
     factory : callable
-        ``factory(seed, x0, sigma0) -> BaseSampler``; ``x0`` is the warm
-        start (parameter name -> value) or None.
+        ``factory(distributions, seed, x0, sigma0) -> BaseSampler``;
+        ``x0`` is the warm start (parameter name -> value) or None.
     """
 
     name: str
@@ -55,43 +58,123 @@ class SamplerKind:
     penalized: bool
     multi_objective: bool
     learns_from_pruned: bool
-    factory: Callable[[int | None, dict[str, Any] | None, float | None], optuna.samplers.BaseSampler]
+    factory: Callable[[dict, int | None, dict[str, Any] | None, float | None],
+                      optuna.samplers.BaseSampler]
 
 
-class _CmaEsSampler(optuna.samplers.CmaEsSampler):
-    """Optuna's CMA-ES, reading trials stopped early without deep copies.
+class WarmStartCmaEs(optuna.samplers.BaseSampler):
+    """CMA-ES (the ``cmaes`` package) from a warm start, restarted at the best.
 
-    With ``consider_pruned_trials`` Optuna deep-copies every pruned trial at
-    every sample, to give the copy its last intermediate value: quadratic in
-    the number of trials (measured: 80 % of the run time after 250 trials of
-    ``c2_best``). A shallow copy with its own value is enough, since
-    sampling only reads trials.
+    Each parameter is searched on [0, 1] over its range (log ranges on a log
+    scale). The search starts at ``x0`` (the best stored trial or the
+    enqueued controller) with step ``sigma0``. A trial stopped early counts
+    with its lower bound (above the incumbent, so it ranks as it should).
+    When a generation's spread has collapsed or ``patience`` generations
+    pass without a better value, CMA-ES restarts at the best point seen,
+    with ``sigma0`` again: the best designs sit on the feasible set's
+    boundary, where CMA-ES converges to a point of it and stalls (measured
+    on ``c2_best``: converged after 3 of 10 minutes, the rest wasted).
+
+    Why not Optuna's ``CmaEsSampler``: it re-reads, and with pruned trials
+    deep-copies, every trial at every sample and stores its state in the
+    storage: its cost per trial grew past the evaluation's (80 % of the run
+    time after 250 trials), and its restarts begin again at ``x0``. This
+    sampler keeps its state in memory; a new run starts afresh at the best
+    stored trial.
     """
 
-    def _get_trials(self, study: optuna.Study) -> list[FrozenTrial]:
-        trials = []
-        for t in study._get_trials(deepcopy=False, use_cache=True):
-            if t.state == TrialState.COMPLETE:
-                trials.append(t)
-            elif t.state == TrialState.PRUNED and t.intermediate_values:
-                _, value = max(t.intermediate_values.items())
-                if value is not None:
-                    ranked = copy.copy(t)
-                    ranked.value = value  # a new list in the copy; t keeps its own
-                    trials.append(ranked)
-        return trials
+    def __init__(self, distributions: dict[str, optuna.distributions.BaseDistribution],
+                 x0: dict[str, float] | None, sigma0: float, seed: int | None = None,
+                 patience: int = 15):
+        self._names = [n for n, d in distributions.items()
+                       if isinstance(d, optuna.distributions.FloatDistribution)]
+        self._distributions = distributions
+        self._sigma0 = sigma0
+        self._patience = patience
+        self._rng = np.random.default_rng(seed)
+        self._independent = optuna.samplers.RandomSampler(seed=seed)
+        mean = (self._to_unit(x0) if x0 is not None and all(n in x0 for n in self._names)
+                else np.full(len(self._names), 0.5))
+        self._best: tuple[float, np.ndarray] = (math.inf, mean)
+        self.restarts = 0
+        self._start(mean)
+
+    # --- the unit cube ---
+    def _to_unit(self, params: dict[str, float]) -> np.ndarray:
+        x = []
+        for name in self._names:
+            d = self._distributions[name]
+            low, high, value = d.low, d.high, params[name]
+            if d.log:
+                low, high, value = math.log(low), math.log(high), math.log(value)
+            x.append((value - low) / (high - low))
+        return np.clip(np.array(x), 0.0, 1.0)
+
+    def _from_unit(self, x: np.ndarray) -> dict[str, float]:
+        params = {}
+        for name, u in zip(self._names, np.clip(x, 0.0, 1.0)):
+            d = self._distributions[name]
+            if d.log:
+                value = math.exp(math.log(d.low) + u * (math.log(d.high) - math.log(d.low)))
+            else:
+                value = d.low + u * (d.high - d.low)
+            params[name] = min(max(value, d.low), d.high)
+        return params
+
+    def _start(self, mean: np.ndarray) -> None:
+        bounds = np.tile([0.0, 1.0], (len(self._names), 1))
+        self._cma = cmaes.CMA(mean=mean, sigma=self._sigma0, bounds=bounds,
+                              seed=int(self._rng.integers(1, 2**31 - 2)))
+        self._told: list[tuple[np.ndarray, float]] = []
+        self._stalled = 0
+        self._generation_best = self._best[0]
+
+    # --- Optuna's sampler interface ---
+    def infer_relative_search_space(self, study, trial):
+        return {n: self._distributions[n] for n in self._names}
+
+    def sample_relative(self, study, trial, search_space):
+        if not search_space:
+            return {}
+        return self._from_unit(self._cma.ask())
+
+    def sample_independent(self, study, trial, param_name, param_distribution):
+        return self._independent.sample_independent(study, trial, param_name, param_distribution)
+
+    def after_trial(self, study, trial, state, values):
+        if state == TrialState.COMPLETE:
+            value = values[0]
+        elif state == TrialState.PRUNED and trial.intermediate_values:
+            value = trial.intermediate_values[max(trial.intermediate_values)]
+        else:
+            return  # failed: its sample is lost, the next one replaces it
+        if not all(n in trial.params for n in self._names) or not math.isfinite(value):
+            return
+        # The trial's own parameters, so that enqueued trials count as they ran.
+        x = self._to_unit(trial.params)
+        if value < self._best[0]:
+            self._best = (value, x)
+        self._told.append((x, value))
+        if len(self._told) < self._cma.population_size:
+            return
+        self._cma.tell(self._told)
+        self._told = []
+        improved = self._best[0] < self._generation_best - 1e-9 * abs(self._generation_best)
+        self._stalled = 0 if improved else self._stalled + 1
+        self._generation_best = self._best[0]
+        if self._cma.should_stop() or self._stalled >= self._patience:
+            self.restarts += 1
+            logging.getLogger("tuner.run").info(
+                "cmaes: restart %d at the best point (value %.4f) after %d generations "
+                "without improvement", self.restarts, self._best[0], self._stalled)
+            self._start(self._best[1])
 
 
-def _cmaes(seed, x0, sigma0):
-    with warnings.catch_warnings():
-        # consider_pruned_trials is flagged experimental: it lets CMA-ES rank
-        # the trials stopped early by their lower bound.
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        return _CmaEsSampler(x0=x0, sigma0=sigma0, seed=seed, consider_pruned_trials=True,
-                             warn_independent_sampling=False)
+def _cmaes(distributions, seed, x0, sigma0):
+    return WarmStartCmaEs(distributions, x0, sigma0, seed)
 
 
-def _gp(seed, x0, sigma0):
+def _gp(distributions, seed, x0, sigma0):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return optuna.samplers.GPSampler(seed=seed, warn_independent_sampling=False)
@@ -99,17 +182,17 @@ def _gp(seed, x0, sigma0):
 
 SAMPLERS: dict[str, SamplerKind] = {kind.name: kind for kind in (
     SamplerKind("cmaes", "CMA-ES, warm-started at the best stored or enqueued trial, "
-                         "step sigma0 a fraction of each range", True, False, True, _cmaes),
+                         "step sigma0 a fraction of each range, restarted at the best when it stalls", True, False, True, _cmaes),
     SamplerKind("tpe", "multivariate TPE with the constant liar", False, True, False,
-                lambda seed, x0, sigma0: optuna.samplers.TPESampler(
+                lambda distributions, seed, x0, sigma0: optuna.samplers.TPESampler(
                     seed=seed, multivariate=True, constant_liar=True,
                     warn_independent_sampling=False)),
     SamplerKind("gp", "Gaussian-process Bayesian optimization, slow past ~1000 trials",
                 False, True, False, _gp),
     SamplerKind("nsga2", "NSGA-II, for Pareto studies", False, True, False,
-                lambda seed, x0, sigma0: optuna.samplers.NSGAIISampler(seed=seed)),
+                lambda distributions, seed, x0, sigma0: optuna.samplers.NSGAIISampler(seed=seed)),
     SamplerKind("random", "uniform random search, a baseline", False, True, False,
-                lambda seed, x0, sigma0: optuna.samplers.RandomSampler(seed=seed)),
+                lambda distributions, seed, x0, sigma0: optuna.samplers.RandomSampler(seed=seed)),
 )}
 
 
@@ -118,7 +201,9 @@ def sampler_help() -> str:
     return "; ".join(f"{k.name}: {k.description}" for k in SAMPLERS.values())
 
 
-def make_sampler(name: str, seed: int | None = None, x0: dict[str, Any] | None = None,
-                 sigma0: float | None = None) -> optuna.samplers.BaseSampler:
-    """The sampler called ``name`` (see :data:`SAMPLERS`)."""
-    return SAMPLERS[name].factory(seed, x0, sigma0)
+def make_sampler(name: str, distributions: dict[str, optuna.distributions.BaseDistribution],
+                 seed: int | None = None, x0: dict[str, Any] | None = None,
+                 sigma0: float = 0.04) -> optuna.samplers.BaseSampler:
+    """The sampler called ``name`` (see :data:`SAMPLERS`) for a search over
+    ``distributions``, warm-started at ``x0`` where it takes a start."""
+    return SAMPLERS[name].factory(distributions, seed, x0, sigma0)

@@ -208,8 +208,9 @@ class Objective:
             # A few stages cost about 10 % more threads hand-offs than one
             # full evaluation; the first stage alone decides most trials.
             first = self.first[:max(self.evaluator.n_jobs, 4)]
+            cost = (PENALTY_BASE, PENALTY_PER_VIOLATION) if self.penalize else None
             result = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
-                                                        self.incumbent, first)
+                                                        self.incumbent, first, cost)
         else:
             result = self.evaluator.evaluate_role(controller, self.role)
         if isinstance(result, Stopped):
@@ -250,8 +251,8 @@ def warm_start(study: optuna.Study, loaded: LoadedStudy) -> dict[str, float] | N
 def study_sampler(study: optuna.Study, loaded: LoadedStudy) -> optuna.samplers.BaseSampler:
     """The study file's sampler, warm-started where it takes a start."""
     settings = loaded.study
-    return make_sampler(settings.sampler_name, settings.seed, warm_start(study, loaded),
-                        settings.sigma0_value)
+    return make_sampler(settings.sampler_name, loaded.structure.distributions(loaded.space),
+                        settings.seed, warm_start(study, loaded), settings.sigma0_value)
 
 
 # --- Progress ----------------------------------------------------------------------
@@ -270,6 +271,7 @@ class Progress:
                                    "{elapsed}<{remaining}{postfix}" if total else
                                    "{desc}: {n_fmt} trials, {elapsed}{postfix}")
         self.best: list[float] | None = None
+        self.stopped = 0
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
         if trial.state == TrialState.COMPLETE:
@@ -280,13 +282,17 @@ class Progress:
                      trial.number, "/".join(self.names),
                      ", ".join(f"{v:.4f}" for v in trial.values), feasible,
                      trial.user_attrs.get("V"), trial.user_attrs.get("n_violations"), trial.params)
+        elif trial.state == TrialState.PRUNED:
+            self.stopped += 1
+            log.info("trial %d: %s", trial.number, trial.user_attrs.get("stopped", "pruned"))
         else:
             log.info("trial %d: %s", trial.number, trial.state.name.lower())
         self.new += 1
         minutes = (time.monotonic() - self.started) / 60
         best = "none yet" if self.best is None else ", ".join(f"{v:.2f}" for v in self.best)
+        stopped = f", {self.stopped} stopped early" if self.stopped else ""
         self.bar.set_postfix_str(f"best feasible {'/'.join(self.names)}: {best}, "
-                                 f"{self.new / max(minutes, 1e-9):.0f}/min", refresh=False)
+                                 f"{self.new / max(minutes, 1e-9):.0f}/min{stopped}", refresh=False)
         self.bar.update(1)
 
     def close(self) -> None:
@@ -396,14 +402,17 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
     else:
         for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
             log.info("trial %d: left RUNNING by a killed run, marked failed and retried", number)
+    # n_trials counts the trials evaluated to the end or stopped early.
     complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
-    remaining = None if settings.n_trials is None else max(settings.n_trials - complete, 0)
+    stopped = len(study.get_trials(deepcopy=False, states=(TrialState.PRUNED,)))
+    done = f"{complete} complete trials" + (f" and {stopped} stopped early" if stopped else "")
+    remaining = None if settings.n_trials is None else max(settings.n_trials - complete - stopped, 0)
     if remaining == 0:
-        print(f"{study_name}: already has {complete} complete trials (n_trials = "
+        print(f"{study_name}: already has {done} (n_trials = "
               f"{settings.n_trials}); raise n_trials in {loaded.path} to continue")
         return study
     if complete:
-        print(f"{study_name}: continuing with {complete} complete trials")
+        print(f"{study_name}: continuing with {done}")
     progress = Progress(study_name, remaining, names)
     try:
         study.optimize(objective, n_trials=remaining, timeout=settings.timeout,
