@@ -83,6 +83,11 @@ def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller, sl
     return M
 
 
+def spectral_radius_name(slope: str) -> str:
+    """The constraint's name in a :class:`Violation`."""
+    return f"spectral radius < {bm.SPECTRAL_RADIUS_LIMIT:g} (k1_{slope})"
+
+
 def spectral_radius(parameters: tuple[float, ...], controller: Controller, slope: str,
                     gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES) -> float:
     """max |eig| of :func:`closed_loop_matrix` (inf if it has non-finite entries)."""
@@ -116,7 +121,7 @@ def check_run(*, model: str, controller: str, case: str, bounded: bool, max_abs_
                                limit_cycle_um, bm.LIMIT_CYCLE_LIMIT_UM))
     for slope, radius in spectral_radii.items():
         if not radius < bm.SPECTRAL_RADIUS_LIMIT:
-            found.append(violation(f"spectral radius < 1 (k1_{slope})", *where,
+            found.append(violation(spectral_radius_name(slope), *where,
                                    radius, bm.SPECTRAL_RADIUS_LIMIT))
     if bounded and measures is not None:
         if not measures["T_NOISE"] < bm.T_NOISE_LIMIT:

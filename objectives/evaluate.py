@@ -194,7 +194,7 @@ class Evaluator:
 
     def evaluate_role_until(self, controller: Controller, role: str, objective: str,
                             stop_above: float, first: tuple[str, ...] = (),
-                            violation_cost: tuple[float, float] | None = None
+                            violation_cost: Penalty | None = None
                             ) -> Evaluation | Stopped:
         """:meth:`evaluate_role`, stopped as soon as ``objective`` cannot be
         ``<= stop_above``.
@@ -218,11 +218,12 @@ class Evaluator:
             cannot win.
         first : tuple of str
             Model names (``Mnom``, ``M1[3]``, ..) to run first.
-        violation_cost : (base, per_violation) or None
-            For a search that ranks infeasible designs by ``objective + base +
-            per_violation * n_violations``: the bound then includes the
-            violations known so far, the linear stability checks of every run
-            (cheap: eigenvalues, no simulation) done before any simulation.
+        violation_cost : Penalty or None
+            For a search that ranks infeasible designs by ``objective +
+            violation_cost(violations)``: the bound then includes the penalty
+            of the violations known so far, with the linear stability checks
+            of every run (cheap: eigenvalues, no simulation) done before any
+            simulation.
         """
         specs = role_specs(role)
         sets = OBJECTIVE_SETS[objective]
@@ -230,11 +231,16 @@ class Evaluator:
         stages = [[s for s in enters if s.model.name in first],
                   [s for s in enters if s.model.name not in first],
                   [s for s in specs if s not in enters]]
-        unstable = 0
+        unstable: list[constraints.Violation] = []
         if violation_cost is not None:
-            unstable = sum(not constraints.spectral_radius(
-                s.model.parameters, controller, slope, s.gain, s.delay_samples)
-                < bm.SPECTRAL_RADIUS_LIMIT for s in stages[2] for slope in constraints.GEAR_SLOPES)
+            for s in stages[2]:
+                for slope in constraints.GEAR_SLOPES:
+                    radius = constraints.spectral_radius(s.model.parameters, controller, slope,
+                                                         s.gain, s.delay_samples)
+                    if not radius < bm.SPECTRAL_RADIUS_LIMIT:
+                        unstable.append(constraints.violation(
+                            constraints.spectral_radius_name(slope), s.model.name, s.controller,
+                            s.case, radius, bm.SPECTRAL_RADIUS_LIMIT))
         chosen = {role: controller}
         done: list[RunResult] = []
         for stage in stages[:-1]:
@@ -242,9 +248,10 @@ class Evaluator:
                 continue
             done += self._run(stage, chosen)
             bound = lower_bound(done, objective)
-            known = unstable + sum(len(r.violations) for r in done)
+            violations = unstable + [v for r in done for v in r.violations]
+            known = len(violations)
             if violation_cost is not None and known:
-                bound += violation_cost[0] + violation_cost[1] * known
+                bound += violation_cost(violations)
             if bound > stop_above:
                 diverged = [r.spec.model.name for r in done if r.measures is None and r.spec.regular]
                 return Stopped(bound, stop_above, len(done), len(specs), diverged, known)
@@ -270,6 +277,33 @@ def summarize(results: list[RunResult]) -> Evaluation:
     violations = [x for r in results for x in r.violations]
     return Evaluation(v["nom"], v["M1"], v["M2"], total, not violations, violations, table,
                       list(results))
+
+
+@dataclass(frozen=True)
+class Penalty:
+    """What a search adds to the objective of an infeasible design:
+    ``base + per_violation * n + per_excess * sum(|amount| / |limit|)``.
+
+    It grows with every violation added, so the penalty of the violations
+    known during an evaluation is a lower bound of the final one. A
+    violation whose amount is not finite counts ``excess_not_finite``.
+    """
+
+    base: float
+    per_violation: float
+    per_excess: float
+    excess_not_finite: float = 100.0
+
+    def excess(self, violations: list[constraints.Violation]) -> float:
+        """The summed relative excess of ``violations``."""
+        return sum(self.excess_not_finite if v.amount is None else abs(v.amount) / max(abs(v.limit), 1e-12)
+                   for v in violations)
+
+    def __call__(self, violations: list[constraints.Violation]) -> float:
+        if not violations:
+            return 0.0
+        return (self.base + self.per_violation * len(violations)
+                + self.per_excess * self.excess(violations))
 
 
 #: The model sets whose measures enter each V.

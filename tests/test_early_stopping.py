@@ -9,7 +9,7 @@ import pytest
 
 from conftest import ROOT
 from objectives.controller import load
-from objectives.evaluate import Evaluator, Stopped, lower_bound, worst_models
+from objectives.evaluate import Evaluator, Penalty, Stopped, lower_bound, worst_models
 from tuner.spaces import get_structure
 
 
@@ -34,11 +34,12 @@ def penalized(evaluation, objective, cost):
     value = getattr(evaluation, objective)
     if value is None or cost is None or evaluation.feasible:
         return value
-    return value + cost[0] + cost[1] * len(evaluation.violations)
+    return value + cost(evaluation.violations)
 
 
 @pytest.mark.parametrize("role, objective, cost, margin", [
-    ("C2", "V_C2", None, 0.0), ("C1", "V_nom", None, 0.0), ("C2", "V_C2", (50.0, 10.0), 3.0)])
+    ("C2", "V_C2", None, 0.0), ("C1", "V_nom", None, 0.0),
+    ("C2", "V_C2", Penalty(50.0, 10.0, 0.0), 3.0), ("C2", "V_C2", Penalty(2.0, 0.0, 300.0), 3.0)])
 def test_stopping_never_loses_a_better_design(evaluator, role, objective, cost, margin):
     reference = load(ROOT / "studies" / "reference_pid.json")
     full_reference = evaluator.evaluate_role(reference, role)

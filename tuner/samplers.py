@@ -7,9 +7,10 @@ file's allowed names, the CLI help and the error messages derive from
 
 Why these defaults (measured on the shipped studies, see README *Search
 progress*): CMA-ES started at the reference PID, embedded in the structure,
-with a small step finds the basin next to it fastest; TPE is kept for
-small spaces and multi-objective studies, GP for short expensive studies
-(its cost grows with the number of trials), NSGA-II for Pareto studies.
+with a small step and restarts at the best finds the designs next to it
+fastest; TPE is kept for structures that do not contain the PID, GP for
+short studies (its cost per trial grows with the trials), NSGA-II for
+Pareto studies.
 """
 
 from __future__ import annotations
@@ -71,9 +72,11 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
     with its lower bound (above the incumbent, so it ranks as it should).
     When a generation's spread has collapsed or ``patience`` generations
     pass without a better value, CMA-ES restarts at the best point seen,
-    with ``sigma0`` again: the best designs sit on the feasible set's
-    boundary, where CMA-ES converges to a point of it and stalls (measured
-    on ``c2_best``: converged after 3 of 10 minutes, the rest wasted).
+    with ``sigma0`` again and its population times ``population_growth``
+    (IPOP): the best designs sit on the feasible set's boundary, where
+    CMA-ES converges to a point of it and stalls (measured on ``c2_best``:
+    converged after 3 of 10 minutes, the rest wasted; restarts with the same
+    population came back to the same point).
 
     Why not Optuna's ``CmaEsSampler``: it re-reads, and with pruned trials
     deep-copies, every trial at every sample and stores its state in the
@@ -85,12 +88,15 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
 
     def __init__(self, distributions: dict[str, optuna.distributions.BaseDistribution],
                  x0: dict[str, float] | None, sigma0: float, seed: int | None = None,
-                 patience: int = 15):
+                 patience: int = 15, population_growth: float = 2.0, max_population: int = 200):
         self._names = [n for n, d in distributions.items()
                        if isinstance(d, optuna.distributions.FloatDistribution)]
         self._distributions = distributions
         self._sigma0 = sigma0
         self._patience = patience
+        self._growth = population_growth
+        self._max_population = max_population
+        self._population: int | None = None  # cmaes' default, 4 + 3 ln(n), at first
         self._rng = np.random.default_rng(seed)
         self._independent = optuna.samplers.RandomSampler(seed=seed)
         mean = (self._to_unit(x0) if x0 is not None and all(n in x0 for n in self._names)
@@ -124,7 +130,9 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
     def _start(self, mean: np.ndarray) -> None:
         bounds = np.tile([0.0, 1.0], (len(self._names), 1))
         self._cma = cmaes.CMA(mean=mean, sigma=self._sigma0, bounds=bounds,
-                              seed=int(self._rng.integers(1, 2**31 - 2)))
+                              seed=int(self._rng.integers(1, 2**31 - 2)),
+                              population_size=self._population)
+        self._population = self._cma.population_size
         self._told: list[tuple[np.ndarray, float]] = []
         self._stalled = 0
         self._generation_best = self._best[0]
@@ -152,7 +160,8 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
             return
         # The trial's own parameters, so that enqueued trials count as they ran.
         x = self._to_unit(trial.params)
-        if value < self._best[0]:
+        # Restarts go to the best feasible point (the tuner's "feasible" attribute).
+        if value < self._best[0] and trial.user_attrs.get("feasible", state == TrialState.COMPLETE):
             self._best = (value, x)
         self._told.append((x, value))
         if len(self._told) < self._cma.population_size:
@@ -163,10 +172,13 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         self._stalled = 0 if improved else self._stalled + 1
         self._generation_best = self._best[0]
         if self._cma.should_stop() or self._stalled >= self._patience:
+            # IPOP: each restart samples more widely around the best.
             self.restarts += 1
+            self._population = min(int(self._population * self._growth), self._max_population)
             logging.getLogger("tuner.run").info(
                 "cmaes: restart %d at the best point (value %.4f) after %d generations "
-                "without improvement", self.restarts, self._best[0], self._stalled)
+                "without improvement, population %d", self.restarts, self._best[0],
+                self._stalled, self._population)
             self._start(self._best[1])
 
 
@@ -185,8 +197,7 @@ SAMPLERS: dict[str, SamplerKind] = {kind.name: kind for kind in (
                          "step sigma0 a fraction of each range, restarted at the best when it stalls", True, False, True, _cmaes),
     SamplerKind("tpe", "multivariate TPE with the constant liar", False, True, False,
                 lambda distributions, seed, x0, sigma0: optuna.samplers.TPESampler(
-                    seed=seed, multivariate=True, constant_liar=True,
-                    warn_independent_sampling=False)),
+                    seed=seed, multivariate=True, constant_liar=True)),
     SamplerKind("gp", "Gaussian-process Bayesian optimization, slow past ~1000 trials",
                 False, True, False, _gp),
     SamplerKind("nsga2", "NSGA-II, for Pareto studies", False, True, False,

@@ -32,7 +32,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 from objectives import benchmark as bm
 from objectives.controller import Controller
-from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Stopped, worst_models
+from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Stopped, worst_models
 from tuner.export import best_trial
 from tuner.samplers import SAMPLERS, make_sampler
 from tuner.spaces import suggest
@@ -42,12 +42,9 @@ log = logging.getLogger("tuner.run")
 
 #: Objective value standing in for a V that does not exist (a diverged run).
 DIVERGED_VALUE = 1e4
-#: Constraint value per violation whose amount is not finite.
-DIVERGED_EXCESS = 100.0
 #: What a sampler without constraints (CMA-ES) sees for an infeasible design:
-#: V + base + per violation, so the ranking still prefers the nearly feasible.
-PENALTY_BASE = 50.0
-PENALTY_PER_VIOLATION = 10.0
+#: V + this penalty of its violations, so the ranking prefers the nearly feasible.
+PENALTY = Penalty(base=50.0, per_violation=10.0, per_excess=0.0)
 _CONSTRAINT_ATTR = "violation"  # Optuna constraint key and user attribute
 _SQLITE_TIMEOUT_S = 60
 
@@ -140,10 +137,7 @@ def constraint_value(evaluation: Evaluation) -> float:
     """<= 0 when feasible; else the summed relative excess of the violations."""
     if evaluation.feasible:
         return 0.0
-    excess = 0.0
-    for v in evaluation.violations:
-        excess += DIVERGED_EXCESS if v.amount is None else abs(v.amount) / max(abs(v.limit), 1e-12)
-    return max(excess, 1e-9)
+    return max(PENALTY.excess(evaluation.violations), 1e-9)
 
 
 def trial_attributes(evaluation: Evaluation, controller: Controller, role: str) -> dict[str, Any]:
@@ -197,7 +191,7 @@ class Objective:
             value = objective_value(evaluation, name)
             value = DIVERGED_VALUE if value is None or not math.isfinite(value) else value
             if self.penalize and not evaluation.feasible and value < DIVERGED_VALUE:
-                value += PENALTY_BASE + PENALTY_PER_VIOLATION * len(evaluation.violations)
+                value += PENALTY(evaluation.violations)
             values.append(value)
         return values, attrs
 
@@ -208,7 +202,7 @@ class Objective:
             # A few stages cost about 10 % more threads hand-offs than one
             # full evaluation; the first stage alone decides most trials.
             first = self.first[:max(self.evaluator.n_jobs, 4)]
-            cost = (PENALTY_BASE, PENALTY_PER_VIOLATION) if self.penalize else None
+            cost = PENALTY if self.penalize else None
             result = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
                                                         self.incumbent, first, cost)
         else:

@@ -1,0 +1,62 @@
+"""The sampler registry and the warm-started CMA-ES, on cheap functions."""
+
+import math
+
+import optuna
+import pytest
+
+from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler, sampler_help
+
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+DISTRIBUTIONS = {"a": optuna.distributions.FloatDistribution(0.1, 100.0, log=True),
+                 "b": optuna.distributions.FloatDistribution(-1.0, 1.0)}
+
+
+def bowl(trial):
+    a = trial.suggest_float("a", 0.1, 100.0, log=True)
+    b = trial.suggest_float("b", -1.0, 1.0)
+    return (math.log(a) - math.log(3.0)) ** 2 + (b - 0.2) ** 2
+
+
+def test_registry_names_the_samplers():
+    assert set(SAMPLERS) == {"cmaes", "tpe", "gp", "nsga2", "random"}
+    assert all(name in sampler_help() for name in SAMPLERS)
+    for name in SAMPLERS:
+        assert isinstance(make_sampler(name, DISTRIBUTIONS, seed=1), optuna.samplers.BaseSampler)
+
+
+def test_cmaes_starts_at_x0_and_converges():
+    sampler = WarmStartCmaEs(DISTRIBUTIONS, {"a": 2.0, "b": 0.0}, sigma0=0.05, seed=1)
+    study = optuna.create_study(sampler=sampler)
+    study.optimize(bowl, n_trials=1)
+    first = study.trials[0].params
+    # The first sample lies near x0: a step of 0.05 of the (log) ranges.
+    assert abs(math.log(first["a"] / 2.0)) < 0.05 * math.log(1000) * 4 and abs(first["b"]) < 0.4
+    study.optimize(bowl, n_trials=300)
+    assert study.best_value < 1e-4
+    assert study.best_params["a"] == pytest.approx(3.0, rel=0.02)
+
+
+def test_cmaes_counts_pruned_trials_by_their_bound_and_restarts_when_stalled():
+    sampler = WarmStartCmaEs(DISTRIBUTIONS, {"a": 2.0, "b": 0.0}, sigma0=0.05, seed=2, patience=3)
+    study = optuna.create_study(sampler=sampler)
+
+    def flat_after_first(trial):
+        trial.suggest_float("a", 0.1, 100.0, log=True)
+        trial.suggest_float("b", -1.0, 1.0)
+        if trial.number > 0:  # nothing ever beats the first: CMA-ES stalls
+            trial.report(5.0, step=1)
+            raise optuna.TrialPruned()
+        return 1.0
+
+    study.optimize(flat_after_first, n_trials=60)
+    assert sampler.restarts >= 1
+    assert len(study.get_trials(states=(optuna.trial.TrialState.PRUNED,))) == 59
+
+
+def test_cmaes_without_x0_starts_in_the_middle():
+    sampler = WarmStartCmaEs(DISTRIBUTIONS, None, sigma0=0.01, seed=3)
+    study = optuna.create_study(sampler=sampler)
+    study.optimize(bowl, n_trials=1)
+    assert study.trials[0].params["a"] == pytest.approx(math.sqrt(0.1 * 100.0), rel=0.2)
