@@ -245,9 +245,10 @@ def test_ctrl_c_stops_after_the_current_trial(tmp_path):
     assert states.get("RUNNING", 0) == 0 and states.get("FAIL", 0) == 0 and states["COMPLETE"] >= 3
 
 
-@pytest.mark.parametrize("name", ["c1_pid", "c2_leadlag", "c2_order5", "pareto_pid"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "studies").glob("*.toml")))
 def test_shipped_studies_run(tmp_path, name):
-    """Each shipped study, cut to three trials, runs and exports."""
+    """Each shipped study, cut to three trials, runs and exports; its first
+    trial is the reference PID, feasible."""
     import tomllib
 
     settings = tomllib.loads((ROOT / "studies" / f"{name}.toml").read_text())
@@ -260,15 +261,31 @@ def test_shipped_studies_run(tmp_path, name):
     study_file.write_text("\n".join(lines) + "\n")
     ran = tuner(tmp_path, "run", study_file)
     assert ran.returncode == 0, ran.stderr
-    assert "3 complete trials" in ran.stdout
+    roles = [f"{name}.c1", f"{name}.c2"] if settings.get("target") == "both" else [name]
+    for role in roles:
+        trials = load(tmp_path, role, database=name).get_trials()
+        # n_trials counts trials completed and stopped early.
+        assert len(trials) == 3
+        assert all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials)
+        assert trials[0].user_attrs["source"].startswith("enqueued") and trials[0].user_attrs["feasible"]
     assert tuner(tmp_path, "export", study_file).returncode == 0
-    assert (tmp_path / "results" / name / "best_controller.json").exists()
+    assert any((tmp_path / "results" / name).glob("best_controller*.json"))
 
 
 @pytest.mark.parametrize("sampler", ["cmaes", "tpe", "gp", "nsga2", "random"])
 def test_every_sampler_runs_from_the_embedded_pid(tmp_path, sampler):
     """Each sampler of the registry runs a few trials of a pid+notch study, whose
     first trial is the enqueued reference PID as parameters of the structure."""
+    from tuner.samplers import SAMPLERS
+
+    if SAMPLERS[sampler].missing():
+        # Without its package the study file is refused in one line instead.
+        path = tmp_path / "tiny.toml"
+        path.write_text(f'name = "tiny"\nsampler = "{sampler}"\nn_trials = 3\n')
+        refused = tuner(tmp_path, "run", path)
+        assert refused.returncode == 2 and "Traceback" not in refused.stderr
+        assert f"sampler {sampler} needs the package {SAMPLERS[sampler].missing()}" in refused.stderr
+        pytest.skip(f"{SAMPLERS[sampler].missing()} is not installed (pip install '.[{sampler}]')")
     path = tmp_path / "tiny.toml"
     path.write_text(
         f'name = "tiny"\nstorage = "sqlite:///{tmp_path}/tiny.db"\nstructure = "pid+notch"\n'

@@ -15,6 +15,7 @@ Pareto studies.
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
 import warnings
@@ -61,6 +62,13 @@ class SamplerKind:
     learns_from_pruned: bool
     factory: Callable[[dict, int | None, dict[str, Any] | None, float | None],
                       optuna.samplers.BaseSampler]
+    requires: str | None = None    # a module it needs beyond the core packages
+
+    def missing(self) -> str | None:
+        """The module it needs and cannot import, or None."""
+        if self.requires is None or importlib.util.find_spec(self.requires) is not None:
+            return None
+        return self.requires
 
 
 class WarmStartCmaEs(optuna.samplers.BaseSampler):
@@ -137,31 +145,19 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         self._stalled = 0
         self._generation_best = self._best[0]
 
-    # --- Optuna's sampler interface ---
-    def infer_relative_search_space(self, study, trial):
-        return {n: self._distributions[n] for n in self._names}
-
-    def sample_relative(self, study, trial, search_space):
-        if not search_space:
-            return {}
+    # --- ask and tell, for a loop without Optuna trials ---
+    def ask(self) -> dict[str, float]:
+        """The next point to evaluate (for a loop that runs without Optuna trials)."""
         return self._from_unit(self._cma.ask())
 
-    def sample_independent(self, study, trial, param_name, param_distribution):
-        return self._independent.sample_independent(study, trial, param_name, param_distribution)
-
-    def after_trial(self, study, trial, state, values):
-        if state == TrialState.COMPLETE:
-            value = values[0]
-        elif state == TrialState.PRUNED and trial.intermediate_values:
-            value = trial.intermediate_values[max(trial.intermediate_values)]
-        else:
-            return  # failed: its sample is lost, the next one replaces it
-        if not all(n in trial.params for n in self._names) or not math.isfinite(value):
+    def tell(self, params: dict[str, float], value: float, feasible: bool) -> None:
+        """The ranking value of an evaluated point: its objective, the penalized
+        one if infeasible, or the lower bound of a trial stopped early."""
+        if not all(n in params for n in self._names) or not math.isfinite(value):
             return
-        # The trial's own parameters, so that enqueued trials count as they ran.
-        x = self._to_unit(trial.params)
-        # Restarts go to the best feasible point (the tuner's "feasible" attribute).
-        if value < self._best[0] and trial.user_attrs.get("feasible", state == TrialState.COMPLETE):
+        # The point as it ran, so that enqueued trials count too.
+        x = self._to_unit(params)
+        if value < self._best[0] and feasible:  # restarts go to the best feasible point
             self._best = (value, x)
         self._told.append((x, value))
         if len(self._told) < self._cma.population_size:
@@ -181,6 +177,26 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
                 self._stalled, self._population)
             self._start(self._best[1])
 
+    # --- Optuna's sampler interface ---
+    def infer_relative_search_space(self, study, trial):
+        return {n: self._distributions[n] for n in self._names}
+
+    def sample_relative(self, study, trial, search_space):
+        return self.ask() if search_space else {}
+
+    def sample_independent(self, study, trial, param_name, param_distribution):
+        return self._independent.sample_independent(study, trial, param_name, param_distribution)
+
+    def after_trial(self, study, trial, state, values):
+        if state == TrialState.COMPLETE:
+            value = values[0]
+        elif state == TrialState.PRUNED and trial.intermediate_values:
+            value = trial.intermediate_values[max(trial.intermediate_values)]
+        else:
+            return  # failed: its sample is lost, the next one replaces it
+        # The tuner's "feasible" attribute where it is set.
+        self.tell(trial.params, value, trial.user_attrs.get("feasible", state == TrialState.COMPLETE))
+
 
 def _cmaes(distributions, seed, x0, sigma0):
     return WarmStartCmaEs(distributions, x0, sigma0, seed)
@@ -198,8 +214,9 @@ SAMPLERS: dict[str, SamplerKind] = {kind.name: kind for kind in (
     SamplerKind("tpe", "multivariate TPE with the constant liar", False, True, False,
                 lambda distributions, seed, x0, sigma0: optuna.samplers.TPESampler(
                     seed=seed, multivariate=True, constant_liar=True)),
-    SamplerKind("gp", "Gaussian-process Bayesian optimization, slow past ~1000 trials",
-                False, True, False, _gp),
+    SamplerKind("gp", "Gaussian-process Bayesian optimization, slow past ~1000 trials, "
+                      "needs PyTorch (pip install '.[gp]')",
+                False, True, False, _gp, requires="torch"),
     SamplerKind("nsga2", "NSGA-II, for Pareto studies", False, True, False,
                 lambda distributions, seed, x0, sigma0: optuna.samplers.NSGAIISampler(seed=seed)),
     SamplerKind("random", "uniform random search, a baseline", False, True, False,

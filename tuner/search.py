@@ -34,7 +34,7 @@ from objectives import benchmark as bm
 from objectives.controller import Controller
 from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Stopped, worst_models
 from tuner.export import best_trial
-from tuner.samplers import SAMPLERS, make_sampler
+from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
 from tuner.spaces import suggest
 from tuner.study import LoadedStudy, Study, StudyFileError, sqlite_path
 
@@ -195,8 +195,9 @@ class Objective:
             values.append(value)
         return values, attrs
 
-    def __call__(self, trial: optuna.Trial) -> list[float] | float:
-        params = suggest(trial, self.distributions)
+    def result(self, params: dict[str, float]) -> tuple[list[float] | None, dict, Stopped | None]:
+        """Evaluate one sample: ``(values, attrs, None)``, or ``(None, attrs,
+        stopped)`` when early stopping proved it cannot beat the incumbent."""
         controller = self.loaded.structure.controller(params, self.loaded.space)
         if self.early_stopping and self.incumbent is not None:
             # A few stages cost about 10 % more threads hand-offs than one
@@ -208,21 +209,93 @@ class Objective:
         else:
             result = self.evaluator.evaluate_role(controller, self.role)
         if isinstance(result, Stopped):
-            # Few writes: a stopped trial costs less than Optuna's commits of many
-            # attributes. Its controller follows from its parameters.
-            trial.set_user_attr("stopped", result.reason)
-            trial.report(min(result.lower_bound, DIVERGED_VALUE), step=result.runs_done)
-            raise optuna.TrialPruned(result.reason)
+            # Its controller follows from its parameters; few attributes, few writes.
+            return None, {"stopped": result.reason}, result
         values, attrs = self._values(result, controller)
+        if result.feasible and (self.incumbent is None or values[0] < self.incumbent):
+            self.incumbent = values[0]
+            self.first = tuple(attrs.get("worst_models", ()))
+        return values, attrs, None
+
+    def __call__(self, trial: optuna.Trial) -> list[float] | float:
+        values, attrs, stopped = self.result(suggest(trial, self.distributions))
+        if stopped is not None:
+            trial.set_user_attr("stopped", stopped.reason)
+            trial.report(min(stopped.lower_bound, DIVERGED_VALUE), step=stopped.runs_done)
+            raise optuna.TrialPruned(stopped.reason)
         for key, value in attrs.items():
             trial.set_user_attr(key, value)
         if not self.penalize:  # feasible when <= 0; TPE and NSGA-II prefer feasible trials
             trial.set_constraint(_CONSTRAINT_ATTR, attrs[_CONSTRAINT_ATTR])
         trial.set_user_attr("source", trial.user_attrs.get("source", "sampled"))
-        if result.feasible and (self.incumbent is None or values[0] < self.incumbent):
-            self.incumbent = values[0]
-            self.first = tuple(attrs.get("worst_models", ()))
         return values[0] if len(values) == 1 else values
+
+    def finished_trial(self, params: dict[str, float]) -> FrozenTrial:
+        """Evaluate one sample into a finished trial, for :func:`optimize_in_memory`."""
+        started = datetime.datetime.now()
+        values, attrs, stopped = self.result(params)
+        common = {"params": params, "distributions": self.distributions}
+        if stopped is not None:
+            trial = optuna.trial.create_trial(
+                state=TrialState.PRUNED, user_attrs=attrs,
+                intermediate_values={stopped.runs_done: min(stopped.lower_bound, DIVERGED_VALUE)},
+                **common)
+        else:
+            attrs["source"] = "sampled"
+            constraints = None if self.penalize else {_CONSTRAINT_ATTR: attrs[_CONSTRAINT_ATTR]}
+            trial = optuna.trial.create_trial(values=values, user_attrs=attrs,
+                                              constraints=constraints, **common)
+        trial.datetime_start, trial.datetime_complete = started, datetime.datetime.now()
+        return trial
+
+
+def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaEs,
+                 number: int) -> FrozenTrial:
+    """Store a finished trial (one write) and tell the sampler.
+
+    Returns the trial with ``number`` (the count of trials before it, for the
+    progress line and log; re-reading the stored trials costs a quarter of
+    the write).
+    """
+    study.add_trial(trial)
+    if trial.state == TrialState.COMPLETE:
+        sampler.tell(trial.params, trial.values[0], bool(trial.user_attrs.get("feasible")))
+    else:
+        sampler.tell(trial.params, trial.intermediate_values[max(trial.intermediate_values)], False)
+    trial.number = number
+    return trial
+
+
+def optimize_in_memory(study: optuna.Study, objective: Objective, sampler: WarmStartCmaEs,
+                       n_trials: int | None, timeout: float | None, callbacks: list) -> None:
+    """The CMA-ES loop: sample in memory, store each finished trial in one write.
+
+    Optuna's ``optimize`` writes a trial's parameters, attributes and states
+    one commit each (about 20 for a trial, measured at 45 ms on SQLite, more
+    than a trial stopped early takes to evaluate). Here a trial reaches the
+    storage once it is finished, in one transaction (``Study.add_trial``):
+    no RUNNING trials, so nothing to recover after a kill, which loses only
+    the trial in flight. Stops at ``n_trials``, ``timeout`` or ``study.stop()``
+    (a callback's), like ``optimize``.
+    """
+    deadline = None if timeout is None else time.monotonic() + timeout
+    stop = {"requested": False}
+    original_stop = study.stop
+    study.stop = lambda: stop.update(requested=True)  # callbacks stop the loop as in optimize
+    try:
+        done = 0
+        number = len(study.get_trials(deepcopy=False))
+        while not stop["requested"] and (n_trials is None or done < n_trials):
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            params = sampler.ask()
+            stored = add_finished(study, objective.finished_trial(params), sampler, number)
+            done += 1
+            number += 1
+            for callback in callbacks:
+                callback(study, stored)
+    finally:
+        study.stop = original_stop
 
 
 # --- Samplers ----------------------------------------------------------------------
@@ -339,6 +412,11 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective) -> 
     for entry, controller in loaded.enqueued:
         source = f"enqueued: {entry}"
         params = loaded.structure.params_of(controller, loaded.space)
+        if params is not None and isinstance(study.sampler, WarmStartCmaEs):
+            trial = objective.finished_trial(params)
+            trial.user_attrs["source"] = source
+            add_finished(study, trial, study.sampler, len(study.get_trials(deepcopy=False)))
+            continue
         if params is not None:
             study.enqueue_trial(params, user_attrs={"source": source}, skip_if_exists=True)
             continue
@@ -409,8 +487,12 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
         print(f"{study_name}: continuing with {done}")
     progress = Progress(study_name, remaining, names)
     try:
-        study.optimize(objective, n_trials=remaining, timeout=settings.timeout,
-                       callbacks=[progress, stopper.callback], gc_after_trial=False)
+        if isinstance(study.sampler, WarmStartCmaEs) and len(names) == 1:
+            optimize_in_memory(study, objective, study.sampler, remaining, settings.timeout,
+                               callbacks=[progress, stopper.callback])
+        else:
+            study.optimize(objective, n_trials=remaining, timeout=settings.timeout,
+                           callbacks=[progress, stopper.callback], gc_after_trial=False)
     finally:
         progress.close()
     return study

@@ -80,6 +80,10 @@ class Study(BaseModel):
     def _known_sampler(cls, value: str | None) -> str | None:
         if value is not None and value not in SAMPLERS:
             raise ValueError(f"unknown sampler {value!r} (use {sampler_help()})")
+        if value is not None and SAMPLERS[value].missing():
+            raise ValueError(f"sampler {value} needs the package {SAMPLERS[value].missing()}, "
+                             f"which is not installed (pip install '.[{value}]', or use another "
+                             "sampler)")
         return value
 
     @model_validator(mode="after")
