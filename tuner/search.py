@@ -486,6 +486,9 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
     if complete:
         print(f"{study_name}: continuing with {done}")
     progress = Progress(study_name, remaining, names)
+    stored_best = best_trial(study)
+    if stored_best is not None:  # the enqueued start or an earlier run's best
+        progress.best = list(stored_best.values)
     try:
         if isinstance(study.sampler, WarmStartCmaEs) and len(names) == 1:
             optimize_in_memory(study, objective, study.sampler, remaining, settings.timeout,
