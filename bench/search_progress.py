@@ -155,7 +155,7 @@ def run_all(searches: list[Search], parallel: int) -> None:
         while waiting and len(running) < parallel:
             search = waiting.pop(0)
             handle = search.log.open("w")
-            print(f"  running {search.name} (log {search.log.name})", flush=True)
+            print(f"  running {search.label or search.name} (log {search.log.name})", flush=True)
             # In the search's folder, so its results/<name>/run.log lands there,
             # not in the project's results/ (every path in the copy is absolute).
             process = subprocess.Popen(search.command, cwd=search.log.parent, stdin=subprocess.DEVNULL,
