@@ -122,9 +122,17 @@ def _set_specs() -> list[RunSpec]:
             for set_name in ("M1", "M2") for m in model_sets()[set_name]]
 
 
+def spectral_radii(spec: RunSpec, controller: Controller) -> dict[str, float]:
+    """The closed loop's spectral radius at each gear slope, for one run."""
+    return {slope: constraints.spectral_radius(spec.model.parameters, controller, slope,
+                                               spec.gain, spec.delay_samples)
+            for slope in constraints.GEAR_SLOPES}
+
+
 def run_one(spec: RunSpec, controller: Controller, compiled: bool = True,
-            method: str = "exact") -> RunResult:
-    """Simulate one run and check its constraints."""
+            method: str = "exact", radii: dict[str, float] | None = None) -> RunResult:
+    """Simulate one run and check its constraints (``radii``: its
+    :func:`spectral_radii`, if already computed)."""
     parameters = spec.model.parameter_vector
     response = simulate(parameters, controller, spec.gain, spec.delay_samples, compiled=compiled,
                         method=method)
@@ -134,9 +142,8 @@ def run_one(spec: RunSpec, controller: Controller, compiled: bool = True,
         if not math.isfinite(max_abs_z):
             max_abs_z = math.inf
         cycle = limit_cycle_um(response) if bounded else math.inf
-    radii = {slope: constraints.spectral_radius(spec.model.parameters, controller, slope,
-                                                spec.gain, spec.delay_samples)
-             for slope in constraints.GEAR_SLOPES}
+    if radii is None:
+        radii = spectral_radii(spec, controller)
     run_measures = None
     if bounded and spec.regular:
         band = bm.SETTLING_BAND_MM[spec.model.set_name]
@@ -177,12 +184,13 @@ class Evaluator:
         by_spec = {id(r.spec): r for r in self._run(specs, chosen)}
         return summarize([by_spec[id(s)] for s in specs])
 
-    def _run(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> list[RunResult]:
+    def _run(self, specs: list[RunSpec], chosen: dict[str, Controller],
+             radii: dict[int, dict[str, float]] | None = None) -> list[RunResult]:
         # One task per thread, each a strided share of the runs: dispatching
         # runs one by one costs joblib more than a run takes.
         shares = [specs[i::self.n_jobs] for i in range(min(self.n_jobs, len(specs)))]
         done = joblib.Parallel(n_jobs=len(shares), prefer="threads")(
-            joblib.delayed(self._run_share)(share, chosen) for share in shares)
+            joblib.delayed(self._run_share)(share, chosen, radii or {}) for share in shares)
         return [r for share in done for r in share]
 
     def evaluate_role(self, controller: Controller, role: str) -> Evaluation:
@@ -232,11 +240,11 @@ class Evaluator:
                   [s for s in enters if s.model.name not in first],
                   [s for s in specs if s not in enters]]
         unstable: list[constraints.Violation] = []
+        radii: dict[int, dict[str, float]] = {}  # by id(spec), reused by the last stage
         if violation_cost is not None:
             for s in stages[2]:
-                for slope in constraints.GEAR_SLOPES:
-                    radius = constraints.spectral_radius(s.model.parameters, controller, slope,
-                                                         s.gain, s.delay_samples)
+                radii[id(s)] = spectral_radii(s, controller)
+                for slope, radius in radii[id(s)].items():
                     if not radius < bm.SPECTRAL_RADIUS_LIMIT:
                         unstable.append(constraints.violation(
                             constraints.spectral_radius_name(slope), s.model.name, s.controller,
@@ -255,12 +263,14 @@ class Evaluator:
             if bound > stop_above:
                 diverged = [r.spec.model.name for r in done if r.measures is None and r.spec.regular]
                 return Stopped(bound, stop_above, len(done), len(specs), diverged, known)
-        done += self._run(stages[-1], chosen)
+        done += self._run(stages[-1], chosen, radii)
         by_spec = {id(r.spec): r for r in done}
         return summarize([by_spec[id(s)] for s in specs])
 
-    def _run_share(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> list[RunResult]:
-        return [run_one(s, chosen[s.controller], self.compiled, self.method) for s in specs]
+    def _run_share(self, specs: list[RunSpec], chosen: dict[str, Controller],
+                   radii: dict[int, dict[str, float]]) -> list[RunResult]:
+        return [run_one(s, chosen[s.controller], self.compiled, self.method, radii.get(id(s)))
+                for s in specs]
 
 
 def summarize(results: list[RunResult]) -> Evaluation:

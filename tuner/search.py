@@ -200,8 +200,9 @@ class Objective:
         stopped)`` when early stopping proved it cannot beat the incumbent."""
         controller = self.loaded.structure.controller(params, self.loaded.space)
         if self.early_stopping and self.incumbent is not None:
-            # A few stages cost about 10 % more threads hand-offs than one
-            # full evaluation; the first stage alone decides most trials.
+            # The first stage, the incumbent's four worst models (at least one
+            # run per thread), decides most trials (measured: bound 104.64 of
+            # the reference PID's 104.82 after 4 of 23 runs).
             first = self.first[:max(self.evaluator.n_jobs, 4)]
             cost = PENALTY if self.penalize else None
             result = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
