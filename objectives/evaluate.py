@@ -82,12 +82,25 @@ class Evaluation:
         """C2's share of V, beta_1 V1 + beta_2 V2 (None if V1 or V2 is)."""
         return None if self.V1 is None or self.V2 is None else c2_share(self.V1, self.V2)
 
+    def worst_model(self, set_name: str, measure: str) -> str | None:
+        """The model of ``set_name`` (``"M1"``, ``"M2"``, ``"nom"``) whose
+        scored run gave the set's value of ``measure`` (its maximum)."""
+        rows = [r for r in self.runs if r.spec.scored and r.spec.model.set_name == set_name
+                and r.measures is not None]
+        return max(rows, key=lambda r: r.measures[measure]).spec.model.name if rows else None
+
     def to_dict(self) -> dict[str, Any]:
-        """The ``evaluate --json`` object."""
+        """The ``evaluate --json`` object: the V's, feasibility, violations, the
+        measures per set (worst over the set's models), for each the model
+        that gave it, and the units."""
         return {"V_nom": self.V_nom, "V1": self.V1, "V2": self.V2, "V": self.V,
-                "feasible": self.feasible,
+                "V_C2": self.V_C2, "feasible": self.feasible,
                 "violations": [v.to_dict() for v in self.violations],
-                "measures": self.measures}
+                "measures": self.measures,
+                "worst_models": {s: {m: self.worst_model(s, m) for m in bm.MEASURE_NAMES}
+                                 for s in ("M1", "M2") if self.measures.get(s) is not None},
+                "units": {**bm.MEASURE_UNITS, **{v: "1" for v in
+                                                 ("V_nom", "V1", "V2", "V", "V_C2")}}}
 
 
 def run_specs(same_controller: bool) -> list[RunSpec]:
@@ -342,7 +355,8 @@ class Stopped:
     def reason(self) -> str:
         done = f"stopped after {self.runs_done} of {self.runs_total} runs"
         if self.diverged:
-            return f"{done}: {self.diverged[0]} diverged"
+            more = f" and {len(self.diverged) - 1} more" if len(self.diverged) > 1 else ""
+            return f"diverged: {self.diverged[0]}{more} (after {self.runs_done} of {self.runs_total} runs)"
         known = (f" (penalized, {self.violations_known} violation"
                  f"{'s' if self.violations_known != 1 else ''} known)" if self.violations_known else "")
         return f"{done}: lower bound {self.lower_bound:.4f}{known} > incumbent {self.stop_above:.4f}"

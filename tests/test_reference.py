@@ -27,7 +27,15 @@ def evaluated():
 
 
 def test_json_has_the_documented_keys(evaluated):
-    assert set(evaluated) == {"V_nom", "V1", "V2", "V", "feasible", "violations", "measures"}
+    assert set(evaluated) == {"V_nom", "V1", "V2", "V", "V_C2", "feasible", "violations",
+                              "measures", "worst_models", "units"}
+    assert evaluated["units"]["e1"] == "mm" and evaluated["units"]["T_MAX"] == "Nm"
+    assert evaluated["V_C2"] == pytest.approx(evaluated["V1"] + bm.BETA_2 * evaluated["V2"],
+                                              rel=1e-12)
+    assert set(evaluated["worst_models"]) == {"M1", "M2"}
+    for set_name, worst in evaluated["worst_models"].items():
+        assert set(worst) == set(bm.MEASURE_NAMES)
+        assert all(model.startswith(set_name + "[") for model in worst.values())
     assert set(evaluated["measures"]) == {"nom", "M1", "M2"}
     for table in evaluated["measures"].values():
         assert list(table) == list(bm.MEASURE_NAMES)

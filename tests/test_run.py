@@ -50,8 +50,8 @@ def test_run_resume_export_evaluate(tmp_path):
     assert trials[0].user_attrs["V"] == pytest.approx(151.4218, abs=1e-3)
     for t in trials:
         assert set(t.user_attrs) >= {"V_nom", "V1", "V2", "V", "V_C2", "feasible", "violations",
-                                     "measures", "controller", "role", "source"}
-        assert set(t.user_attrs["measures"]) == {"nom", "M1", "M2"}
+                                     "controller", "role", "source", "nom_e1", "M1_T_MAX", "M2_Ts4"}
+        assert t.system_attrs["constraints"][0] == t.user_attrs["violation"]
         assert t.values[0] == pytest.approx(t.user_attrs["V_C2"]) or not t.user_attrs["feasible"]
     assert (tmp_path / "results" / "tiny" / "run.log").read_text().count("trial ") >= 8
 
@@ -81,10 +81,16 @@ def test_run_resume_export_evaluate(tmp_path):
     result = json.loads(evaluated.stdout)
     for key in ("V_nom", "V1", "V2", "V"):
         assert result[key] == best.user_attrs[key], key
-    assert result["measures"] == best.user_attrs["measures"]
+    for set_name, table in result["measures"].items():
+        for name, value in table.items():
+            assert value == best.user_attrs[f"{set_name}_{name}"], (set_name, name)
 
     shown = tuner(tmp_path, "show", study_file)
-    assert shown.returncode == 0 and "11 complete" in shown.stdout and f"trial {best.number}" in shown.stdout
+    assert shown.returncode == 0, shown.stderr
+    assert "11 trials: 11 evaluated in full" in shown.stdout and f"trial {best.number}" in shown.stdout
+    assert "last run   reached n_trials at " in shown.stdout
+    assert "start      V_C2 = 104.815 (trial 0, enqueued" in shown.stdout
+    assert f"python -m tuner export {study_file}" in shown.stdout
 
 
 def test_target_both_runs_two_searches_and_exports_both(tmp_path):
@@ -92,7 +98,7 @@ def test_target_both_runs_two_searches_and_exports_both(tmp_path):
     study_file.write_text(study_file.read_text().replace('target = "c2"', 'target = "both"'))
     ran = tuner(tmp_path, "run", study_file)
     assert ran.returncode == 0, ran.stderr
-    assert "total V (best C1 with best C2)" in ran.stdout
+    assert "total V = 0.6 V_nom(C1, trial" in ran.stdout
     c1, c2 = load(tmp_path, "pair.c1", "pair"), load(tmp_path, "pair.c2", "pair")
     assert c1.metric_names == ["V_nom"] and c2.metric_names == ["V_C2"]
     assert {t.user_attrs["role"] for t in c1.trials} == {"C1"}

@@ -27,18 +27,27 @@ def _number(value: float | None, digits: int = 3) -> str:
 
 
 def format_table(result: Evaluation) -> str:
-    """A Table-I-style table: the 15 measures per set, the V's and feasibility."""
-    header = f"{'measure':<14}{'Mnom':>10}{'M1 worst':>10}{'M2 worst':>10}"
+    """A Table-I-style table: the 15 measures per set with the model that gave
+    each worst value, the V's (dimensionless weighted sums) and feasibility."""
+    header = (f"{'measure':<8}{'unit':<6}{'Mnom':>9}{'M1 worst':>10}  {'at':<7}"
+              f"{'M2 worst':>9}  {'at':<7}")
     lines = [header, "-" * len(header)]
     for name in bm.MEASURE_NAMES:
-        label = f"{name} [{bm.MEASURE_UNITS[name]}]"
-        cells = "".join(f"{_number(None if m is None else m[name]):>10}"
-                        for m in (result.measures[s] for s in ("nom", "M1", "M2")))
-        lines.append(f"{label:<14}{cells}")
+        row = f"{name:<8}{bm.MEASURE_UNITS[name]:<6}"
+        nominal = result.measures["nom"]
+        row += f"{_number(None if nominal is None else nominal[name]):>9}"
+        for set_name, width in (("M1", 10), ("M2", 9)):
+            table = result.measures[set_name]
+            row += (f"{_number(None if table is None else table[name]):>{width}}  "
+                    f"{result.worst_model(set_name, name) or '-':<7}")
+        lines.append(row.rstrip())
     lines.append("-" * len(header))
-    for label, value in (("V_nom", result.V_nom), ("V1", result.V1), ("V2", result.V2),
-                         ("V", result.V)):
-        lines.append(f"{label:<14}{_number(value, 2):>10}")
+    for label, value, what in (("V_nom", result.V_nom, "Mnom"),
+                               ("V1", result.V1, "worst over M1"),
+                               ("V2", result.V2, "worst over M2"),
+                               ("V", result.V, f"{bm.BETA_NOM} V_nom + V1 + {bm.BETA_2} V2"),
+                               ("V_C2", result.V_C2, f"V1 + {bm.BETA_2} V2, C2's share")):
+        lines.append(f"{label:<8}{_number(value, 3):>10}   ({what})")
     if result.feasible:
         lines.append("feasible: yes")
     else:
@@ -119,9 +128,17 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     study = load_study_file(args.study).study
     try:
-        print(summary(study.storage_url, study.name, study.target))
+        print(summary(study.storage_url, study.name, study.target, args.study, study.results_dir))
     except InputError as exc:
         raise InputError(f"{args.study}: {exc}") from None
+    return 0
+
+
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    from tuner.dashboard import serve
+    from tuner.study import load_study_file
+
+    serve(load_study_file(args.study), host=args.host, port=args.port)
     return 0
 
 
@@ -195,6 +212,17 @@ def build_parser() -> argparse.ArgumentParser:
     show = commands.add_parser("show", help="summarize a study: trials, feasible share, best")
     show.add_argument("study", metavar="STUDY.toml")
     show.set_defaults(handler=cmd_show)
+
+    dashboard = commands.add_parser(
+        "dashboard", help="watch a study in optuna-dashboard (best trial: the feasible best)",
+        description="Serve optuna-dashboard on the study file's storage. Its Best Trial is "
+                    "the best feasible trial (plain optuna-dashboard ignores constraints "
+                    "there); infeasible trials are gray in its plots.")
+    dashboard.add_argument("study", metavar="STUDY.toml")
+    dashboard.add_argument("--host", default="127.0.0.1",
+                           help="address to listen on (default 127.0.0.1, this machine only)")
+    dashboard.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    dashboard.set_defaults(handler=cmd_dashboard)
 
     report = commands.add_parser(
         "report", help="figures, tables and an HTML page for a controller or a study",

@@ -5,8 +5,8 @@ Studies are written by :mod:`tuner.search` into an Optuna RDB storage (e.g.
 ``NAME``; target ``both`` is two studies, ``NAME.c1`` (role C1) and ``NAME.c2``
 (role C2). Each study carries a ``"definition"`` user attr (role, structure,
 objectives, ...), and each complete trial the user attrs ``V_nom``, ``V1``,
-``V2``, ``V``, ``V_C2``, ``feasible``, ``n_violations``, ``measures``,
-``controller``, ``role`` and ``source``.
+``V2``, ``V``, ``V_C2``, ``feasible``, ``n_violations``, the measures
+``nom_e1`` .. ``M2_T_RMS``, ``controller``, ``role`` and ``source``.
 
 Only *feasible* complete trials (user attr ``feasible``) count as results:
 the best trial, the Pareto set and the exported controllers ignore the others,
@@ -199,11 +199,10 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
             row[key] = _float(attrs.get(key))
         for p in params:
             row[f"param_{p}"] = trial.params.get(p, math.nan)
-        measures = attrs.get("measures") or {}
+        nested = attrs.get("measures") or {}   # studies stored before the flat attributes
         for s in MEASURE_SETS:
-            values_of_set = measures.get(s) or {}
             for m in bm.MEASURE_NAMES:
-                row[f"{s}_{m}"] = _float(values_of_set.get(m))
+                row[f"{s}_{m}"] = _float(attrs.get(f"{s}_{m}", (nested.get(s) or {}).get(m)))
         controller = attrs.get("controller")
         row["controller"] = json.dumps(controller) if controller is not None else None
         rows.append(row)
@@ -417,13 +416,48 @@ def _number(value: Any, digits: int = 4) -> str:
     return "-" if math.isnan(value) else f"{value:.{digits}f}"
 
 
-def summary(storage: str, name: str, target: str) -> str:
-    """A few aligned lines per study, for ``python -m tuner show``.
+def plural(n: int, word: str, words: str | None = None) -> str:
+    """``1 trial``, ``2 trials``, ``1,500 trials``."""
+    return f"{n:,} {word if n == 1 else (words or word + 's')}"
 
-    Per study: trials by state, the feasible share of the complete trials,
-    the best feasible trial (objectives, V_nom/V1/V2/V, V_C2 for role C2,
-    number, source) and the Pareto size; for target ``both`` also the total
-    V of the best pair.
+
+#: Why a run ended, as ``run`` stores it in the study's ``last_run`` attribute.
+STOPPED_BY = {"n_trials": "reached n_trials", "timeout": "reached its timeout",
+              "interrupt": "stopped by Ctrl-C", "finished": "its sampler finished"}
+
+
+def _last_run(study: optuna.Study) -> str | None:
+    last = study.user_attrs.get("last_run")
+    if not isinstance(last, dict):
+        return None
+    why = STOPPED_BY.get(last.get("stopped_by"), str(last.get("stopped_by")))
+    ended = str(last.get("ended", "?")).replace("T", " ")
+    return (f"{why} at {ended}: {plural(int(last.get('trials', 0)), 'trial')} "
+            f"in {float(last.get('seconds', 0)):.0f} s")
+
+
+def _start_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
+    """The first enqueued trial that finished with a value (the search's start)."""
+    for trial in _complete_trials(study):
+        if str(trial.user_attrs.get("source", "")).startswith("enqueued"):
+            return trial
+    return None
+
+
+def _params_text(params: dict[str, float]) -> str:
+    return ", ".join(f"{k} = {v:.4g}" for k, v in params.items())
+
+
+def summary(storage: str, name: str, target: str, study_file: str | Path | None = None,
+            results_dir: str | Path | None = None) -> str:
+    """What ``python -m tuner show`` and the end of ``run`` print.
+
+    Per study: its trials (evaluated in full, feasible, stopped early,
+    failed), how its last run ended, the start (the enqueued controller) and
+    the best feasible trial with its improvement over the start, its V's,
+    parameters and controller, and the Pareto size; for target ``both`` the
+    total V of the best pair; then where the run log is and what to do next
+    (with ``study_file``).
 
     Raises
     ------
@@ -433,37 +467,75 @@ def summary(storage: str, name: str, target: str) -> str:
     studies = load_studies(storage, name, target)
     lines = [f"{name} (target {target}) in {storage}"]
     best = {}
+    out = Path(results_dir) if results_dir is not None else None
     for role, study in studies.items():
         definition = _definition(study)
         trials = study.get_trials(deepcopy=False)
-        counts = {label: sum(t.state == state for t in trials) for label, state in _STATES}
-        shown = [f"{counts[label]} {label}" for label, _ in _STATES
-                 if label != "waiting" or counts[label]]
-        complete = counts["complete"]
+        count = {state: sum(t.state == state for t in trials) for _, state in _STATES}
+        complete = count[optuna.trial.TrialState.COMPLETE]
         n_feasible = sum(_is_feasible(t) for t in _complete_trials(study))
-        share = f" ({100 * n_feasible / complete:.0f} %)" if complete else ""
+        parts = [f"{complete:,} evaluated in full ({n_feasible:,} feasible"
+                 + (f", {100 * n_feasible / complete:.0f} %)" if complete else ")")]
+        for label, state in (("stopped early", optuna.trial.TrialState.PRUNED),
+                             ("failed", optuna.trial.TrialState.FAIL),
+                             ("running", optuna.trial.TrialState.RUNNING),
+                             ("waiting", optuna.trial.TrialState.WAITING)):
+            if count[state]:
+                parts.append(f"{count[state]:,} {label}")
         objectives = objective_names(study)
-        lines += ["", f"study {study.study_name}: role {role}, "
-                  f"structure {definition.get('structure', '?')}, "
-                  f"objectives {', '.join(objectives)}",
-                  f"  {'trials':<10}{', '.join(shown)}",
-                  f"  {'feasible':<10}{n_feasible}/{complete} feasible{share}"]
+        lines += ["", f"{role} study {study.study_name}: structure "
+                  f"{definition.get('structure', '?')}, objective{'s' if len(objectives) > 1 else ''} "
+                  f"{', '.join(objectives)}",
+                  f"  {'trials':<11}{plural(len(trials), 'trial')}: {', '.join(parts)}"]
+        last = _last_run(study)
+        if last:
+            lines.append(f"  {'last run':<11}{last}")
+        start = _start_trial(study)
+        if start is not None:
+            feasible = "feasible" if _is_feasible(start) else "infeasible"
+            lines.append(f"  {'start':<11}{objectives[0]} = {_number(start.values[0], 3)} "
+                         f"(trial {start.number}, {start.user_attrs.get('source')}, {feasible})")
         trial = best_trial(study)
         if trial is None:
-            lines.append(f"  {'best':<10}no feasible trial yet")
+            lines.append(f"  {'best':<11}no feasible trial yet")
             continue
         best[role] = trial
-        values = ", ".join(f"{o} = {_number(v)}" for o, v in zip(objectives, trial.values))
+        values = ", ".join(f"{o} = {_number(v, 3)}" for o, v in zip(objectives, trial.values))
+        gain = ""
+        if start is not None and _is_feasible(start) and len(objectives) == 1 \
+                and trial.number != start.number and start.values[0]:
+            gain = f", {100 * (1 - trial.values[0] / start.values[0]):.2f} % below the start"
         keys = ("V_nom", "V1", "V2", "V") + (("V_C2",) if role == "C2" else ())
-        attrs = ", ".join(f"{k} = {_number(trial.user_attrs.get(k))}" for k in keys)
-        lines += [f"  {'best':<10}{values}  (trial {trial.number}, {trial.user_attrs.get('source')})",
-                  f"  {'':<10}{attrs}",
-                  f"  {'pareto':<10}{len(pareto_frame(study))} trials "
-                  f"(over {', '.join(pareto_criteria(study)[0])})"]
+        others = ", ".join(f"{k} = {_number(trial.user_attrs.get(k), 3)}" for k in keys
+                           if k not in objectives)
+        lines += [f"  {'best':<11}{values} (trial {trial.number}, "
+                  f"{trial.user_attrs.get('source')}){gain}",
+                  f"  {'':<11}{others}"]
+        if trial.params:
+            lines.append(f"  {'parameters':<11}{_params_text(trial.params)}")
+        spec = trial.user_attrs.get("controller") or {}
+        try:
+            order = from_dict(spec).order
+            lines.append(f"  {'controller':<11}{spec.get('type')} of order {order}")
+        except ControllerError:
+            pass
+        criteria = pareto_criteria(study)[0]
+        lines.append(f"  {'pareto':<11}{plural(len(pareto_frame(study)), 'feasible design')} "
+                     f"not dominated in {', '.join(criteria)}")
     if len(studies) == 2:
         if set(best) == set(ROLES):
-            lines += ["", f"total V = {bm.BETA_NOM} * V_nom(C1 trial {best['C1'].number}) + "
-                      f"V_C2(C2 trial {best['C2'].number}) = {_number(total_v(best['C1'], best['C2']))}"]
+            lines += ["", f"total V = {bm.BETA_NOM} V_nom(C1, trial {best['C1'].number}) + "
+                      f"V_C2(C2, trial {best['C2'].number}) = {_number(total_v(best['C1'], best['C2']), 3)}"]
         else:
             lines += ["", "total V: - (needs a feasible trial in both studies)"]
+    if out is not None and (out / "run.log").exists():
+        lines += ["", f"run log: {out / 'run.log'}"]
+    if study_file is not None:
+        exported = ("best_controller_c1.json and best_controller_c2.json" if target == "both"
+                    else "best_controller.json")
+        where = f"{out}/" if out is not None else "the results folder"
+        lines += [f"next:    python -m tuner export {study_file}   # {exported}, tables, in {where}",
+                  f"         python -m tuner report {study_file}   # figures and tables of the best",
+                  f"         python -m tuner refine {study_file}   # polish the best by gradients",
+                  f"         python -m tuner dashboard {study_file}   # browse every trial"]
     return "\n".join(lines)

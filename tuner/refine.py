@@ -206,7 +206,7 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
     params = problem.params(u_best)
     controller = loaded.structure.controller(params, loaded.space)
     values, attrs = objective.values(controller)
-    true_after = attrs[name]
+    true_after = attrs.get(name)   # absent if a run diverged
     if not attrs["feasible"]:
         return Outcome(trial.number, before, after, true_before, true_after, False, None,
                        f"kept the original: the refined controller is infeasible "
@@ -219,7 +219,7 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
                  surrogate_evaluations=problem.evaluations)
     study.add_trial(optuna.trial.create_trial(
         params=params, distributions=trial.distributions, values=values, user_attrs=attrs,
-        constraints={"violation": attrs["violation"]}))
+        system_attrs={CONSTRAINTS_KEY: [attrs["violation"]]}))
     number = study.get_trials(deepcopy=False)[-1].number
     return Outcome(trial.number, before, after, true_before, true_after, True, number,
                    f"kept as trial {number}")

@@ -3,9 +3,13 @@
 Each trial samples a controller, scores it with the full evaluation of its
 role (C1 or C2; the runs in parallel threads, the compiled rollout reused
 for every trial), and stores every measure, V, the violations and the
-controller as user attributes, so optuna-dashboard shows them. Infeasible
-trials are kept; the constraint set with ``Trial.set_constraint`` (Optuna's
-successor of ``constraints_func``) makes the samplers prefer feasible ones.
+controller as flat user attributes (``V_C2``, ``M1_e1``, .., numeric, so
+optuna-dashboard sorts them). Infeasible trials are kept with their
+constraint in the trial's system attribute ``constraints`` (the list form:
+Optuna's samplers and ``best_trial`` read it, and so does optuna-dashboard,
+which marks such trials infeasible). A design whose run diverged has no V:
+it is a PRUNED trial without a value, its reason stored, so it neither wins
+nor squashes the dashboard's plots.
 
 Storage is any Optuna RDB URL; SQLite files get WAL journaling and a busy
 timeout so a dashboard can read the live file. Trials send heartbeats: a run
@@ -33,19 +37,23 @@ from optuna.trial import FrozenTrial, TrialState
 from objectives import benchmark as bm
 from objectives.controller import Controller
 from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Stopped, worst_models
-from tuner.export import best_trial
+from tuner.errors import InputError
+from tuner.export import best_trial, summary
 from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
 from tuner.spaces import suggest
 from tuner.study import LoadedStudy, Study, StudyFileError, sqlite_path
 
 log = logging.getLogger("tuner.run")
 
-#: Objective value standing in for a V that does not exist (a diverged run).
+#: What CMA-ES ranks a diverged design by (it has no V); never stored as a value.
 DIVERGED_VALUE = 1e4
 #: What a sampler without constraints (CMA-ES) sees for an infeasible design:
 #: V + this penalty of its violations, so the ranking prefers the nearly feasible.
 PENALTY = Penalty(base=50.0, per_violation=10.0, per_excess=0.0)
-_CONSTRAINT_ATTR = "violation"  # Optuna constraint key and user attribute
+_CONSTRAINT_ATTR = "violation"  # user attribute: the constraint value
+#: Optuna's system attribute of a trial's constraints, in the list form that
+#: optuna-dashboard reads too (``Trial.set_constraint``'s keyed form it does not).
+CONSTRAINTS_KEY = "constraints"
 _SQLITE_TIMEOUT_S = 60
 
 
@@ -140,13 +148,23 @@ def constraint_value(evaluation: Evaluation) -> float:
     return max(PENALTY.excess(evaluation.violations), 1e-9)
 
 
+def measure_attributes(measures: dict[str, dict[str, float] | None]) -> dict[str, float]:
+    """The measures as flat numbers: ``nom_e1``, .., ``M1_T_MAX``, .., ``M2_T_RMS``."""
+    return {f"{set_name}_{name}": value for set_name, table in measures.items()
+            if table is not None for name, value in table.items()}
+
+
 def trial_attributes(evaluation: Evaluation, controller: Controller, role: str) -> dict[str, Any]:
-    """Everything a trial stores for the dashboard and ``export``."""
-    return {"V_nom": evaluation.V_nom, "V1": evaluation.V1, "V2": evaluation.V2,
-            "V": evaluation.V, "V_C2": evaluation.V_C2, "feasible": evaluation.feasible,
-            "n_violations": len(evaluation.violations),
+    """Everything a trial stores for the dashboard and ``export``: numbers as
+    flat attributes (a V that does not exist is left out, so every column
+    stays numeric and sortable), the violations and the controller as JSON."""
+    Vs = {"V_C2": evaluation.V_C2, "V_nom": evaluation.V_nom, "V1": evaluation.V1,
+          "V2": evaluation.V2, "V": evaluation.V}
+    return {**{k: v for k, v in Vs.items() if v is not None},
+            "feasible": evaluation.feasible, "n_violations": len(evaluation.violations),
+            **measure_attributes(evaluation.measures),
             "violations": [v.to_dict() for v in evaluation.violations[:50]],
-            "measures": evaluation.measures, "controller": controller.to_dict(), "role": role}
+            "controller": controller.to_dict(), "role": role}
 
 
 class Objective:
@@ -177,8 +195,9 @@ class Objective:
                 self.incumbent = best.user_attrs[self.names[0]]
                 self.first = tuple(best.user_attrs.get("worst_models", ()))
 
-    def values(self, controller: Controller) -> tuple[list[float], dict]:
-        """Objective values and trial attributes of one controller (full evaluation)."""
+    def values(self, controller: Controller) -> tuple[list[float] | None, dict]:
+        """Objective values (None if a run diverged) and trial attributes of
+        one controller (full evaluation)."""
         return self._values(self.evaluator.evaluate_role(controller, self.role), controller)
 
     def _values(self, evaluation: Evaluation, controller: Controller) -> tuple[list[float], dict]:
@@ -189,8 +208,9 @@ class Objective:
         values = []
         for name in self.names:
             value = objective_value(evaluation, name)
-            value = DIVERGED_VALUE if value is None or not math.isfinite(value) else value
-            if self.penalize and not evaluation.feasible and value < DIVERGED_VALUE:
+            if value is None or not math.isfinite(value):
+                return None, attrs   # diverged: no value exists
+            if self.penalize and not evaluation.feasible:
                 value += PENALTY(evaluation.violations)
             values.append(value)
         return values, attrs
@@ -213,6 +233,11 @@ class Objective:
             # Its controller follows from its parameters; few attributes, few writes.
             return None, {"stopped": result.reason}, result
         values, attrs = self._values(result, controller)
+        if values is None:
+            diverged = [r.spec.model.name + ("" if r.spec.regular else f" ({r.spec.case})")
+                        for r in result.runs if r.measures is None]
+            stopped = Stopped(math.inf, math.inf, len(result.runs), len(result.runs), diverged)
+            return None, {"stopped": stopped.reason}, stopped
         if result.feasible and (self.incumbent is None or values[0] < self.incumbent):
             self.incumbent = values[0]
             self.first = tuple(attrs.get("worst_models", ()))
@@ -222,12 +247,15 @@ class Objective:
         values, attrs, stopped = self.result(suggest(trial, self.distributions))
         if stopped is not None:
             trial.set_user_attr("stopped", stopped.reason)
-            trial.report(min(stopped.lower_bound, DIVERGED_VALUE), step=stopped.runs_done)
+            if math.isfinite(stopped.lower_bound):  # a diverged design gets no value at all
+                trial.report(stopped.lower_bound, step=stopped.runs_done)
             raise optuna.TrialPruned(stopped.reason)
         for key, value in attrs.items():
             trial.set_user_attr(key, value)
-        if not self.penalize:  # feasible when <= 0; TPE and NSGA-II prefer feasible trials
-            trial.set_constraint(_CONSTRAINT_ATTR, attrs[_CONSTRAINT_ATTR])
+        # Feasible when <= 0; TPE and NSGA-II prefer feasible trials. Written as
+        # Optuna's own constraints_func handling writes it (no public setter of the list form).
+        trial.storage.set_trial_system_attr(trial._trial_id, CONSTRAINTS_KEY,
+                                            [attrs[_CONSTRAINT_ATTR]])
         trial.set_user_attr("source", trial.user_attrs.get("source", "sampled"))
         return values[0] if len(values) == 1 else values
 
@@ -237,15 +265,15 @@ class Objective:
         values, attrs, stopped = self.result(params)
         common = {"params": params, "distributions": self.distributions}
         if stopped is not None:
+            bound = stopped.lower_bound
             trial = optuna.trial.create_trial(
-                state=TrialState.PRUNED, user_attrs=attrs,
-                intermediate_values={stopped.runs_done: min(stopped.lower_bound, DIVERGED_VALUE)},
-                **common)
+                state=TrialState.PRUNED, user_attrs=attrs, **common,
+                intermediate_values={stopped.runs_done: bound} if math.isfinite(bound) else None)
         else:
             attrs["source"] = "sampled"
-            constraints = None if self.penalize else {_CONSTRAINT_ATTR: attrs[_CONSTRAINT_ATTR]}
-            trial = optuna.trial.create_trial(values=values, user_attrs=attrs,
-                                              constraints=constraints, **common)
+            trial = optuna.trial.create_trial(
+                values=values, user_attrs=attrs,
+                system_attrs={CONSTRAINTS_KEY: [attrs[_CONSTRAINT_ATTR]]}, **common)
         trial.datetime_start, trial.datetime_complete = started, datetime.datetime.now()
         return trial
 
@@ -261,8 +289,10 @@ def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaE
     study.add_trial(trial)
     if trial.state == TrialState.COMPLETE:
         sampler.tell(trial.params, trial.values[0], bool(trial.user_attrs.get("feasible")))
-    else:
-        sampler.tell(trial.params, trial.intermediate_values[max(trial.intermediate_values)], False)
+    else:  # stopped early: its lower bound; diverged: no bound, ranked last
+        bound = (trial.intermediate_values[max(trial.intermediate_values)]
+                 if trial.intermediate_values else DIVERGED_VALUE)
+        sampler.tell(trial.params, bound, False)
     trial.number = number
     return trial
 
@@ -425,9 +455,13 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective) -> 
         # trial without parameters, so it still counts as a result.
         values, attrs = objective.values(controller)
         attrs["source"] = source
+        if values is None:
+            attrs["stopped"] = "diverged"
+            study.add_trial(optuna.trial.create_trial(state=TrialState.PRUNED, user_attrs=attrs))
+            continue
         study.add_trial(optuna.trial.create_trial(
             values=values, user_attrs=attrs,
-            constraints={_CONSTRAINT_ATTR: attrs[_CONSTRAINT_ATTR]}))
+            system_attrs={CONSTRAINTS_KEY: [attrs[_CONSTRAINT_ATTR]]}))
 
 
 def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_s: float) -> list[int]:
@@ -490,6 +524,8 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
     stored_best = best_trial(study)
     if stored_best is not None:  # the enqueued start or an earlier run's best
         progress.best = list(stored_best.values)
+    started = time.monotonic()
+    why = "interrupt"   # unless the search returns
     try:
         if isinstance(study.sampler, WarmStartCmaEs) and len(names) == 1:
             optimize_in_memory(study, objective, study.sampler, remaining, settings.timeout,
@@ -497,9 +533,25 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
         else:
             study.optimize(objective, n_trials=remaining, timeout=settings.timeout,
                            callbacks=[progress, stopper.callback], gc_after_trial=False)
+        elapsed = time.monotonic() - started
+        why = ("interrupt" if stopper.requested
+               else "n_trials" if remaining is not None and progress.new >= remaining
+               else "timeout" if settings.timeout is not None and elapsed >= settings.timeout
+               else "finished")
     finally:
         progress.close()
+        _record_last_run(study, why, progress.new, time.monotonic() - started)
     return study
+
+
+def _record_last_run(study: optuna.Study, why: str, trials: int, seconds: float) -> None:
+    """How the run ended, for ``show`` (keys: see :data:`tuner.export.STOPPED_BY`)."""
+    try:
+        study.set_user_attr("last_run", {
+            "stopped_by": why, "trials": trials, "seconds": round(seconds, 1),
+            "ended": datetime.datetime.now().astimezone().isoformat(timespec="seconds")})
+    except Exception as exc:  # noqa: BLE001 - never hide the run's own outcome behind this
+        log.warning("could not record how the run ended: %s", exc)
 
 
 def run_study(loaded: LoadedStudy) -> int:
@@ -539,22 +591,11 @@ def run_study(loaded: LoadedStudy) -> int:
 
 def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> None:
     settings = loaded.study
-    best = {}
-    for role, study in studies.items():
-        trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-        feasible = sum(1 for t in trials if t.user_attrs.get("feasible"))
-        best[role] = best_trial(study)
-        line = f"{study.study_name}: {len(trials)} complete trials, {feasible} feasible"
-        if best[role] is not None:
-            names = settings.objective_names(role)
-            values = ", ".join(f"{n} = {v:.3f}" for n, v in zip(names, best[role].values))
-            line += f"; best feasible: trial {best[role].number}, {values}"
-        print(line)
-    if settings.target == "both" and all(best.get(r) for r in ("C1", "C2")):
-        total = bm.BETA_NOM * best["C1"].user_attrs["V_nom"] + best["C2"].user_attrs["V_C2"]
-        print(f"total V (best C1 with best C2) = {total:.3f}")
-    print(f"stored in {settings.storage_url}; watch: optuna-dashboard {settings.storage_url}; "
-          f"export: python -m tuner export {loaded.path}")
+    try:
+        print("\n" + summary(settings.storage_url, settings.name, settings.target,
+                             loaded.path, settings.results_dir))
+    except InputError:  # a search of target both not started yet (interrupted before it)
+        print(f"stored in {settings.storage_url}; run the same command to continue")
 
 
 __all__ = ["Objective", "check_resumable", "constraint_value", "study_sampler", "warm_start",

@@ -1,0 +1,163 @@
+"""The dashboard tells the truth: best trial feasible, infeasible trials marked,
+diverged trials without a value, measures as flat numbers.
+
+One small TPE study (no penalty: stored values are the raw V_C2) with three
+trials run through the real objective: the reference PID (feasible), a PID
+with a lower V_C2 that is infeasible (8 violations), and one whose runs
+diverge. Plain Optuna storage would call the infeasible one best; the
+dashboard served by ``python -m tuner dashboard`` must not, checked on its
+API and on the page rendered by headless Chromium.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import threading
+import urllib.request
+import wsgiref.simple_server
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from objectives import benchmark as bm
+from tuner.dashboard import FeasibleBestStorage, dashboard_app
+from tuner.search import CONSTRAINTS_KEY, Objective, open_storage
+from tuner.study import load_study_file
+from objectives.evaluate import Evaluator
+
+FEASIBLE = {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042}     # the reference PID
+INFEASIBLE = {"Kp": 30.0, "Ki": 97.7, "Kd": 3.5, "Tf": 0.0042}   # V_C2 103.57 < 104.82
+DIVERGED = {"Kp": 5.0, "Ki": 1000.0, "Kd": 0.3, "Tf": 0.02}
+
+STUDY_FILE = """
+name = "truth"
+target = "c2"
+structure = "pid"
+sampler = "tpe"
+early_stopping = false
+n_trials = 3
+n_jobs = 2
+storage = "sqlite:///{db}"
+
+[space]
+Kp = [5.0, 150.0]
+Ki = [5.0, 2000.0]
+Kd = [0.3, 15.0]
+Tf = [0.0005, 0.02]
+"""
+
+
+@pytest.fixture(scope="module")
+def truth_study(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("dashboard")
+    path = folder / "truth.toml"
+    path.write_text(STUDY_FILE.format(db=(folder / "truth.db").as_posix()))
+    loaded = load_study_file(path)
+    storage = open_storage(loaded.study)
+    study = optuna.create_study(study_name="truth", storage=storage,
+                                sampler=optuna.samplers.RandomSampler(seed=0))
+    study.set_metric_names(["V_C2"])   # as run does: the dashboard's axis label
+    for params in (FEASIBLE, INFEASIBLE, DIVERGED):
+        study.enqueue_trial(params)
+    objective = Objective(loaded, "C2", Evaluator(n_jobs=2), study)
+    study.optimize(objective, n_trials=3)
+    return loaded, study
+
+
+def test_trials_store_what_the_dashboard_reads(truth_study):
+    _, study = truth_study
+    feasible, infeasible, diverged = study.get_trials(deepcopy=False)
+    assert feasible.state == infeasible.state == TrialState.COMPLETE
+    assert feasible.user_attrs["feasible"] and not infeasible.user_attrs["feasible"]
+    # The list form of constraints: what optuna-dashboard reads (and Optuna too).
+    assert feasible.system_attrs[CONSTRAINTS_KEY] == [0.0]
+    assert infeasible.system_attrs[CONSTRAINTS_KEY][0] > 0
+    assert infeasible.values[0] < feasible.values[0]      # the trap: raw V is lower
+    # A diverged design has no V: pruned, no value, the reason stored.
+    assert diverged.state == TrialState.PRUNED and diverged.values is None
+    assert diverged.intermediate_values == {}
+    assert diverged.user_attrs["stopped"].startswith("diverged: ")
+    # Measures and V's are flat numbers (sortable columns in the dashboard).
+    for key in ("V_C2", "V_nom", "V1", "V2", "V", "M1_e1", "M2_T_MAX", "nom_T_RMS"):
+        assert isinstance(feasible.user_attrs[key], float), key
+    assert len([k for k in feasible.user_attrs if k.startswith(("nom_", "M1_", "M2_"))]) \
+        == 3 * len(bm.MEASURE_NAMES)
+    assert feasible.user_attrs["V_C2"] == pytest.approx(104.8, abs=0.1)
+
+
+def test_feasible_best_storage(truth_study):
+    loaded, study = truth_study
+    storage = optuna.storages.get_storage(loaded.study.storage_url)
+    feasible, infeasible, _ = study.get_trials(deepcopy=False)
+    assert storage.get_best_trial(study._study_id).number == infeasible.number  # Optuna's
+    assert FeasibleBestStorage(storage).get_best_trial(study._study_id).number == feasible.number
+    assert study.best_trial.number == feasible.number
+
+
+@pytest.fixture(scope="module")
+def dashboard(truth_study):
+    loaded, _ = truth_study
+    server = wsgiref.simple_server.make_server("127.0.0.1", 0, dashboard_app(loaded.study.storage_url))
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_port}"
+    server.shutdown()
+    server.server_close()
+
+
+def test_dashboard_api_best_trial_is_feasible(truth_study, dashboard):
+    _, study = truth_study
+    feasible, infeasible, diverged = study.get_trials(deepcopy=False)
+    with urllib.request.urlopen(f"{dashboard}/api/studies/{study._study_id}", timeout=30) as r:
+        body = json.load(r)
+    assert [t["number"] for t in body["best_trials"]] == [feasible.number]
+    trials = {t["number"]: t for t in body["trials"]}
+    assert trials[infeasible.number]["constraints"][0] > 0
+    assert "values" not in trials[diverged.number]
+
+
+def test_dashboard_without_feasible_trials_shows_no_best(tmp_path):
+    url = f"sqlite:///{(tmp_path / 'none.db').as_posix()}"
+    study = optuna.create_study(study_name="none", storage=url)
+    study.add_trial(optuna.trial.create_trial(value=1.0, system_attrs={CONSTRAINTS_KEY: [3.0]}))
+    server = wsgiref.simple_server.make_server("127.0.0.1", 0, dashboard_app(url))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{server.server_port}/api/studies/1",
+                                    timeout=30) as r:
+            assert json.load(r)["best_trials"] == []
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _render(url: str) -> str:
+    """The DOM of ``url`` after its scripts ran, from headless Chromium."""
+    command = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu",
+               "--virtual-time-budget=15000", "--dump-dom", url]
+    return subprocess.run(command, capture_output=True, text=True, timeout=120, check=True).stdout
+
+
+@pytest.mark.skipif(_chromium() is None,
+                    reason="no Chromium (.ci/run installs Debian's chromium; apt install chromium)")
+def test_rendered_page_shows_the_feasible_best(truth_study, dashboard):
+    _, study = truth_study
+    feasible, infeasible, _ = study.get_trials(deepcopy=False)
+    page = _render(f"{dashboard}/dashboard/studies/{study._study_id}")
+    shown = re.findall(r"Best Trial \(number=(\d+)\)", page)
+    assert shown == [str(feasible.number)], page[:2000]
+    # The infeasible trial is drawn gray (#cccccc) in the history plot, and
+    # the timeline's legend has an "Infeasible" entry.
+    gray_points = re.findall(r'class="point"[^>]*fill: rgb\(204, 204, 204\)', page)
+    assert len(gray_points) == 1
+    assert re.search(r'class="legendtext"[^>]*>Infeasible<', page)
+    # Its axis is named after the objective, not "Objective 0".
+    assert "V_C2" in page

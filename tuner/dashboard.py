@@ -1,0 +1,146 @@
+"""optuna-dashboard for a study file, with the feasible best as the best trial.
+
+optuna-dashboard takes a study's best trial from ``storage.get_best_trial``,
+which picks the lowest COMPLETE value whatever the trial's constraints (its
+Best Trial box showed an unstable design; Optuna issue #6825). Here the
+dashboard gets the study's storage behind :class:`FeasibleBestStorage`, whose
+best trial is the best feasible one, and its study view drops any infeasible
+trial from the best trials it sends (none is left when no trial is feasible
+yet). Everything else is optuna-dashboard's own: the constraints the tuner
+stores (the ``constraints`` system attribute) make it draw infeasible trials
+gray in the history and slice plots.
+"""
+
+from __future__ import annotations
+
+import abc
+import functools
+import math
+import wsgiref.simple_server
+from collections.abc import Callable
+from typing import Any
+
+import optuna
+from optuna.storages import BaseStorage
+from optuna.study import StudyDirection
+from optuna.trial import FrozenTrial, TrialState
+
+from tuner.errors import InputError
+from tuner.study import LoadedStudy, sqlite_path
+
+__all__ = ["FeasibleBestStorage", "dashboard_app", "serve"]
+
+#: The dashboard's study view, whose ``best_trials`` it reads for the Best Trial box.
+STUDY_VIEW = "/api/studies/<study_id:int>"
+
+
+def _feasible(trial: FrozenTrial) -> bool:
+    return all(c <= 0.0 for c in trial.constraints.values())
+
+
+class FeasibleBestStorage(BaseStorage):
+    """A storage that answers like ``backend`` except that its best trial of
+    a study is the best feasible COMPLETE one (all constraints <= 0), or,
+    when none is feasible, ``backend``'s own (which the dashboard view then
+    drops)."""
+
+    def __init__(self, backend: BaseStorage):
+        self._backend = backend
+
+    def get_best_trial(self, study_id: int) -> FrozenTrial:
+        directions = self._backend.get_study_directions(study_id)
+        if len(directions) > 1:
+            return self._backend.get_best_trial(study_id)  # raises as Optuna does
+        sign = 1.0 if directions[0] == StudyDirection.MINIMIZE else -1.0
+        trials = self._backend.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,))
+        feasible = [t for t in trials if t.values and math.isfinite(t.values[0]) and _feasible(t)]
+        if not feasible:
+            return self._backend.get_best_trial(study_id)
+        return min(feasible, key=lambda t: (sign * t.values[0], t.number))
+
+    def __getattr__(self, name: str) -> Any:  # the non-abstract rest, e.g. get_n_trials
+        return getattr(self._backend, name)
+
+
+def _delegate(name: str) -> Callable:
+    def method(self, *args, **kwargs):
+        return getattr(self._backend, name)(*args, **kwargs)
+    method.__name__ = name
+    return method
+
+
+for _name in BaseStorage.__abstractmethods__:
+    setattr(FeasibleBestStorage, _name, _delegate(_name))
+abc.update_abstractmethods(FeasibleBestStorage)
+
+
+def _only_feasible_best(view: Callable) -> Callable:
+    @functools.wraps(view)
+    def wrapped(*args, **kwargs):
+        body = view(*args, **kwargs)
+        if isinstance(body, dict) and "best_trials" in body:
+            body["best_trials"] = [t for t in body["best_trials"]
+                                   if all(c <= 0.0 for c in t.get("constraints", []))]
+        return body
+    return wrapped
+
+
+def dashboard_app(storage_url: str):
+    """The optuna-dashboard WSGI app (a Bottle app) of ``storage_url``, best
+    trials feasible."""
+    import optuna_dashboard
+
+    app = optuna_dashboard.wsgi(FeasibleBestStorage(optuna.storages.get_storage(storage_url)))
+    for route in app.routes:
+        if route.rule == STUDY_VIEW and route.method == "GET":
+            route.callback = _only_feasible_best(route.callback)
+            route.reset()
+            break
+    else:  # a dashboard release that renamed its view: fail loudly, not silently wrong
+        raise RuntimeError(f"optuna-dashboard has no view {STUDY_VIEW}; tuner's dashboard "
+                           "needs a matching optuna-dashboard release")
+    return app
+
+
+class _QuietHandler(wsgiref.simple_server.WSGIRequestHandler):
+    def log_message(self, format: str, *args: Any) -> None:  # one line per request is noise
+        pass
+
+
+def serve(loaded: LoadedStudy, host: str = "127.0.0.1", port: int = 8080,
+          ready: Callable[[str], None] | None = None) -> None:
+    """Serve the dashboard of a study file's storage until Ctrl-C.
+
+    Prints the address of each of the file's studies (``ready`` gets the
+    base address once the server listens).
+    """
+    settings = loaded.study
+    url = settings.storage_url
+    database = sqlite_path(url)
+    if database is not None and not database.exists():
+        raise InputError(f"{loaded.path}: no study stored yet ({database} does not exist); "
+                         f"run: python -m tuner run {loaded.path}")
+    storage = optuna.storages.get_storage(url)
+    stored = {s.study_name for s in storage.get_all_studies()}
+    try:
+        server = wsgiref.simple_server.make_server(host, port, dashboard_app(url),
+                                                   handler_class=_QuietHandler)
+    except OSError as exc:
+        raise InputError(f"cannot listen on {host}:{port} ({exc.strerror or exc}); "
+                         "choose another --port") from None
+    base = f"http://{host}:{server.server_port}/dashboard"
+    print(f"optuna-dashboard of {url} (best trials: feasible only)")
+    for role in settings.roles:
+        name = settings.study_name(role)
+        where = (f"{base}/studies/{storage.get_study_id_from_name(name)}" if name in stored
+                 else "not run yet")
+        print(f"  {name} ({role}): {where}")
+    print("Ctrl-C to stop", flush=True)
+    if ready is not None:
+        ready(base)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
