@@ -151,7 +151,10 @@ def test_export_single(multi, storage, tmp_path):
 
     stored = from_dict(pid(Kp=20.0))
     loaded = load(out / "best_controller.json")
+    description = loaded.spec.pop("description")
     assert loaded.spec == stored.spec and loaded.key() == stored.key()
+    assert description.startswith("C2 exported ") and "from study 'multi'" in description
+    assert "trial 0 (" in description and "V_C2 = " in description
 
     pareto = pd.read_csv(out / "pareto.csv")
     assert sorted(pareto["number"]) == [0, 1, 4, 5]
@@ -184,11 +187,14 @@ def test_export_both(storage, tmp_path):
     out = tmp_path / "both"
     paths = export(storage, "pair", "both", out)
     assert [p.name for p in paths] == [
-        "best_controller_c1.json", "best_controller_c2.json", "best_controller.json",
+        "best_controller_c1.json", "best_controller_c2.json",
         "pareto_c1.csv", "pareto_c2.csv", "trials_c1.csv", "trials_c2.csv", "coefficients.txt"]
-    assert load(out / "best_controller_c1.json").spec == from_dict(c1_controller).spec
-    assert load(out / "best_controller_c2.json").spec == from_dict(tf).spec
-    assert (out / "best_controller.json").read_text() == (out / "best_controller_c2.json").read_text()
+    for role, spec in (("c1", c1_controller), ("c2", tf)):
+        loaded = load(out / f"best_controller_{role}.json").spec
+        description = loaded.pop("description")
+        assert loaded == from_dict(spec).spec
+        assert description.startswith(f"{role.upper()} exported ")
+        assert "total V = 0.6 V_nom(C1) + V_C2(C2)" in description and "--c1" in description
     assert pd.read_csv(out / "trials_c1.csv")["number"].tolist() == [0, 1, 2]
     assert pd.read_csv(out / "pareto_c1.csv")["number"].tolist() == [0]
     assert len(pd.read_csv(out / "trials_c2.csv")) == 2

@@ -300,3 +300,37 @@ def test_parameter_importances_from_feasible_trials_only(tmp_path):
     assert rp.importances(too_few) == (
         {}, "Optuna cannot compute parameter importances from 1 feasible complete trial "
             "(it needs at least 2)")
+
+
+# --- compare -----------------------------------------------------------------------
+
+
+def test_compare_puts_designs_side_by_side(tmp_path, reference):
+    tuned = tmp_path / "tuned.json"
+    tuned.write_text('{"type": "pid", "Kp": 28.7, "Ki": 157.4, "Kd": 2.33, "Tf": 0.00427, '
+                     '"name": "tuned PID"}')
+    out = tmp_path / "cmp"
+    done = tuner(ROOT, "compare", REFERENCE, tuned, "--out", out)
+    assert done.returncode == 0, done.stderr
+    figures = check_page(out)
+    assert figures == sorted(["compare_time_nom.png", "compare_time_M1.png", "compare_time_M2.png",
+                              "compare_controller_bode.png", "compare_loop_gain.png"])
+    text = (out / "tables.md").read_text()
+    rows = {}   # the first row of each label: Table II's for a design, Mnom's for a measure
+    for line in text.splitlines():
+        if line.startswith("| "):
+            rows.setdefault(line.split("|")[1].strip(), [c.strip() for c in line.split("|")[2:-1]])
+    # Table II: the reference PID's row holds the test vector; the other design its own V.
+    reference_row = rows["reference PID (BENCHMARK.md test vector)"]
+    V_C2 = reference["V1"] + bm.BETA_2 * reference["V2"]
+    assert reference_row[2:7] == ["77.68", "80.82", "79.97", "151.42", f"{V_C2:.2f}"]
+    tuned_V = rp.Evaluator().evaluate(load(tuned)).V
+    assert rows["tuned PID"][5] == f"{tuned_V:.2f}"
+    # Table I side by side: one column per design.
+    assert len(rows["e1"]) == 1 + 2
+
+
+def test_compare_needs_two_designs(tmp_path):
+    done = tuner(ROOT, "compare", REFERENCE)
+    assert done.returncode == 2 and "at least two controller files" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1

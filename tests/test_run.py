@@ -73,7 +73,8 @@ def test_run_resume_export_evaluate(tmp_path):
     for name in ("best_controller.json", "pareto.csv", "trials.csv", "coefficients.txt"):
         assert (out / name).stat().st_size > 0
     best = min((t for t in after if t.user_attrs["feasible"]), key=lambda t: t.values[0])
-    assert json.loads((out / "best_controller.json").read_text()) == best.user_attrs["controller"]
+    written = json.loads((out / "best_controller.json").read_text())
+    assert "trial" in written.pop("description") and written == best.user_attrs["controller"]
 
     # evaluate reproduces the stored V's exactly
     evaluated = tuner(tmp_path, "evaluate", out / "best_controller.json", "--json")

@@ -142,6 +142,15 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from tuner.compare import compare_files
+
+    report = compare_files(args.controllers, args.out)
+    for path in report.files:
+        print(path)
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from tuner.report import report_controller_files, report_study_file
 
@@ -204,7 +213,10 @@ def build_parser() -> argparse.ArgumentParser:
     export = commands.add_parser(
         "export", help="write the best controller, Pareto and trial tables of a study",
         description="Write best_controller.json, pareto.csv, trials.csv and coefficients.txt "
-                    "to results/<name>/ (or --out).")
+                    "to results/<name>/ (or --out); for target both best_controller_c1.json "
+                    "(C1, for Mnom) and best_controller_c2.json (C2, for M1 and M2), and "
+                    "the tables per role. Each controller file's description says which "
+                    "study, trial and V's it came from.")
     export.add_argument("study", metavar="STUDY.toml")
     export.add_argument("--out", metavar="DIR", help="output folder (default results/<name>)")
     export.set_defaults(handler=cmd_export)
@@ -237,6 +249,17 @@ def build_parser() -> argparse.ArgumentParser:
                         help="output folder (default results/<name>/report, <name> the study "
                              "name or the controller file's stem)")
     report.set_defaults(handler=cmd_report)
+
+    compare = commands.add_parser(
+        "compare", help="several designs side by side: overlaid figures, Tables I and II",
+        description="Evaluate each controller file (C1 = C2) and write one page, in the "
+                    "report's format: Table II and Table I of every design side by side, "
+                    "loop margins, and overlaid time responses (Mnom, each design's worst "
+                    "M1 and M2 model), controller Bode plots and loop gains.")
+    compare.add_argument("controllers", nargs="+", metavar="CONTROLLER.json",
+                         help="two or more controller files")
+    compare.add_argument("--out", metavar="DIR", help="output folder (default results/compare)")
+    compare.set_defaults(handler=cmd_compare)
 
     bench = commands.add_parser(
         "bench", help="measure full evaluations per second",

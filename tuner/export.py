@@ -15,6 +15,8 @@ however low their objective values are.
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
 import json
 import math
 from pathlib import Path
@@ -341,14 +343,35 @@ def coefficients_text(name: str, target: str, storage: str,
     return "\n".join(lines) + "\n"
 
 
+def described(exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial, Controller]],
+              role: str, storage: str, when: str) -> Controller:
+    """The exported controller of ``role`` with a ``description``: the study,
+    trial and V's it came from, when, and for a C1/C2 pair how to score both."""
+    study, trial, controller = exported[role]
+    attrs = trial.user_attrs
+    keys = ("V_nom",) if role == "C1" else ("V_C2", "V_nom", "V1", "V2", "V")
+    values = ", ".join(f"{k} = {_number(attrs.get(k), 4)}" for k in keys)
+    text = (f"{role} exported {when} from study {study.study_name!r} in {storage}, "
+            f"trial {trial.number} ({attrs.get('source')}): {values}")
+    if set(exported) == set(ROLES):
+        c1, c2 = exported["C1"][1], exported["C2"][1]
+        text += (f". One half of a C1/C2 pair: C1 (best_controller_c1.json) acts on Mnom, "
+                 f"C2 (best_controller_c2.json) on M1 and M2; the total V = {bm.BETA_NOM} "
+                 f"V_nom(C1) + V_C2(C2) = {_number(total_v(c1, c2), 4)} needs both: python -m "
+                 "tuner evaluate best_controller_c2.json --c1 best_controller_c1.json")
+    elif role == "C2":
+        text += " (V and V_nom with C1 = C2)"
+    return dataclasses.replace(controller, spec={**controller.spec, "description": text,
+                                                 "name": f"{study.study_name} trial {trial.number}"})
+
+
 def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
     """Write the best controller(s), the Pareto set(s) and the trial table(s).
 
     Files in ``out_dir`` (created if needed), for target ``c1`` or ``c2``:
     ``best_controller.json``, ``pareto.csv``, ``trials.csv``,
-    ``coefficients.txt``. For target ``both``: ``best_controller_c1.json``,
-    ``best_controller_c2.json``, ``best_controller.json`` (= the C2 one),
-    ``pareto_c1.csv``, ``pareto_c2.csv``, ``trials_c1.csv``,
+    ``coefficients.txt``. For target ``both``: ``best_controller_c1.json`` (C1, for
+    Mnom), ``best_controller_c2.json`` (C2, for M1 and M2), ``pareto_c1.csv``, ``pareto_c2.csv``, ``trials_c1.csv``,
     ``trials_c2.csv``, ``coefficients.txt``.
 
     Parameters
@@ -380,14 +403,12 @@ def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
+    when = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
     if target == "both":
         for role in ROLES:
             path = out_dir / f"best_controller_{role.lower()}.json"
-            save(exported[role][2], path)
+            save(described(exported, role, storage, when), path)
             written.append(path)
-        path = out_dir / "best_controller.json"
-        save(exported["C2"][2], path)
-        written.append(path)
         for kind, index in (("pareto", 1), ("trials", 0)):
             for role in ROLES:
                 path = out_dir / f"{kind}_{role.lower()}.csv"
@@ -396,7 +417,7 @@ def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
     else:
         (role,) = studies
         path = out_dir / "best_controller.json"
-        save(exported[role][2], path)
+        save(described(exported, role, storage, when), path)
         written.append(path)
         for kind, index in (("pareto", 1), ("trials", 0)):
             path = out_dir / f"{kind}.csv"

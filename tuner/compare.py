@@ -1,0 +1,187 @@
+"""Several designs side by side: ``python -m tuner compare A.json B.json ...``.
+
+Each controller file is a design with C1 = C2. The page (the same HTML and
+Markdown format as ``report``, default folder ``results/compare``) has Table
+II and Table I of every design side by side, their loop margins, and
+overlaid figures: the tool position and torque on Mnom and on each design's
+worst model of M1 and M2, the controllers' Bode plots, and the loop gains
+with the sensitivity.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from objectives import benchmark as bm
+from objectives.controller import Controller, ControllerFileError, load
+from objectives.evaluate import Evaluation, Evaluator
+from objectives.models import NOMINAL
+from tuner.errors import InputError
+from tuner.report import (K1_VALUES, LOOP_SLOPES, SET_TITLES, Block, FigureRef, Heading,
+                          LoopAnalysis, Paragraph, Report, Table, TimeRun, _fmt, _prepare,
+                          analyze_loop, controller_bode_figure, controller_name,
+                          controllers_blocks, margins_table, save, simulate_runs, write_pages)
+
+__all__ = ["Design", "compare_files", "COMPARE_FIGURES"]
+
+#: Figure files of a comparison.
+COMPARE_FIGURES = {"time_nom": "compare_time_nom.png", "time_M1": "compare_time_M1.png",
+                   "time_M2": "compare_time_M2.png", "controller_bode": "compare_controller_bode.png",
+                   "loop_gain": "compare_loop_gain.png"}
+
+
+@dataclass
+class Design:
+    """One compared design: its label, controller (C1 = C2) and evaluation."""
+
+    label: str
+    controller: Controller
+    evaluation: Evaluation
+    runs: list[TimeRun]
+    loops: list[LoopAnalysis]
+
+
+def _labels(paths: Sequence[Path], controllers: Sequence[Controller]) -> list[str]:
+    labels = [controller_name(c, p.stem) for p, c in zip(paths, controllers)]
+    # Same names (e.g. two best_controller.json): tell them apart by their folder.
+    return [label if labels.count(label) == 1 else f"{label} ({p.parent.name or p.stem})"
+            for label, p in zip(labels, paths)]
+
+
+def time_overlay_figure(designs: Sequence[Design], key: str, path: Path) -> Path:
+    """Tool position and motor torque of each design's run ``key`` overlaid."""
+    fig = Figure(figsize=(13, 7.5), layout="constrained")
+    ax_z, ax_u = fig.subplots(2, 1, sharex=True, height_ratios=(3, 2))
+    for i, d in enumerate(designs):
+        run = next((r for r in d.runs if r.key == key), None)
+        if run is None:
+            continue
+        t = np.arange(run.response.tool_position.size) * bm.SAMPLE_TIME
+        z_mm = np.array(run.response.tool_position, dtype=float) * 1e3
+        z_mm[~np.isfinite(z_mm) | (np.abs(z_mm) >= bm.Z_BOUND * 1e3)] = np.nan
+        where = "" if key == "nom" else f" on {run.model.name}"
+        style = dict(color=f"C{i % 10}", linewidth=1.0 if i == 0 else 0.8)
+        ax_z.plot(t, z_mm, label=f"{d.label}{where}", **style)
+        ax_u.plot(t, np.array(run.response.torque, dtype=float), **style)
+    fig.suptitle(f"Time responses on {SET_TITLES[key]}" + ("" if key == "nom" else
+                 " (each design's own worst model)"), fontsize=13)
+    ax_z.set_ylabel("tool position z [mm]")
+    ax_u.set_ylabel("motor torque u [Nm]")
+    ax_u.set_xlabel("time [s]")
+    for ax in (ax_z, ax_u):
+        ax.grid(True, alpha=0.4)
+    ax_z.legend(fontsize=9, loc="lower right")
+    return save(fig, path)
+
+
+def loop_overlay_figure(designs: Sequence[Design], path: Path) -> Path:
+    """|L|, arg L and |S| of every design, both gear slopes (stiff solid, soft dashed)."""
+    fig = Figure(figsize=(11, 10.5), layout="constrained")
+    ax_m, ax_p, ax_s = fig.subplots(3, 1, sharex=True, height_ratios=(1.2, 1.2, 1.0))
+    for i, d in enumerate(designs):
+        for a in d.loops:
+            style = dict(color=f"C{i % 10}", linestyle="-" if a.slope == "high" else "--",
+                         linewidth=1.4)
+            label = f"{d.label}, k1_{a.slope}"
+            f = a.loop.f_hz
+            ax_m.semilogx(f, a.loop.magnitude_db,
+                          label=f"{label}: PM {_fmt(a.margins.phase_deg, 1)}°, "
+                                f"GM {_fmt(a.margins.gain_db, 1)} dB", **style)
+            ax_p.semilogx(f, a.loop.phase_deg, label=label, **style)
+            ax_s.semilogx(f, a.sensitivity.magnitude_db,
+                          label=f"{label}: Ms {_fmt(a.margins.ms, 2)}", **style)
+    fig.suptitle("Loop gain L = P(z)·z⁻¹·C(z) of Mnom and sensitivity S = 1/(1+L)", fontsize=13)
+    ax_m.axhline(0.0, color="0.4", linewidth=0.8)
+    ax_p.axhline(-180.0, color="0.4", linewidth=0.8)
+    ax_m.set_ylabel("|L| [dB]")
+    ax_p.set_ylabel("arg L [deg]")
+    ax_s.set_ylabel("|S| [dB]")
+    ax_s.set_xlabel("frequency [Hz]")
+    for ax in (ax_m, ax_p, ax_s):
+        ax.grid(True, which="both", alpha=0.35)
+        ax.legend(fontsize=8, loc="best")
+    return save(fig, path)
+
+
+def cost_comparison_table(designs: Sequence[Design]) -> Table:
+    rows = []
+    for d in designs:
+        e = d.evaluation
+        rows.append([d.label, d.controller.structure, str(d.controller.order), _fmt(e.V_nom, 2),
+                     _fmt(e.V1, 2), _fmt(e.V2, 2), _fmt(e.V, 2), _fmt(e.V_C2, 2),
+                     "yes" if e.feasible else f"no ({len(e.violations)} violations)"])
+    return Table(["design", "structure", "order", "V_nom", "V1", "V2",
+                  f"V = {bm.BETA_NOM} V_nom + V1 + {bm.BETA_2} V2", "V_C2", "feasible"], rows,
+                 "Table II: cost and feasibility (C1 = C2)", "llr" + "r" * 5 + "l")
+
+
+def measures_comparison_table(designs: Sequence[Design], set_name: str) -> Table:
+    rows = []
+    for name in bm.MEASURE_NAMES:
+        cells = [name, bm.MEASURE_UNITS[name]]
+        for d in designs:
+            table = d.evaluation.measures.get(set_name)
+            cells.append("-" if table is None else _fmt(table[name]))
+        rows.append(cells)
+    title = {"nom": "Mnom", "M1": "M1 (worst over the set)", "M2": "M2 (worst over the set)"}
+    return Table(["measure", "unit"] + [d.label for d in designs], rows,
+                 f"Table I: performance measures, {title[set_name]}", "ll" + "r" * len(designs))
+
+
+def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None,
+                  evaluator: Evaluator | None = None) -> Report:
+    """Evaluate every controller file (C1 = C2) and write the comparison page."""
+    if len(paths) < 2:
+        raise InputError("compare needs at least two controller files "
+                         "(e.g. studies/reference_pid.json results/c2_best/best_controller.json)")
+    paths = [Path(p) for p in paths]
+    try:
+        controllers = [load(p) for p in paths]
+    except ControllerFileError as exc:
+        raise InputError(str(exc)) from None
+    out = _prepare(Path(out_dir) if out_dir else Path("results") / "compare")
+    evaluator = evaluator or Evaluator()
+    designs = []
+    for label, controller in zip(_labels(paths, controllers), controllers):
+        evaluation = evaluator.evaluate(controller)
+        runs = simulate_runs(evaluation, {"C1": controller, "C2": controller, "C1=C2": controller},
+                             {"C1": label, "C2": label, "C1=C2": label})
+        loops = [analyze_loop(NOMINAL, controller, s) for s in LOOP_SLOPES]
+        designs.append(Design(label, controller, evaluation, runs, loops))
+
+    report = Report(out)
+    files = report.files
+    blocks: list[Block] = [
+        Paragraph("Designs compared on the Moberg-Öhr-Gunnarsson flexible-manipulator benchmark, "
+                  "each with C1 = C2: " + ", ".join(f"{d.label} (`{p}`)" for d, p in zip(designs, paths))
+                  + "."),
+        Heading("Results"), cost_comparison_table(designs)]
+    blocks += [measures_comparison_table(designs, s) for s in ("nom", "M1", "M2")]
+    blocks.append(Heading("Time responses (paper Fig. 8-10)"))
+    for key in ("nom", "M1", "M2"):
+        name = COMPARE_FIGURES[f"time_{key}"]
+        files.append(time_overlay_figure(designs, key, out / name))
+        blocks.append(FigureRef(name, f"Tool position and motor torque on {SET_TITLES[key]}"
+                                      + ("" if key == "nom" else ", for each design its own")
+                                      + "."))
+    name = COMPARE_FIGURES["controller_bode"]
+    files.append(controller_bode_figure([(d.label, d.controller) for d in designs], out / name))
+    blocks += [Heading("Controller frequency responses (paper Fig. 15, 16)"),
+               FigureRef(name, "Magnitude and phase of the controllers (e → u).")]
+    name = COMPARE_FIGURES["loop_gain"]
+    files.append(loop_overlay_figure(designs, out / name))
+    loops = {d.label: d.loops for d in designs}
+    blocks += [Heading("Loop gain, margins and sensitivity (Mnom, linearized)"),
+               FigureRef(name, f"Loop gains at k1_high = {K1_VALUES['high']:g} (solid) and "
+                               f"k1_low = {K1_VALUES['low']:g} Nm/rad (dashed)."),
+               margins_table(loops, {label: label for label in loops})]
+    blocks.append(Heading("Controllers"))
+    blocks += controllers_blocks([(d.label, d.controller) for d in designs])
+    write_pages(report, "Benchmark comparison: " + " vs ".join(d.label for d in designs), blocks)
+    report.evaluation = designs[0].evaluation
+    return report
