@@ -103,6 +103,12 @@ def test_target_both_runs_two_searches_and_exports_both(tmp_path):
     c1, c2 = load(tmp_path, "pair.c1", "pair"), load(tmp_path, "pair.c2", "pair")
     assert c1.metric_names == ["V_nom"] and c2.metric_names == ["V_C2"]
     assert {t.user_attrs["role"] for t in c1.trials} == {"C1"}
+    # C2 runs first; C1 also starts from C2's best (unless that is the enqueued PID itself).
+    assert c2.trials[0].datetime_start < c1.trials[0].datetime_start
+    first_c2 = min((t for t in c2.trials if t.user_attrs["feasible"]), key=lambda t: t.values[0])
+    sources = [t.user_attrs.get("source", "") for t in c1.trials]
+    assert (f"enqueued: best of pair.c2, trial {first_c2.number}" in sources
+            or first_c2.params == c1.trials[0].params)
     assert tuner(tmp_path, "export", study_file).returncode == 0
     out = tmp_path / "results" / "pair"
     evaluated = tuner(tmp_path, "evaluate", out / "best_controller_c2.json", "--c1",

@@ -19,6 +19,7 @@ import dataclasses
 import datetime
 import json
 import math
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -533,7 +534,9 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
                   f"{trial.user_attrs.get('source')}){gain}",
                   f"  {'':<11}{others}"]
         if trial.params:
-            lines.append(f"  {'parameters':<11}{_params_text(trial.params)}")
+            lines += textwrap.wrap(_params_text(trial.params), width=92,
+                                   initial_indent=f"  {'parameters':<11}",
+                                   subsequent_indent=" " * 13, break_on_hyphens=False)
         spec = trial.user_attrs.get("controller") or {}
         try:
             order = from_dict(spec).order
@@ -555,8 +558,11 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         exported = ("best_controller_c1.json and best_controller_c2.json" if target == "both"
                     else "best_controller.json")
         where = f"{out}/" if out is not None else "the results folder"
-        lines += [f"next:    python -m tuner export {study_file}   # {exported}, tables, in {where}",
-                  f"         python -m tuner report {study_file}   # figures and tables of the best",
-                  f"         python -m tuner refine {study_file}   # polish the best by gradients",
-                  f"         python -m tuner dashboard {study_file}   # browse every trial"]
+        steps = [("export", f"{exported} and tables, in {where}"),
+                 ("report", "figures and tables of the best"),
+                 ("refine", "polish the best by gradients"),
+                 ("dashboard", "browse every trial")]
+        width = max(len(f"python -m tuner {c} {study_file}") for c, _ in steps)
+        lines += [f"{'next:' if i == 0 else '':<9}{f'python -m tuner {c} {study_file}':<{width}}  # {what}"
+                  for i, (c, what) in enumerate(steps)]
     return "\n".join(lines)

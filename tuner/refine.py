@@ -28,7 +28,7 @@ from objectives.controller import Controller
 from objectives.evaluate import Evaluator
 from tuner.errors import InputError
 from tuner.export import load_studies
-from tuner.search import Objective, open_storage
+from tuner.search import CONSTRAINTS_KEY, Objective, open_storage
 from tuner.study import DEFAULT_OBJECTIVE, LoadedStudy
 
 #: Relative step of the central differences of the parameter-to-realization map.

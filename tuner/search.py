@@ -27,6 +27,7 @@ import sqlite3
 import time
 import warnings
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import optuna
@@ -34,8 +35,7 @@ import sqlalchemy
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 
-from objectives import benchmark as bm
-from objectives.controller import Controller
+from objectives.controller import Controller, from_dict
 from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Stopped, worst_models
 from tuner.errors import InputError
 from tuner.export import best_trial, summary
@@ -438,9 +438,11 @@ class _StopOnInterrupt:
 
 # --- Run ---------------------------------------------------------------------------
 
-def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective) -> None:
-    """Evaluate the study file's controllers first (once, when the study is new)."""
-    for entry, controller in loaded.enqueued:
+def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
+             starts: Sequence[tuple[str, Controller]] = ()) -> None:
+    """Evaluate the study file's controllers, then ``starts``, first (once,
+    when the study is new)."""
+    for entry, controller in [*loaded.enqueued, *starts]:
         source = f"enqueued: {entry}"
         params = loaded.structure.params_of(controller, loaded.space)
         if params is not None and isinstance(study.sampler, WarmStartCmaEs):
@@ -491,8 +493,13 @@ def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_
 
 
 def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
-             stopper: _StopOnInterrupt) -> optuna.Study:
-    """Create or continue the Optuna study of one role and optimize it."""
+             stopper: _StopOnInterrupt, starts: Sequence[tuple[str, Controller]] = ()
+             ) -> optuna.Study:
+    """Create or continue the Optuna study of one role and optimize it.
+
+    A new study first evaluates the file's enqueued controllers and
+    ``starts`` (label, controller); the search then starts at the best of them.
+    """
     settings = loaded.study
     names = settings.objective_names(role)
     study_name = settings.study_name(role)
@@ -505,7 +512,8 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
     if new:
         study.set_user_attr("definition", settings.definition(role, loaded.space))
         study.set_metric_names(names)  # the dashboard's axis labels
-        _enqueue(study, loaded, objective)
+        _enqueue(study, loaded, objective, starts)
+        study.sampler = study_sampler(study, loaded)  # at the best start, not the first
     else:
         for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
             log.info("trial %d: left RUNNING by a killed run, marked failed and retried", number)
@@ -566,8 +574,16 @@ def run_study(loaded: LoadedStudy) -> int:
                  settings.target, settings.structure, settings.sampler_name, settings.storage_url)
         studies = {}
         with _StopOnInterrupt() as stopper:
-            for role in settings.roles:
-                studies[role] = run_role(loaded, role, storage, evaluator, stopper)
+            # Target both: C2 first, then C1 also from C2's best. C2's constraints
+            # include Mnom's, so its best is a feasible C1 too (measured on
+            # both_best: C1 from the reference PID stalled at V_nom 74.43; C2's
+            # best alone has 68.77).
+            for role in sorted(settings.roles, reverse=True):
+                best_c2 = best_trial(studies["C2"]) if role == "C1" and "C2" in studies else None
+                starts = [] if best_c2 is None else [
+                    (f"best of {studies['C2'].study_name}, trial {best_c2.number}",
+                     from_dict(best_c2.user_attrs["controller"]))]
+                studies[role] = run_role(loaded, role, storage, evaluator, stopper, starts)
                 if stopper.requested:
                     break
         _print_summary(loaded, studies)
