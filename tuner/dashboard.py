@@ -59,6 +59,8 @@ class FeasibleBestStorage(BaseStorage):
         return min(feasible, key=lambda t: (sign * t.values[0], t.number))
 
     def __getattr__(self, name: str) -> Any:  # the non-abstract rest, e.g. get_n_trials
+        if name == "_backend":  # not set yet (e.g. while unpickling): no recursion
+            raise AttributeError(name)
         return getattr(self._backend, name)
 
 

@@ -35,7 +35,7 @@ import sqlalchemy
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 
-from objectives.controller import Controller, from_dict
+from objectives.controller import Controller
 from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Stopped, worst_models
 from tuner.errors import InputError
 from tuner.export import best_trial, summary
@@ -439,12 +439,13 @@ class _StopOnInterrupt:
 # --- Run ---------------------------------------------------------------------------
 
 def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
-             starts: Sequence[tuple[str, Controller]] = ()) -> None:
-    """Evaluate the study file's controllers, then ``starts``, first (once,
-    when the study is new)."""
-    for entry, controller in [*loaded.enqueued, *starts]:
+             starts: Sequence[tuple[str, dict[str, float]]] = ()) -> None:
+    """Evaluate the study file's controllers, then ``starts`` (label, the
+    structure's parameters), first (once, when the study is new)."""
+    files = [(entry, controller, loaded.structure.params_of(controller, loaded.space))
+             for entry, controller in loaded.enqueued]
+    for entry, controller, params in [*files, *((e, None, p) for e, p in starts)]:
         source = f"enqueued: {entry}"
-        params = loaded.structure.params_of(controller, loaded.space)
         if params is not None and isinstance(study.sampler, WarmStartCmaEs):
             trial = objective.finished_trial(params)
             trial.user_attrs["source"] = source
@@ -493,12 +494,13 @@ def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_
 
 
 def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
-             stopper: _StopOnInterrupt, starts: Sequence[tuple[str, Controller]] = ()
+             stopper: _StopOnInterrupt, starts: Sequence[tuple[str, dict[str, float]]] = ()
              ) -> optuna.Study:
     """Create or continue the Optuna study of one role and optimize it.
 
     A new study first evaluates the file's enqueued controllers and
-    ``starts`` (label, controller); the search then starts at the best of them.
+    ``starts`` (label, parameters of the structure); the search then starts
+    at the best of them.
     """
     settings = loaded.study
     names = settings.objective_names(role)
@@ -508,12 +510,14 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
                                 sampler=optuna.samplers.RandomSampler(settings.seed),
                                 directions=["minimize"] * len(names))
     study.sampler = study_sampler(study, loaded)
+    start = warm_start(study, loaded)
     objective = Objective(loaded, role, evaluator, study)
     if new:
         study.set_user_attr("definition", settings.definition(role, loaded.space))
         study.set_metric_names(names)  # the dashboard's axis labels
         _enqueue(study, loaded, objective, starts)
-        study.sampler = study_sampler(study, loaded)  # at the best start, not the first
+        if warm_start(study, loaded) != start:  # a later start is better: search from there
+            study.sampler = study_sampler(study, loaded)
     else:
         for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
             log.info("trial %d: left RUNNING by a killed run, marked failed and retried", number)
@@ -526,7 +530,7 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
         print(f"{study_name}: already has {done} (n_trials = "
               f"{settings.n_trials}); raise n_trials in {loaded.path} to continue")
         return study
-    if complete:
+    if complete and not new:
         print(f"{study_name}: continuing with {done}")
     progress = Progress(study_name, remaining, names)
     stored_best = best_trial(study)
@@ -580,9 +584,9 @@ def run_study(loaded: LoadedStudy) -> int:
             # best alone has 68.77).
             for role in sorted(settings.roles, reverse=True):
                 best_c2 = best_trial(studies["C2"]) if role == "C1" and "C2" in studies else None
-                starts = [] if best_c2 is None else [
+                starts = [] if best_c2 is None or not best_c2.params else [
                     (f"best of {studies['C2'].study_name}, trial {best_c2.number}",
-                     from_dict(best_c2.user_attrs["controller"]))]
+                     dict(best_c2.params))]
                 studies[role] = run_role(loaded, role, storage, evaluator, stopper, starts)
                 if stopper.requested:
                     break
