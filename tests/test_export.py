@@ -152,6 +152,7 @@ def test_export_single(multi, storage, tmp_path):
     stored = from_dict(pid(Kp=20.0))
     loaded = load(out / "best_controller.json")
     description = loaded.spec.pop("description")
+    assert loaded.spec.pop("name") == "multi trial 0"
     assert loaded.spec == stored.spec and loaded.key() == stored.key()
     assert description.startswith("C2 exported ") and "from study 'multi'" in description
     assert "trial 0 (" in description and "V_C2 = " in description
@@ -192,6 +193,7 @@ def test_export_both(storage, tmp_path):
     for role, spec in (("c1", c1_controller), ("c2", tf)):
         loaded = load(out / f"best_controller_{role}.json").spec
         description = loaded.pop("description")
+        assert loaded.pop("name").startswith(f"pair.{role} trial ")
         assert loaded == from_dict(spec).spec
         assert description.startswith(f"{role.upper()} exported ")
         assert "total V = 0.6 V_nom(C1) + V_C2(C2)" in description and "--c1" in description
@@ -212,7 +214,7 @@ def test_export_both(storage, tmp_path):
 
     shown = summary(storage, "pair", "both")
     assert "study pair.c1" in shown and "study pair.c2" in shown
-    assert f"total V = 0.6 * V_nom(C1 trial 0) + V_C2(C2 trial 0) = {total:.4f}" in shown
+    assert f"total V = 0.6 V_nom(C1, trial 0) + V_C2(C2, trial 0) = {total:.3f}" in shown
 
 
 def test_missing_study_and_storage(storage, tmp_path, multi):
@@ -244,9 +246,8 @@ def test_summary_single(multi, storage):
     multi.add_trial(optuna.trial.create_trial(state=optuna.trial.TrialState.FAIL))
     multi.add_trial(optuna.trial.create_trial(state=optuna.trial.TrialState.FAIL))
     text = summary(storage, "multi", "c2")
-    assert "7 complete, 2 failed, 0 running, 0 pruned" in text
-    assert "6/7 feasible (86 %)" in text
-    assert "V_nom = 10.0000, V2 = 20.0000  (trial 0, sampled)" in text
-    assert "V1 = 5.0000" in text and "V_C2 = 11.0000" in text
-    assert re.search(r"pareto\s+4 trials", text)
+    assert "9 trials: 7 evaluated in full (6 feasible, 86 %), 2 failed" in text
+    assert "V_nom = 10.000, V2 = 20.000 (trial 0, sampled)" in text
+    assert "V1 = 5.000" in text and "V_C2 = 11.000" in text
+    assert re.search(r"pareto\s+4 feasible designs not dominated", text)
     assert "total V" not in text

@@ -43,7 +43,8 @@ def test_refine_improves_the_true_objective(tmp_path):
     # export sees it, evaluate reproduces it
     assert tuner(tmp_path, "export", study_file).returncode == 0
     best = json.loads((tmp_path / "results" / "tiny" / "best_controller.json").read_text())
-    assert "refined from trial 0" in best.pop("description") and best == new.user_attrs["controller"]
+    assert "refined from trial 0" in best.pop("description") and best.pop("name") == "tiny trial 1"
+    assert best == {k: v for k, v in new.user_attrs["controller"].items() if k != "description"}
 
 
 def test_refine_without_feasible_trials_is_an_input_error(tmp_path):

@@ -16,6 +16,8 @@ from optuna.trial import TrialState
 from conftest import ROOT
 
 REFERENCE = ROOT / "studies" / "reference_pid.json"
+#: The trials n_trials counts: evaluated in full, stopped early, or diverged.
+FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
@@ -43,8 +45,12 @@ def test_run_resume_export_evaluate(tmp_path):
     first = tuner(tmp_path, "run", study_file)
     assert first.returncode == 0, first.stderr
     study = load(tmp_path)
+    assert len(study.get_trials(states=FINISHED)) == 8 == len(study.trials)
     trials = study.get_trials(states=(TrialState.COMPLETE,))
-    assert len(trials) == 8
+    # A diverged design is a result without a V: pruned, infeasible, the reason stored.
+    for t in study.get_trials(states=(TrialState.PRUNED,)):
+        assert t.values is None and t.user_attrs["stopped"].startswith("diverged: ")
+        assert t.user_attrs["feasible"] is False and "V_C2" not in t.user_attrs
     assert trials[0].user_attrs["source"].startswith("enqueued")
     assert trials[0].params == {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042}
     assert trials[0].user_attrs["V"] == pytest.approx(151.4218, abs=1e-3)
@@ -57,24 +63,28 @@ def test_run_resume_export_evaluate(tmp_path):
 
     # Running the same file again continues: nothing re-run, nothing lost.
     again = tuner(tmp_path, "run", study_file)
-    assert again.returncode == 0 and "already has 8 complete trials" in again.stdout
+    assert again.returncode == 0 and "already has" in again.stdout
+    assert "(n_trials = 8)" in again.stdout
     assert len(load(tmp_path).trials) == 8
     # A larger n_trials continues the same study.
     write_study(tmp_path, n_trials=11)
     more = tuner(tmp_path, "run", study_file)
     assert more.returncode == 0, more.stderr
+    assert len(load(tmp_path).get_trials(states=FINISHED)) == 11
     after = load(tmp_path).get_trials(states=(TrialState.COMPLETE,))
-    assert len(after) == 11
-    assert [(t.number, t.values) for t in after[:8]] == [(t.number, t.values) for t in trials]
+    assert [(t.number, t.values) for t in after[:len(trials)]] == [(t.number, t.values) for t in trials]
 
     exported = tuner(tmp_path, "export", study_file)
     assert exported.returncode == 0, exported.stderr
     out = tmp_path / "results" / "tiny"
     for name in ("best_controller.json", "pareto.csv", "trials.csv", "coefficients.txt"):
         assert (out / name).stat().st_size > 0
-    best = min((t for t in after if t.user_attrs["feasible"]), key=lambda t: t.values[0])
+    best = min((t for t in after if t.user_attrs.get("feasible")), key=lambda t: t.values[0])
     written = json.loads((out / "best_controller.json").read_text())
-    assert "trial" in written.pop("description") and written == best.user_attrs["controller"]
+    assert "trial" in written.pop("description")
+    assert written.pop("name") == best.user_attrs["controller"].get("name", f"tiny trial {best.number}")
+    assert written == {k: v for k, v in best.user_attrs["controller"].items()
+                       if k not in ("name", "description")}
 
     # evaluate reproduces the stored V's exactly
     evaluated = tuner(tmp_path, "evaluate", out / "best_controller.json", "--json")
@@ -88,7 +98,7 @@ def test_run_resume_export_evaluate(tmp_path):
 
     shown = tuner(tmp_path, "show", study_file)
     assert shown.returncode == 0, shown.stderr
-    assert "11 trials: 11 evaluated in full" in shown.stdout and f"trial {best.number}" in shown.stdout
+    assert f"11 trials: {len(after)} evaluated in full" in shown.stdout and f"trial {best.number}" in shown.stdout
     assert "last run   reached n_trials at " in shown.stdout
     assert "start      V_C2 = 104.815 (trial 0, enqueued" in shown.stdout
     assert f"python -m tuner export {study_file}" in shown.stdout
@@ -102,10 +112,10 @@ def test_target_both_runs_two_searches_and_exports_both(tmp_path):
     assert "total V = 0.6 V_nom(C1, trial" in ran.stdout
     c1, c2 = load(tmp_path, "pair.c1", "pair"), load(tmp_path, "pair.c2", "pair")
     assert c1.metric_names == ["V_nom"] and c2.metric_names == ["V_C2"]
-    assert {t.user_attrs["role"] for t in c1.trials} == {"C1"}
+    assert {t.user_attrs["role"] for t in c1.get_trials(states=(TrialState.COMPLETE,))} == {"C1"}
     # C2 runs first; C1 also starts from C2's best (unless that is the enqueued PID itself).
     assert c2.trials[0].datetime_start < c1.trials[0].datetime_start
-    first_c2 = min((t for t in c2.trials if t.user_attrs["feasible"]), key=lambda t: t.values[0])
+    first_c2 = min((t for t in c2.trials if t.user_attrs.get("feasible")), key=lambda t: t.values[0])
     sources = [t.user_attrs.get("source", "") for t in c1.trials]
     assert (f"enqueued: best of pair.c2, trial {first_c2.number}" in sources
             or first_c2.params == c1.trials[0].params)
@@ -114,8 +124,8 @@ def test_target_both_runs_two_searches_and_exports_both(tmp_path):
     evaluated = tuner(tmp_path, "evaluate", out / "best_controller_c2.json", "--c1",
                       out / "best_controller_c1.json", "--json")
     result = json.loads(evaluated.stdout)
-    best_c1 = min((t for t in c1.trials if t.user_attrs["feasible"]), key=lambda t: t.values[0])
-    best_c2 = min((t for t in c2.trials if t.user_attrs["feasible"]), key=lambda t: t.values[0])
+    best_c1 = min((t for t in c1.trials if t.user_attrs.get("feasible")), key=lambda t: t.values[0])
+    best_c2 = min((t for t in c2.trials if t.user_attrs.get("feasible")), key=lambda t: t.values[0])
     assert result["V_nom"] == best_c1.user_attrs["V_nom"]
     assert result["V1"] == best_c2.user_attrs["V1"] and result["V2"] == best_c2.user_attrs["V2"]
 
@@ -179,11 +189,12 @@ def test_sigkill_mid_trial_loses_nothing_and_retries(tmp_path, moment):
     killed = load(tmp_path)
     running = [t for t in killed.trials if t.state == TrialState.RUNNING]
     complete = {t.number: t.values for t in killed.trials if t.state == TrialState.COMPLETE}
+    finished = [t for t in killed.trials if t.state in FINISHED]
     assert len(running) == 1 and len(complete) >= 4
     stale = running[0].number
 
     time.sleep(2.5)  # past the grace period: the killed trial's heartbeat is stale
-    write_study(tmp_path, n_trials=len(complete) + 3)
+    write_study(tmp_path, n_trials=len(finished) + 3)
     resumed = tuner(tmp_path, "run", study_file)
     assert resumed.returncode == 0, resumed.stderr
     trials = load(tmp_path).trials
@@ -191,7 +202,7 @@ def test_sigkill_mid_trial_loses_nothing_and_retries(tmp_path, moment):
     assert by_number[stale].state == TrialState.FAIL
     assert not [t for t in trials if t.state == TrialState.RUNNING]
     retried = [t for t in trials if t.system_attrs.get("failed_trial") == stale]
-    assert len(retried) == 1 and retried[0].state == TrialState.COMPLETE
+    assert len(retried) == 1 and retried[0].state in FINISHED
     # the retry re-runs whatever parameters the killed trial had sampled
     assert {k: retried[0].params[k] for k in running[0].params} == running[0].params
     for number, values in complete.items():  # completed trials untouched
@@ -240,7 +251,7 @@ def test_dashboard_style_readers_do_not_fail_the_run(tmp_path):
     assert process.returncode == 0, err
     assert "locked" not in err
     assert len(reads) >= 10 and not errors, errors[:3]
-    assert len(load(tmp_path).get_trials(states=(TrialState.COMPLETE,))) == 25
+    assert len(load(tmp_path).get_trials(states=FINISHED)) == 25
     with sqlite3.connect(tmp_path / "tiny.db") as db:
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
@@ -314,6 +325,6 @@ def test_every_sampler_runs_from_the_embedded_pid(tmp_path, sampler):
     assert first.user_attrs["V_C2"] == pytest.approx(104.81535365, abs=1e-6)
     stopped = [t for t in trials if t.state == TrialState.PRUNED]
     # Early stopping is CMA-ES's default only, and a stopped trial says why.
-    assert all(t.user_attrs["stopped"].startswith("stopped after") for t in stopped)
-    if sampler != "cmaes":
-        assert not stopped
+    assert all(t.user_attrs["stopped"].startswith(("stopped after", "diverged: ")) for t in stopped)
+    if sampler != "cmaes":   # only diverged designs, which have no V
+        assert all(t.user_attrs["stopped"].startswith("diverged: ") for t in stopped)

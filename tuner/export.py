@@ -362,8 +362,9 @@ def described(exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial, 
                  "tuner evaluate best_controller_c2.json --c1 best_controller_c1.json")
     elif role == "C2":
         text += " (V and V_nom with C1 = C2)"
-    return dataclasses.replace(controller, spec={**controller.spec, "description": text,
-                                                 "name": f"{study.study_name} trial {trial.number}"})
+    name = controller.spec.get("name") or f"{study.study_name} trial {trial.number}"
+    return dataclasses.replace(controller, spec={**controller.spec, "name": name,
+                                                 "description": text})
 
 
 def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
@@ -498,8 +499,13 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         n_feasible = sum(_is_feasible(t) for t in _complete_trials(study))
         parts = [f"{complete:,} evaluated in full ({n_feasible:,} feasible"
                  + (f", {100 * n_feasible / complete:.0f} %)" if complete else ")")]
-        for label, state in (("stopped early", optuna.trial.TrialState.PRUNED),
-                             ("failed", optuna.trial.TrialState.FAIL),
+        pruned = [t for t in trials if t.state == optuna.trial.TrialState.PRUNED]
+        diverged = sum(str(t.user_attrs.get("stopped", "")).startswith("diverged") for t in pruned)
+        if len(pruned) - diverged:
+            parts.append(f"{len(pruned) - diverged:,} stopped early")
+        if diverged:
+            parts.append(f"{diverged:,} diverged (no V)")
+        for label, state in (("failed", optuna.trial.TrialState.FAIL),
                              ("running", optuna.trial.TrialState.RUNNING),
                              ("waiting", optuna.trial.TrialState.WAITING)):
             if count[state]:

@@ -38,7 +38,7 @@ from optuna.trial import FrozenTrial, TrialState
 from objectives.controller import Controller
 from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Stopped, worst_models
 from tuner.errors import InputError
-from tuner.export import best_trial, summary
+from tuner.export import best_trial, plural, summary
 from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
 from tuner.spaces import suggest
 from tuner.study import LoadedStudy, Study, StudyFileError, sqlite_path
@@ -233,11 +233,11 @@ class Objective:
             # Its controller follows from its parameters; few attributes, few writes.
             return None, {"stopped": result.reason}, result
         values, attrs = self._values(result, controller)
-        if values is None:
-            diverged = [r.spec.model.name + ("" if r.spec.regular else f" ({r.spec.case})")
-                        for r in result.runs if r.measures is None]
+        if values is None:  # no V: kept as a result, infeasible, with the reason
+            diverged = [r.spec.model.name for r in result.runs if r.measures is None and r.spec.scored]
             stopped = Stopped(math.inf, math.inf, len(result.runs), len(result.runs), diverged)
-            return None, {"stopped": stopped.reason}, stopped
+            attrs["stopped"] = stopped.reason
+            return None, attrs, stopped
         if result.feasible and (self.incumbent is None or values[0] < self.incumbent):
             self.incumbent = values[0]
             self.first = tuple(attrs.get("worst_models", ()))
@@ -246,7 +246,8 @@ class Objective:
     def __call__(self, trial: optuna.Trial) -> list[float] | float:
         values, attrs, stopped = self.result(suggest(trial, self.distributions))
         if stopped is not None:
-            trial.set_user_attr("stopped", stopped.reason)
+            for key, value in attrs.items():   # "stopped", and all of a diverged design's
+                trial.set_user_attr(key, value)
             if math.isfinite(stopped.lower_bound):  # a diverged design gets no value at all
                 trial.report(stopped.lower_bound, step=stopped.runs_done)
             raise optuna.TrialPruned(stopped.reason)
@@ -370,6 +371,7 @@ class Progress:
                                    "{desc}: {n_fmt} trials, {elapsed}{postfix}")
         self.best: list[float] | None = None
         self.stopped = 0
+        self.diverged = 0
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
         if trial.state == TrialState.COMPLETE:
@@ -381,14 +383,18 @@ class Progress:
                      ", ".join(f"{v:.4f}" for v in trial.values), feasible,
                      trial.user_attrs.get("V"), trial.user_attrs.get("n_violations"), trial.params)
         elif trial.state == TrialState.PRUNED:
-            self.stopped += 1
+            if str(trial.user_attrs.get("stopped", "")).startswith("diverged"):
+                self.diverged += 1
+            else:
+                self.stopped += 1
             log.info("trial %d: %s", trial.number, trial.user_attrs.get("stopped", "pruned"))
         else:
             log.info("trial %d: %s", trial.number, trial.state.name.lower())
         self.new += 1
         minutes = (time.monotonic() - self.started) / 60
         best = "none yet" if self.best is None else ", ".join(f"{v:.2f}" for v in self.best)
-        stopped = f", {self.stopped} stopped early" if self.stopped else ""
+        stopped = (f", {self.stopped} stopped early" if self.stopped else "") + \
+            (f", {self.diverged} diverged" if self.diverged else "")
         self.bar.set_postfix_str(f"best feasible {'/'.join(self.names)}: {best}, "
                                  f"{self.new / max(minutes, 1e-9):.0f}/min{stopped}", refresh=False)
         self.bar.update(1)
@@ -524,7 +530,8 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
     # n_trials counts the trials evaluated to the end or stopped early.
     complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
     stopped = len(study.get_trials(deepcopy=False, states=(TrialState.PRUNED,)))
-    done = f"{complete} complete trials" + (f" and {stopped} stopped early" if stopped else "")
+    done = (plural(complete, "complete trial")
+            + (f" and {stopped:,} stopped early or diverged" if stopped else ""))
     remaining = None if settings.n_trials is None else max(settings.n_trials - complete - stopped, 0)
     if remaining == 0:
         print(f"{study_name}: already has {done} (n_trials = "
