@@ -161,3 +161,22 @@ def test_rendered_page_shows_the_feasible_best(truth_study, dashboard):
     assert re.search(r'class="legendtext"[^>]*>Infeasible<', page)
     # Its axis is named after the objective, not "Objective 0".
     assert "V_C2" in page
+
+
+def test_trial_attributes_written_at_once(tmp_path):
+    """TunerStorage.set_trial_attrs: the same stored attributes as one
+    set_user_attr / set_trial_system_attr call each, in one statement."""
+    from tuner.search import TunerStorage, _set_attrs
+
+    storage = TunerStorage(f"sqlite:///{(tmp_path / 'attrs.db').as_posix()}")
+    study = optuna.create_study(study_name="attrs", storage=storage)
+    trial = study.ask()
+    trial.set_user_attr("M1_e1", "to be replaced")
+    attrs = {"M1_e1": 7.5, "V_C2": 94.5, "feasible": True, "violations": [{"model": "M1[3]"}]}
+    _set_attrs(trial, attrs, {CONSTRAINTS_KEY: [0.25]})
+    study.tell(trial, 1.0)
+    stored = study.trials[0]
+    assert stored.user_attrs == attrs and stored.constraints == {"0": 0.25}
+    with pytest.raises(RuntimeError):   # a finished trial stays as it is
+        storage.set_trial_attrs(stored._trial_id, {"M1_e1": 0.0}, {})
+    assert study.trials[0].user_attrs["M1_e1"] == 7.5

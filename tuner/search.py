@@ -20,6 +20,7 @@ retries (Optuna's stale-trial handling with ``RetryFailedTrialCallback``).
 from __future__ import annotations
 
 import datetime
+import json
 import logging
 import math
 import signal
@@ -59,6 +60,44 @@ _SQLITE_TIMEOUT_S = 60
 
 # --- Storage -------------------------------------------------------------------
 
+class TunerStorage(RDBStorage):
+    """Optuna's RDB storage, able to write many attributes of a trial at once.
+
+    A trial stores ~60 attributes (the V's, 45 measures, ..); one commit each
+    took 80 ms a trial on SQLite, more than the trial's evaluation. Here they
+    go in one transaction, through the statements ``set_trial_user_attr``
+    runs (Optuna's internals; ``tests/test_dashboard.py`` reads them back).
+    """
+
+    def set_trial_attrs(self, trial_id: int, user_attrs: dict[str, Any],
+                        system_attrs: dict[str, Any]) -> None:
+        """``set_trial_user_attr`` and ``set_trial_system_attr`` for every
+        item, committed together."""
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+        from sqlalchemy.dialects import postgresql, sqlite
+
+        dialect = {"sqlite": sqlite, "postgresql": postgresql}.get(self.engine.name)
+        with _create_scoped_session(self.scoped_session, True) as session:
+            trial = models.TrialModel.find_or_raise_by_id(trial_id, session)
+            self.check_trial_is_updatable(trial_id, trial.state)
+            for model, attrs in ((models.TrialUserAttributeModel, user_attrs),
+                                 (models.TrialSystemAttributeModel, system_attrs)):
+                if not attrs:
+                    continue
+                if dialect is None:  # e.g. MySQL: Optuna's own statement per attribute
+                    for key, value in attrs.items():
+                        self._set_trial_attr_without_commit(session, model, trial_id, key, value)
+                    continue
+                # One upsert of every row, as Optuna's per-attribute upsert does each.
+                insert = dialect.insert(model).values(
+                    [{"trial_id": trial_id, "key": key, "value_json": json.dumps(value)}
+                     for key, value in attrs.items()])
+                session.execute(insert.on_conflict_do_update(
+                    index_elements=[model.trial_id, model.key],
+                    set_={"value_json": insert.excluded.value_json}))
+
+
 def open_storage(study: Study) -> RDBStorage:
     """The study's RDB storage, creating SQLite files in WAL mode."""
     url = study.storage_url
@@ -76,7 +115,7 @@ def open_storage(study: Study) -> RDBStorage:
     # Optuna's documented way to recover killed trials.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        storage = RDBStorage(url, engine_kwargs=engine_kwargs,
+        storage = TunerStorage(url, engine_kwargs=engine_kwargs,
                              heartbeat_interval=study.heartbeat_interval,
                              grace_period=study.grace_period_s,
                              heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
@@ -245,19 +284,15 @@ class Objective:
 
     def __call__(self, trial: optuna.Trial) -> list[float] | float:
         values, attrs, stopped = self.result(suggest(trial, self.distributions))
-        if stopped is not None:
-            for key, value in attrs.items():   # "stopped", and all of a diverged design's
-                trial.set_user_attr(key, value)
+        if stopped is not None:   # "stopped", and all of a diverged design's
+            _set_attrs(trial, attrs, {})
             if math.isfinite(stopped.lower_bound):  # a diverged design gets no value at all
                 trial.report(stopped.lower_bound, step=stopped.runs_done)
             raise optuna.TrialPruned(stopped.reason)
-        for key, value in attrs.items():
-            trial.set_user_attr(key, value)
+        attrs["source"] = trial.user_attrs.get("source", "sampled")
         # Feasible when <= 0; TPE and NSGA-II prefer feasible trials. Written as
         # Optuna's own constraints_func handling writes it (no public setter of the list form).
-        trial.storage.set_trial_system_attr(trial._trial_id, CONSTRAINTS_KEY,
-                                            [attrs[_CONSTRAINT_ATTR]])
-        trial.set_user_attr("source", trial.user_attrs.get("source", "sampled"))
+        _set_attrs(trial, attrs, {CONSTRAINTS_KEY: [attrs[_CONSTRAINT_ATTR]]})
         return values[0] if len(values) == 1 else values
 
     def finished_trial(self, params: dict[str, float]) -> FrozenTrial:
@@ -277,6 +312,18 @@ class Objective:
                 system_attrs={CONSTRAINTS_KEY: [attrs[_CONSTRAINT_ATTR]]}, **common)
         trial.datetime_start, trial.datetime_complete = started, datetime.datetime.now()
         return trial
+
+
+def _set_attrs(trial: optuna.Trial, user_attrs: dict, system_attrs: dict) -> None:
+    """A running trial's attributes, in one transaction on a :class:`TunerStorage`."""
+    backend = getattr(trial.storage, "_backend", trial.storage)   # under Optuna's cache
+    if isinstance(backend, TunerStorage):
+        backend.set_trial_attrs(trial._trial_id, user_attrs, system_attrs)
+        return
+    for key, value in user_attrs.items():
+        trial.set_user_attr(key, value)
+    for key, value in system_attrs.items():
+        trial.storage.set_trial_system_attr(trial._trial_id, key, value)
 
 
 def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaEs,
