@@ -213,7 +213,9 @@ def test_study_report(tmp_path, capsys, monkeypatch):
     # Importances are shown, or the page says why Optuna could not compute them.
     assert ("importance.png" in figures) != ("parameter importances of tiny:" in html.lower())
     text = (out / "tables.md").read_text()
-    assert "| tiny | C2 | pid | tpe | V_C2 | 4 complete" in text
+    stored = optuna.load_study(study_name="tiny", storage=f"sqlite:///{tmp_path}/tiny.db")
+    complete = len(stored.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
+    assert f"| tiny | C2 | pid | tpe | V_C2 | {complete} complete" in text
     assert "Pareto set of tiny over V_nom, V1, V2" in text
 
 

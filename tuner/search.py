@@ -113,12 +113,21 @@ def open_storage(study: Study) -> RDBStorage:
         engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}}
     # Heartbeats and the retry callback are flagged experimental; they are
     # Optuna's documented way to recover killed trials.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        storage = TunerStorage(url, engine_kwargs=engine_kwargs,
-                             heartbeat_interval=study.heartbeat_interval,
-                             grace_period=study.grace_period_s,
-                             heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+    for attempt in range(3):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                storage = TunerStorage(
+                    url, engine_kwargs=engine_kwargs, heartbeat_interval=study.heartbeat_interval,
+                    grace_period=study.grace_period_s,
+                    heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+            break
+        except sqlalchemy.exc.IntegrityError:
+            # Another process (a second run, a dashboard) created the tables or
+            # their version row at the same moment: they exist now.
+            if attempt == 2:
+                raise
+            time.sleep(0.2)
     if database is not None:
         # Optuna commits every attribute on its own; with WAL, synchronous=NORMAL
         # syncs at checkpoints instead of every commit: a killed process loses
