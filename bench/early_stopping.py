@@ -33,6 +33,7 @@ def run(name: str, folder: Path, seconds: float, early_stopping: bool) -> tuple[
     raw.update(storage=f"sqlite:///{folder / label}.db", timeout=float(seconds), refine_top=0,
                early_stopping=early_stopping)
     raw.pop("n_trials", None)
+    raw.pop("results", None)   # its results/ next to the copy, in the folder
     raw["enqueue"] = [str((source.parent / e).resolve()) for e in raw.get("enqueue", [])]
     path = folder / f"{label}.toml"
     path.write_text(dump_toml(raw))

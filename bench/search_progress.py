@@ -123,6 +123,7 @@ def study_search(spec: str, folder: Path, minutes: float, n_jobs: int) -> Search
         copy.pop("sigma0", None)
     label = name + (f"-{sampler}" if sampler else "")
     copy["storage"] = f"sqlite:///{folder / label}.db"
+    copy.pop("results", None)   # its results/ next to the copy, in the folder
     copy["timeout"] = float(minutes * 60)
     copy.pop("n_trials", None)
     copy["refine_top"] = 0

@@ -101,6 +101,10 @@ BETA_NOM = 0.6
 BETA_1 = 1.0
 BETA_2 = 0.3
 
+#: The reference PID of the test vector (BENCHMARK.md, reference_pid.json), in
+#: the controller-file form; ``studies/reference_pid.json`` is this (tested).
+REFERENCE_PID = MappingProxyType({"type": "pid", "Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042})
+
 # --- Constraints (paper §V-F, BENCHMARK.md §6) -------------------------------
 
 SETTLING_LIMIT_S = MappingProxyType({"nom": 3.0, "M1": 3.0, "M2": 4.0})

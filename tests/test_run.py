@@ -279,6 +279,7 @@ def test_shipped_studies_run(tmp_path, name):
     settings.update(storage=f"sqlite:///{tmp_path}/{name}.db", n_trials=3, n_jobs=1,
                     enqueue=[str(REFERENCE)])
     settings.pop("timeout", None)
+    settings.pop("results", None)
     lines = [f"{k} = {json.dumps(v)}" for k, v in settings.items() if k != "space"]
     lines += ["[space]"] + [f"{k} = {json.dumps(v)}" for k, v in settings.get("space", {}).items()]
     study_file = tmp_path / f"{name}.toml"
@@ -328,3 +329,37 @@ def test_every_sampler_runs_from_the_embedded_pid(tmp_path, sampler):
     assert all(t.user_attrs["stopped"].startswith(("stopped after", "diverged: ")) for t in stopped)
     if sampler != "cmaes":   # only diverged designs, which have no V
         assert all(t.user_attrs["stopped"].startswith("diverged: ") for t in stopped)
+
+
+def test_show_and_bench_from_another_folder_on_the_installed_package(tmp_path):
+    """A study file's relative paths are its own: show finds the study from any
+    folder. bench needs nothing beside the installed package."""
+    study_file = write_study(tmp_path, n_trials=2)
+    study_file.write_text(study_file.read_text().replace(f'sqlite:///{tmp_path}/tiny.db',
+                                                         'sqlite:///tiny.db'))
+    assert tuner(tmp_path, "run", study_file).returncode == 0
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    installed = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    probe = subprocess.run([sys.executable, "-c", "import tuner, sys; print(tuner.__file__)"],
+                           cwd=elsewhere, env=installed, capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.fail("the package is not installed: run the README's test command "
+                    "(python -m pip install '.[test]') first")
+    shown = subprocess.run([sys.executable, "-m", "tuner", "show", str(study_file)], cwd=elsewhere,
+                           env=installed, capture_output=True, text=True, timeout=120)
+    assert shown.returncode == 0, shown.stderr
+    assert "2 trials" in shown.stdout and f"run log: {tmp_path / 'results' / 'tiny' / 'run.log'}" in shown.stdout
+    assert not list(elsewhere.iterdir())   # nothing written where it ran
+    bench = subprocess.run([sys.executable, "-m", "tuner", "bench", "--repeats", "1",
+                            "--naive-samples", "20"], cwd=elsewhere, env=installed,
+                           capture_output=True, text=True, timeout=600)
+    assert bench.returncode == 0, bench.stderr
+    assert "naive solve_ivp loop" in bench.stdout
+
+
+def test_reference_pid_file_is_the_benchmark_reference():
+    from objectives import benchmark as bm
+
+    stored = json.loads(REFERENCE.read_text())
+    assert {k: stored[k] for k in bm.REFERENCE_PID} == dict(bm.REFERENCE_PID)

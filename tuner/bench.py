@@ -11,17 +11,15 @@ from __future__ import annotations
 import os
 import statistics
 import time
-from pathlib import Path
 
 from objectives import benchmark as bm
 from objectives.adaptive import simulate_adaptive
-from objectives.controller import Controller, load
+from objectives.controller import Controller, from_dict
 from objectives.evaluate import Evaluator, run_specs
 from objectives.loop import benchmark_inputs, loop_parameters, rollout
 from objectives.models import NOMINAL
 
 
-REFERENCE_PID = Path(__file__).resolve().parent.parent / "studies" / "reference_pid.json"
 
 
 def _median_seconds(function, repeats: int) -> float:
@@ -42,7 +40,7 @@ def naive_loop_seconds(controller: Controller, n_samples: int) -> float:
 
 def run_benchmark(repeats: int = 7, naive_samples: int = 200) -> dict[str, float]:
     """Print and return full evaluations per second for each method."""
-    controller = load(REFERENCE_PID)
+    controller = from_dict(dict(bm.REFERENCE_PID))   # package data: works from any install
     runs = len(run_specs(same_controller=True))
     samples_per_evaluation = runs * bm.N_SAMPLES
     compiled = rollout(controller.order).compiled

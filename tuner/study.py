@@ -51,7 +51,8 @@ class Study(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", max_length=100)
-    storage: str | None = None
+    storage: str | None = None                    # relative sqlite paths: to this file's folder
+    results: str | None = None                    # folder of run logs and exports (the same)
     target: Literal["c1", "c2", "both"] = "c2"
     structure: str = "pid"
     space: dict[str, Any] = Field(default_factory=dict)
@@ -151,7 +152,7 @@ class Study(BaseModel):
 
     @property
     def results_dir(self) -> Path:
-        return Path("results") / self.name
+        return Path(self.results or "results") / self.name
 
     @property
     def grace_period_s(self) -> int:
@@ -219,8 +220,21 @@ def load_study_file(path: str | Path) -> LoadedStudy:
             enqueued.append((entry, load(path.parent / entry)))
         except ControllerFileError as exc:
             raise StudyFileError(f"{path}: field 'enqueue[{i}]': {exc}") from None
+    # Relative paths are the study file's, so that any folder can run or show it.
+    study = study.model_copy(update={"storage": _resolve_storage(path.parent, study.storage_url),
+                                     "results": str((path.parent / (study.results or "results"))
+                                                    .resolve())})
     _check_storage(path, study.storage_url)
     return LoadedStudy(path, study, structure, space, enqueued)
+
+
+def _resolve_storage(folder: Path, url: str) -> str:
+    """A ``sqlite:///relative/path`` URL made absolute against ``folder``; other URLs as they are."""
+    database = sqlite_path(url)
+    if database is None or database.is_absolute():
+        return url
+    query = url[len("sqlite:///"):].partition("?")[2]
+    return f"sqlite:///{(folder / database).resolve().as_posix()}" + (f"?{query}" if query else "")
 
 
 def sqlite_path(url: str) -> Path | None:
