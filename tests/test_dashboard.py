@@ -12,9 +12,11 @@ API and on the page rendered by headless Chromium.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
+import sys
 import threading
 import urllib.request
 import wsgiref.simple_server
@@ -23,6 +25,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
+from conftest import ROOT
 from objectives import benchmark as bm
 from tuner.dashboard import FeasibleBestStorage, dashboard_app
 from tuner.search import CONSTRAINTS_KEY, Objective, open_storage
@@ -180,3 +183,14 @@ def test_trial_attributes_written_at_once(tmp_path):
     with pytest.raises(RuntimeError):   # a finished trial stays as it is
         storage.set_trial_attrs(stored._trial_id, {"M1_e1": 0.0}, {})
     assert study.trials[0].user_attrs["M1_e1"] == 7.5
+
+
+def test_dashboard_command_errors_are_one_line(tmp_path):
+    study_file = tmp_path / "none.toml"
+    study_file.write_text('name = "none"\ntimeout = 1\n')
+    done = subprocess.run([sys.executable, "-m", "tuner", "dashboard", str(study_file)],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 2
+    assert done.stderr.strip().count("\n") == 0 and "no study stored yet" in done.stderr
+    assert f"python -m tuner run {study_file}" in done.stderr
