@@ -533,12 +533,13 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         if start is not None and _is_feasible(start) and len(objectives) == 1 \
                 and trial.number != start.number and start.values[0]:
             gain = f", {100 * (1 - trial.values[0] / start.values[0]):.2f} % below the start"
-        keys = ("V_nom", "V1", "V2", "V") + (("V_C2",) if role == "C2" else ())
+        keys = ("V_nom", "V1", "V2", "V", "V_C2") if role == "C2" else ("V_nom",)
         others = ", ".join(f"{k} = {_number(trial.user_attrs.get(k), 3)}" for k in keys
                            if k not in objectives)
-        lines += [f"  {'best':<11}{values} (trial {trial.number}, "
-                  f"{trial.user_attrs.get('source')}){gain}",
-                  f"  {'':<11}{others}"]
+        lines.append(f"  {'best':<11}{values} (trial {trial.number}, "
+                     f"{trial.user_attrs.get('source')}){gain}")
+        if others:
+            lines.append(f"  {'':<11}{others}")
         if trial.params:
             lines += textwrap.wrap(_params_text(trial.params), width=92,
                                    initial_indent=f"  {'parameters':<11}",
@@ -550,8 +551,9 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         except ControllerError:
             pass
         criteria = pareto_criteria(study)[0]
-        lines.append(f"  {'pareto':<11}{plural(len(pareto_frame(study)), 'feasible design')} "
-                     f"not dominated in {', '.join(criteria)}")
+        if len(criteria) > 1:   # with one criterion the best is all there is
+            lines.append(f"  {'pareto':<11}{plural(len(pareto_frame(study)), 'feasible design')} "
+                         f"not dominated in {', '.join(c.removeprefix('value_') for c in criteria)}")
     if len(studies) == 2:
         if set(best) == set(ROLES):
             lines += ["", f"total V = {bm.BETA_NOM} V_nom(C1, trial {best['C1'].number}) + "
@@ -561,7 +563,7 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
     if out is not None and (out / "run.log").exists():
         lines += ["", f"run log: {out / 'run.log'}"]
     if study_file is not None:
-        exported = ("best_controller_c1.json and best_controller_c2.json" if target == "both"
+        exported = ("best_controller_c1.json, best_controller_c2.json" if target == "both"
                     else "best_controller.json")
         where = f"{out}/" if out is not None else "the results folder"
         steps = [("export", f"{exported} and tables, in {where}"),
