@@ -206,8 +206,8 @@ def test_study_report(tmp_path, capsys, monkeypatch):
     out = tmp_path / "results" / "tiny" / "report"
     figures = check_page(out)
     assert set(figures) >= set(CONTROLLER_FIGURES) | {"history.png", "pareto.png"}
-    assert printed[-2:] == [str(Path("results/tiny/report/tables.md")),
-                            str(Path("results/tiny/report/index.html"))]
+    # The study file's results folder (results/ beside it), printed in full.
+    assert printed[-2:] == [str(out.resolve() / "tables.md"), str(out.resolve() / "index.html")]
     assert sorted(Path(p).name for p in printed if p.endswith(".png")) == figures
     html = (out / "index.html").read_text()
     # Importances are shown, or the page says why Optuna could not compute them.
