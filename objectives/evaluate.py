@@ -82,12 +82,17 @@ class Evaluation:
         """C2's share of V, beta_1 V1 + beta_2 V2 (None if V1 or V2 is)."""
         return None if self.V1 is None or self.V2 is None else c2_share(self.V1, self.V2)
 
-    def worst_model(self, set_name: str, measure: str) -> str | None:
-        """The model of ``set_name`` (``"M1"``, ``"M2"``, ``"nom"``) whose
-        scored run gave the set's value of ``measure`` (its maximum)."""
+    def worst_run(self, set_name: str, measure: str) -> RunResult | None:
+        """The scored run of ``set_name`` (``"M1"``, ``"M2"``, ``"nom"``) that
+        gave the set's value of ``measure`` (its maximum; the first of ties)."""
         rows = [r for r in self.runs if r.spec.scored and r.spec.model.set_name == set_name
                 and r.measures is not None]
-        return max(rows, key=lambda r: r.measures[measure]).spec.model.name if rows else None
+        return max(rows, key=lambda r: r.measures[measure]) if rows else None
+
+    def worst_model(self, set_name: str, measure: str) -> str | None:
+        """The name of :meth:`worst_run`'s model."""
+        run = self.worst_run(set_name, measure)
+        return None if run is None else run.spec.model.name
 
     def to_dict(self) -> dict[str, Any]:
         """The ``evaluate --json`` object: the V's, feasibility, violations, the
@@ -388,11 +393,9 @@ def worst_models(evaluation: Evaluation, objective: str) -> tuple[str, ...]:
     weight = dict(zip(bm.MEASURE_NAMES, bm.WEIGHTS))
     share: dict[str, float] = {}
     for name in OBJECTIVE_SETS[objective]:
-        rows = [r for r in evaluation.runs
-                if r.spec.scored and r.spec.model.set_name == name and r.measures is not None]
         for measure in bm.MEASURE_NAMES:
-            if rows:
-                worst = max(rows, key=lambda r: r.measures[measure])
+            worst = evaluation.worst_run(name, measure)
+            if worst is not None:
                 share[worst.spec.model.name] = (share.get(worst.spec.model.name, 0.0)
                                                 + weight[measure] * worst.measures[measure])
     return tuple(sorted(share, key=share.get, reverse=True))

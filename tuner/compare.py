@@ -183,5 +183,4 @@ def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None
     blocks.append(Heading("Controllers"))
     blocks += controllers_blocks([(d.label, d.controller) for d in designs])
     write_pages(report, "Benchmark comparison: " + " vs ".join(d.label for d in designs), blocks)
-    report.evaluation = designs[0].evaluation
     return report

@@ -149,9 +149,19 @@ def _float(value: Any) -> float:
 # --- Tables --------------------------------------------------------------------
 
 
+def measure_key(set_name: str, measure: str) -> str:
+    """A measure's flat name, as trial attribute and column: ``nom_e1``, ``M2_T_RMS``."""
+    return f"{set_name}_{measure}"
+
+
 def measure_columns() -> list[str]:
     """The flattened measure columns, ``nom_e1`` .. ``M2_T_RMS``."""
-    return [f"{s}_{m}" for s in MEASURE_SETS for m in bm.MEASURE_NAMES]
+    return [measure_key(s, m) for s in MEASURE_SETS for m in bm.MEASURE_NAMES]
+
+
+def is_diverged(trial: optuna.trial.FrozenTrial) -> bool:
+    """A pruned trial whose design diverged (no V), not one stopped early."""
+    return str(trial.user_attrs.get("stopped", "")).startswith("diverged")
 
 
 def trials_frame(study: optuna.Study) -> pd.DataFrame:
@@ -205,7 +215,8 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
         nested = attrs.get("measures") or {}   # studies stored before the flat attributes
         for s in MEASURE_SETS:
             for m in bm.MEASURE_NAMES:
-                row[f"{s}_{m}"] = _float(attrs.get(f"{s}_{m}", (nested.get(s) or {}).get(m)))
+                row[measure_key(s, m)] = _float(attrs.get(measure_key(s, m),
+                                                          (nested.get(s) or {}).get(m)))
         controller = attrs.get("controller")
         row["controller"] = json.dumps(controller) if controller is not None else None
         rows.append(row)
@@ -500,7 +511,7 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         parts = [f"{complete:,} evaluated in full ({n_feasible:,} feasible"
                  + (f", {100 * n_feasible / complete:.0f} %)" if complete else ")")]
         pruned = [t for t in trials if t.state == optuna.trial.TrialState.PRUNED]
-        diverged = sum(str(t.user_attrs.get("stopped", "")).startswith("diverged") for t in pruned)
+        diverged = sum(map(is_diverged, pruned))
         if len(pruned) - diverged:
             parts.append(f"{len(pruned) - diverged:,} stopped early")
         if diverged:

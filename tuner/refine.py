@@ -28,7 +28,7 @@ from objectives.controller import Controller
 from objectives.evaluate import Evaluator
 from tuner.errors import InputError
 from tuner.export import load_studies
-from tuner.search import CONSTRAINTS_KEY, Objective, open_storage
+from tuner.search import Objective, constraint_attrs, open_storage
 from tuner.study import DEFAULT_OBJECTIVE, LoadedStudy
 
 #: Relative step of the central differences of the parameter-to-realization map.
@@ -219,7 +219,7 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
                  surrogate_evaluations=problem.evaluations)
     study.add_trial(optuna.trial.create_trial(
         params=params, distributions=trial.distributions, values=values, user_attrs=attrs,
-        system_attrs={CONSTRAINTS_KEY: [attrs["violation"]]}))
+        system_attrs=constraint_attrs(attrs["violation"])))
     number = study.get_trials(deepcopy=False)[-1].number
     return Outcome(trial.number, before, after, true_before, true_after, True, number,
                    f"kept as trial {number}")

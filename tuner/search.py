@@ -39,7 +39,7 @@ from optuna.trial import FrozenTrial, TrialState
 from objectives.controller import Controller
 from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Stopped, worst_models
 from tuner.errors import InputError
-from tuner.export import best_trial, plural, summary
+from tuner.export import best_trial, is_diverged, measure_key, plural, summary
 from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
 from tuner.spaces import suggest
 from tuner.study import LoadedStudy, Study, StudyFileError, sqlite_path
@@ -198,8 +198,13 @@ def constraint_value(evaluation: Evaluation) -> float:
 
 def measure_attributes(measures: dict[str, dict[str, float] | None]) -> dict[str, float]:
     """The measures as flat numbers: ``nom_e1``, .., ``M1_T_MAX``, .., ``M2_T_RMS``."""
-    return {f"{set_name}_{name}": value for set_name, table in measures.items()
+    return {measure_key(set_name, name): value for set_name, table in measures.items()
             if table is not None for name, value in table.items()}
+
+
+def constraint_attrs(value: float) -> dict[str, list[float]]:
+    """A trial's system attributes for its constraint value (<= 0 when feasible)."""
+    return {CONSTRAINTS_KEY: [value]}
 
 
 def trial_attributes(evaluation: Evaluation, controller: Controller, role: str) -> dict[str, Any]:
@@ -301,7 +306,7 @@ class Objective:
         attrs["source"] = trial.user_attrs.get("source", "sampled")
         # Feasible when <= 0; TPE and NSGA-II prefer feasible trials. Written as
         # Optuna's own constraints_func handling writes it (no public setter of the list form).
-        _set_attrs(trial, attrs, {CONSTRAINTS_KEY: [attrs[_CONSTRAINT_ATTR]]})
+        _set_attrs(trial, attrs, constraint_attrs(attrs[_CONSTRAINT_ATTR]))
         return values[0] if len(values) == 1 else values
 
     def finished_trial(self, params: dict[str, float]) -> FrozenTrial:
@@ -318,7 +323,7 @@ class Objective:
             attrs["source"] = "sampled"
             trial = optuna.trial.create_trial(
                 values=values, user_attrs=attrs,
-                system_attrs={CONSTRAINTS_KEY: [attrs[_CONSTRAINT_ATTR]]}, **common)
+                system_attrs=constraint_attrs(attrs[_CONSTRAINT_ATTR]), **common)
         trial.datetime_start, trial.datetime_complete = started, datetime.datetime.now()
         return trial
 
@@ -403,11 +408,13 @@ def warm_start(study: optuna.Study, loaded: LoadedStudy) -> dict[str, float] | N
     return None
 
 
-def study_sampler(study: optuna.Study, loaded: LoadedStudy) -> optuna.samplers.BaseSampler:
-    """The study file's sampler, warm-started where it takes a start."""
+def study_sampler(loaded: LoadedStudy, start: dict[str, float] | None
+                  ) -> optuna.samplers.BaseSampler:
+    """The study file's sampler, warm-started at ``start`` (:func:`warm_start`)
+    where it takes a start."""
     settings = loaded.study
     return make_sampler(settings.sampler_name, loaded.structure.distributions(loaded.space),
-                        settings.seed, warm_start(study, loaded), settings.sigma0_value)
+                        settings.seed, start, settings.sigma0_value)
 
 
 # --- Progress ----------------------------------------------------------------------
@@ -439,7 +446,7 @@ class Progress:
                      ", ".join(f"{v:.4f}" for v in trial.values), feasible,
                      trial.user_attrs.get("V"), trial.user_attrs.get("n_violations"), trial.params)
         elif trial.state == TrialState.PRUNED:
-            if str(trial.user_attrs.get("stopped", "")).startswith("diverged"):
+            if is_diverged(trial):
                 self.diverged += 1
             else:
                 self.stopped += 1
@@ -526,7 +533,7 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
             continue
         study.add_trial(optuna.trial.create_trial(
             values=values, user_attrs=attrs,
-            system_attrs={CONSTRAINTS_KEY: [attrs[_CONSTRAINT_ATTR]]}))
+            system_attrs=constraint_attrs(attrs[_CONSTRAINT_ATTR])))
 
 
 def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_s: float) -> list[int]:
@@ -571,15 +578,16 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
     study = optuna.create_study(study_name=study_name, storage=storage, load_if_exists=True,
                                 sampler=optuna.samplers.RandomSampler(settings.seed),
                                 directions=["minimize"] * len(names))
-    study.sampler = study_sampler(study, loaded)
     start = warm_start(study, loaded)
+    study.sampler = study_sampler(loaded, start)
     objective = Objective(loaded, role, evaluator, study)
     if new:
         study.set_user_attr("definition", settings.definition(role, loaded.space))
         study.set_metric_names(names)  # the dashboard's axis labels
         _enqueue(study, loaded, objective, starts)
-        if warm_start(study, loaded) != start:  # a later start is better: search from there
-            study.sampler = study_sampler(study, loaded)
+        better = warm_start(study, loaded)
+        if better != start:  # a later start is better: search from there
+            study.sampler = study_sampler(loaded, better)
     else:
         for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
             log.info("trial %d: left RUNNING by a killed run, marked failed and retried", number)
