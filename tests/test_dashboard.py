@@ -12,6 +12,7 @@ API and on the page rendered by headless Chromium.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -183,6 +184,37 @@ def test_trial_attributes_written_at_once(tmp_path):
     with pytest.raises(RuntimeError):   # a finished trial stays as it is
         storage.set_trial_attrs(stored._trial_id, {"M1_e1": 0.0}, {})
     assert study.trials[0].user_attrs["M1_e1"] == 7.5
+
+
+def test_finished_trials_written_at_once_as_optuna_writes_them(tmp_path):
+    """TunerStorage's one-flush ``add_trial``: the trials Optuna's own
+    RDBStorage stores, field by field, and its distribution check kept."""
+    from tuner.search import TunerStorage
+
+    a = optuna.distributions.FloatDistribution(0.1, 10.0, log=True)
+    b = optuna.distributions.FloatDistribution(-1.0, 1.0)
+    made = [optuna.trial.create_trial(params={"a": 2.0, "b": -0.5}, distributions={"a": a, "b": b},
+                                      value=1.5, user_attrs={"V_C2": 1.5, "violations": []},
+                                      system_attrs={CONSTRAINTS_KEY: [0.0]}),
+            optuna.trial.create_trial(params={"a": 3.0, "b": 0.5}, distributions={"a": a, "b": b},
+                                      state=TrialState.PRUNED, intermediate_values={4: 2.25},
+                                      user_attrs={"stopped": "bound"}),
+            optuna.trial.create_trial(value=math.inf, user_attrs={"source": "no parameters"})]
+    stored = {}
+    for kind in (optuna.storages.RDBStorage, TunerStorage):
+        study = optuna.create_study(study_name="s", storage=kind(
+            f"sqlite:///{(tmp_path / (kind.__name__ + '.db')).as_posix()}"))
+        for trial in made:
+            study.add_trial(trial)
+        with pytest.raises(ValueError):   # a parameter's distribution cannot change
+            study.add_trial(optuna.trial.create_trial(
+                params={"a": 2.0}, distributions={"a": optuna.distributions.IntDistribution(1, 9)},
+                value=0.0))
+        stored[kind] = [(t.number, t.state, t.values, t.params, t.distributions, t.user_attrs,
+                         t.system_attrs, t.intermediate_values, t.datetime_start, t.datetime_complete)
+                        for t in optuna.load_study(study_name="s", storage=study._storage).trials]
+    assert stored[TunerStorage] == stored[optuna.storages.RDBStorage]
+    assert len(stored[TunerStorage]) == 3
 
 
 def test_dashboard_command_errors_are_one_line(tmp_path):

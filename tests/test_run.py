@@ -44,6 +44,7 @@ def test_run_resume_export_evaluate(tmp_path):
     study_file = write_study(tmp_path, n_trials=8)
     first = tuner(tmp_path, "run", study_file)
     assert first.returncode == 0, first.stderr
+    assert "Warning" not in first.stderr  # stderr holds the progress line only
     study = load(tmp_path)
     assert len(study.get_trials(states=FINISHED)) == 8 == len(study.trials)
     trials = study.get_trials(states=(TrialState.COMPLETE,))

@@ -60,3 +60,17 @@ def test_cmaes_without_x0_starts_in_the_middle():
     study = optuna.create_study(sampler=sampler)
     study.optimize(bowl, n_trials=1)
     assert study.trials[0].params["a"] == pytest.approx(math.sqrt(0.1 * 100.0), rel=0.2)
+
+
+@pytest.mark.parametrize("told", [True, False])
+def test_cmaes_restarts_at_the_incumbent_it_was_told(told):
+    # Created at x0 for a study whose best stored trial lies elsewhere (a resumed
+    # run): its restarts go to that trial, not to its own worse samples.
+    best = {"a": 50.0, "b": 0.9}
+    sampler = WarmStartCmaEs(DISTRIBUTIONS, {"a": 2.0, "b": 0.0}, sigma0=0.05, seed=4, patience=2)
+    if told:
+        sampler.incumbent(best, 0.5)
+    while sampler.restarts == 0:
+        sampler.tell(sampler.ask(), 1.0, True)   # worse than 0.5, never better than the first
+    distance = max(abs(sampler._cma.mean - sampler._to_unit(best)))
+    assert (distance < 1e-12) if told else (distance > 0.3)

@@ -145,6 +145,14 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         self._stalled = 0
         self._generation_best = self._best[0]
 
+    def incumbent(self, params: dict[str, float], value: float) -> None:
+        """Know ``params`` (a feasible stored trial of objective ``value``) as a
+        point restarts may go to, without counting it in a generation: a
+        sampler created at the best stored trial would otherwise restart at
+        its own best sample, which may be worse."""
+        if all(n in params for n in self._names) and value < self._best[0]:
+            self._best = (value, self._to_unit(params))
+
     # --- ask and tell, for a loop without Optuna trials ---
     def ask(self) -> dict[str, float]:
         """The next point to evaluate (for a loop that runs without Optuna trials)."""

@@ -61,13 +61,76 @@ _SQLITE_TIMEOUT_S = 60
 # --- Storage -------------------------------------------------------------------
 
 class TunerStorage(RDBStorage):
-    """Optuna's RDB storage, able to write many attributes of a trial at once.
+    """Optuna's RDB storage, writing a trial's many rows at once.
 
     A trial stores ~60 attributes (the V's, 45 measures, ..); one commit each
     took 80 ms a trial on SQLite, more than the trial's evaluation. Here they
     go in one transaction, through the statements ``set_trial_user_attr``
-    runs (Optuna's internals; ``tests/test_dashboard.py`` reads them back).
+    runs. A finished trial (``Study.add_trial``) is written in one flush:
+    Optuna's own path queries the study's earlier parameters once per
+    parameter (52 ms for a stopped trial of 11 parameters, four times its
+    evaluation). Both use Optuna's internals (its table models);
+    ``tests/test_dashboard.py`` reads what they write back through Optuna.
     """
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self._checked: dict[tuple[int, str], optuna.distributions.BaseDistribution] = {}
+
+    def _get_prepared_new_trial(self, study_id: int, template_trial: FrozenTrial | None,
+                                session: sqlalchemy.orm.Session):
+        if template_trial is None:
+            return super()._get_prepared_new_trial(study_id, template_trial, session)
+        from optuna.storages._rdb import models
+
+        trial = models.TrialModel(study_id=study_id, number=None, state=template_trial.state,
+                                  datetime_start=template_trial.datetime_start,
+                                  datetime_complete=template_trial.datetime_complete)
+        session.add(trial)
+        session.flush()   # its trial_id, for the rows below
+        tid = trial.trial_id
+        rows: dict[type, list[dict[str, Any]]] = {
+            models.TrialValueModel: [], models.TrialParamModel: [],
+            models.TrialUserAttributeModel: [], models.TrialSystemAttributeModel: [],
+            models.TrialIntermediateValueModel: []}
+        for objective, value in enumerate(template_trial.values or ()):
+            stored, kind = models.TrialValueModel.value_to_stored_repr(value)
+            rows[models.TrialValueModel].append(dict(
+                trial_id=tid, objective=objective, value=stored, value_type=kind))
+        for name, value in template_trial.params.items():
+            distribution = template_trial.distributions[name]
+            self._check_distribution(session, study_id, name, distribution)
+            rows[models.TrialParamModel].append(dict(
+                trial_id=tid, param_name=name, param_value=distribution.to_internal_repr(value),
+                distribution_json=optuna.distributions.distribution_to_json(distribution)))
+        for model, attrs in ((models.TrialUserAttributeModel, template_trial.user_attrs),
+                             (models.TrialSystemAttributeModel, template_trial.system_attrs)):
+            rows[model].extend(dict(trial_id=tid, key=key, value_json=json.dumps(value))
+                               for key, value in attrs.items())
+        for step, value in template_trial.intermediate_values.items():
+            stored, kind = models.TrialIntermediateValueModel.intermediate_value_to_stored_repr(value)
+            rows[models.TrialIntermediateValueModel].append(dict(
+                trial_id=tid, step=step, intermediate_value=stored, intermediate_value_type=kind))
+        for model, values in rows.items():
+            if values:   # one executemany per table, not an ORM object per row
+                session.execute(sqlalchemy.insert(model), values)
+        trial.number = trial.count_past_trials(session)
+        return trial
+
+    def _check_distribution(self, session: sqlalchemy.orm.Session, study_id: int, name: str,
+                            distribution: optuna.distributions.BaseDistribution) -> None:
+        """Optuna's check that a parameter keeps its distribution within a
+        study, against the study's stored parameter once per process."""
+        from optuna.storages._rdb import models
+
+        key = (study_id, name)
+        if key not in self._checked:
+            stored = (session.query(models.TrialParamModel).join(models.TrialModel)
+                      .filter(models.TrialModel.study_id == study_id)
+                      .filter(models.TrialParamModel.param_name == name).first())
+            self._checked[key] = (distribution if stored is None else
+                                  optuna.distributions.json_to_distribution(stored.distribution_json))
+        optuna.distributions.check_distribution_compatibility(self._checked[key], distribution)
 
     def set_trial_attrs(self, trial_id: int, user_attrs: dict[str, Any],
                         system_attrs: dict[str, Any]) -> None:
@@ -408,13 +471,16 @@ def warm_start(study: optuna.Study, loaded: LoadedStudy) -> dict[str, float] | N
     return None
 
 
-def study_sampler(loaded: LoadedStudy, start: dict[str, float] | None
-                  ) -> optuna.samplers.BaseSampler:
-    """The study file's sampler, warm-started at ``start`` (:func:`warm_start`)
-    where it takes a start."""
+def study_sampler(study: optuna.Study, loaded: LoadedStudy) -> optuna.samplers.BaseSampler:
+    """The study file's sampler, started at the study's :func:`warm_start`
+    and, for CMA-ES, told the best stored trial as the point to restart at."""
     settings = loaded.study
-    return make_sampler(settings.sampler_name, loaded.structure.distributions(loaded.space),
-                        settings.seed, start, settings.sigma0_value)
+    sampler = make_sampler(settings.sampler_name, loaded.structure.distributions(loaded.space),
+                           settings.seed, warm_start(study, loaded), settings.sigma0_value)
+    best = best_trial(study)
+    if isinstance(sampler, WarmStartCmaEs) and best is not None and len(best.values) == 1:
+        sampler.incumbent(best.params, best.values[0])
+    return sampler
 
 
 # --- Progress ----------------------------------------------------------------------
@@ -579,15 +645,16 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
                                 sampler=optuna.samplers.RandomSampler(settings.seed),
                                 directions=["minimize"] * len(names))
     start = warm_start(study, loaded)
-    study.sampler = study_sampler(loaded, start)
+    study.sampler = study_sampler(study, loaded)
     objective = Objective(loaded, role, evaluator, study)
     if new:
         study.set_user_attr("definition", settings.definition(role, loaded.space))
-        study.set_metric_names(names)  # the dashboard's axis labels
+        with warnings.catch_warnings():  # experimental since Optuna 3.2, stable in use
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            study.set_metric_names(names)  # the dashboard's axis labels
         _enqueue(study, loaded, objective, starts)
-        better = warm_start(study, loaded)
-        if better != start:  # a later start is better: search from there
-            study.sampler = study_sampler(loaded, better)
+        if warm_start(study, loaded) != start:  # a later start is better: search from there
+            study.sampler = study_sampler(study, loaded)
     else:
         for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
             log.info("trial %d: left RUNNING by a killed run, marked failed and retried", number)
