@@ -50,6 +50,20 @@ BAD = {
     "unknown_objective": ({"objectives": '["V9"]'}, "unknown objective 'V9'"),
     "objective_for_c1": ({"target": '"c1"', "objectives": '["V2"]'}, "unknown objective 'V2'"),
     "missing_enqueue": ({"enqueue": '["nowhere.json"]'}, "field 'enqueue[0]'"),
+    # Types are strict: nothing is coerced.
+    "trials_as_text": ({"n_trials": '"10"'}, "field 'n_trials': Input should be a valid integer"),
+    "trials_as_bool": ({"n_trials": "true"}, "field 'n_trials': Input should be a valid integer"),
+    "trials_as_float": ({"n_trials": "1e12"}, "field 'n_trials': Input should be a valid integer"),
+    "seed_as_text": ({"seed": '"1"'}, "field 'seed': Input should be a valid integer"),
+    "timeout_as_text": ({"timeout": '"20"'}, "field 'timeout': Input should be a valid number"),
+    "timeout_infinite": ({"timeout": "inf"}, "field 'timeout': Input should be a finite number"),
+    "name_dot": ({"name": '"."'}, "field 'name'"),
+    "name_dot_dot": ({"name": '".."'}, "field 'name'"),
+    "storage_empty": ({"storage": '""'}, "field 'storage'"),
+    "storage_in_memory": ({"storage": '"sqlite:///:memory:"'}, "field 'storage': an in-memory"),
+    "storage_in_proc": ({"storage": '"sqlite:////proc/tiny.db"'}, "field 'storage': cannot write /proc"),
+    "storage_in_sys": ({"storage": '"sqlite:////sys/tiny.db"'}, "field 'storage': cannot write /sys"),
+    "enqueue_dev_zero": ({"enqueue": '["/dev/zero"]'}, "field 'enqueue[0]': /dev/zero"),
 }
 
 
@@ -72,6 +86,7 @@ def test_bad_study_file(tmp_path, capsys, case):
     assert "Traceback" not in captured.err
     assert not (tmp_path / "tiny.db").exists()       # nothing written to the storage
     assert not (ROOT / "results" / "tiny").exists()
+    assert not (tmp_path / "results").exists()       # no run log either
 
 
 def test_invalid_toml(tmp_path, capsys):
