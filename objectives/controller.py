@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,16 @@ import scipy.signal
 from objectives import benchmark as bm
 
 STRUCTURES = ("pid", "tf", "ss")
+#: The highest controller order accepted. The compiled loop's size and build
+#: time grow with it (order 60 takes 20 s to build, order 500 over 400 s and
+#: 3 GB); the benchmark's own designs are of order 3 to 13.
+MAX_ORDER = 40
+#: The largest coefficient magnitude accepted: far above any design that can
+#: be stable at 0.5 ms (a realization's entries, z^-1 coefficients), far below
+#: where squares and sums of the loop's signals overflow.
+MAX_MAGNITUDE = 1e12
+#: The largest controller file read, bytes (an order-40 ss file is ~40 kB).
+MAX_FILE_BYTES = 1_000_000
 _REQUIRED = {"pid": ("Kp", "Ki", "Kd", "Tf"), "tf": ("num", "den"), "ss": ("A", "B", "C", "D")}
 _OPTIONAL = ("type", "Ts", "name", "description")
 
@@ -75,26 +87,53 @@ class Controller:
         return (self.A.tobytes(), self.B.tobytes(), self.C.tobytes(), float(self.D))
 
 
+def _shown(value: Any, limit: int = 60) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= limit else text[:limit - 4] + " .."
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _number(spec: dict, key: str) -> float:
     value = spec[key]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ControllerError(f"'{key}' must be a number, got {json.dumps(value)}")
+    if not _is_number(value):
+        raise ControllerError(f"'{key}' must be a number, got {_shown(value)}")
+    value = float(value)   # a JSON integer is read as a float already, inf if too large
     if not math.isfinite(value):
         raise ControllerError(f"'{key}' must be finite, got {value}")
-    return float(value)
+    if abs(value) > MAX_MAGNITUDE:
+        raise ControllerError(f"'{key}' must be at most {MAX_MAGNITUDE:g} in magnitude, got {value:g}")
+    return value
 
 
 def _array(spec: dict, key: str) -> np.ndarray:
+    """A number, a list of numbers or a list of lists of numbers (a matrix)."""
     value = spec[key]
+    rows = value if isinstance(value, list) else [value]
+    for row in rows:
+        if isinstance(row, list) and any(isinstance(v, list) for v in row):
+            raise ControllerError(f"'{key}' must be a number, a list of numbers or a list of "
+                                  f"such lists, got {_shown(value)}")
+        if not all(_is_number(v) for v in (row if isinstance(row, list) else [row])):
+            raise ControllerError(f"'{key}' must hold numbers only, got {_shown(value)}")
     try:
         array = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ControllerError(f"'{key}' must hold numbers only, got {json.dumps(value)}") from None
-    if any(isinstance(v, bool) for v in np.ravel(np.array(value, dtype=object))):
-        raise ControllerError(f"'{key}' must hold numbers only, got {json.dumps(value)}")
+    except ValueError:   # rows of different lengths
+        raise ControllerError(f"'{key}': rows must have equal lengths, got {_shown(value)}") from None
     if not np.all(np.isfinite(array)):
-        raise ControllerError(f"'{key}' must hold finite numbers, got {json.dumps(value)}")
+        raise ControllerError(f"'{key}' must hold finite numbers, got {_shown(value)}")
+    if np.any(np.abs(array) > MAX_MAGNITUDE):
+        raise ControllerError(f"'{key}' must hold numbers of at most {MAX_MAGNITUDE:g} in "
+                              f"magnitude, got {_shown(value)}")
     return array
+
+
+def _check_order(order: int) -> None:
+    if order > MAX_ORDER:
+        raise ControllerError(f"order {order} is above the maximum {MAX_ORDER} "
+                              "(objectives.controller.MAX_ORDER)")
 
 
 def pid_state_space(Kp: float, Ki: float, Kd: float, Tf: float, Ts: float = bm.SAMPLE_TIME):
@@ -160,13 +199,19 @@ def from_dict(spec: Any) -> Controller:
                 raise ControllerError(f"'{key}' must be a non-empty list of numbers")
         if den[0] == 0:
             raise ControllerError("'den[0]' must not be 0 (den = [1, a1, .., an])")
-        num, den = num / den[0], den / den[0]
+        _check_order(max(num.size, den.size) - 1)
+        with np.errstate(over="ignore"):
+            num, den = num / den[0], den / den[0]
+        if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+            raise ControllerError(f"'den[0]' = {spec['den'][0]!r} is too small to divide the "
+                                  "coefficients by (write den = [1, a1, .., an])")
         clean = {"type": "tf", "num": num.tolist(), "den": den.tolist()}
         A, B, C, D = tf_state_space(num, den)
     else:
         A = _array(spec, "A")
         B, C, D_arr = _array(spec, "B").ravel(), _array(spec, "C").ravel(), _array(spec, "D")
         n = B.size
+        _check_order(n)
         if A.size == 0 and n == 0:
             A = np.zeros((0, 0))
         if A.ndim != 2 or A.shape != (n, n):
@@ -188,16 +233,28 @@ def from_dict(spec: Any) -> Controller:
 def load(path: str | Path) -> Controller:
     """Read a controller file; raises :class:`ControllerFileError` naming the file."""
     try:
-        text = Path(path).read_text()
+        # Devices and FIFOs are never opened (/dev/zero never ends, a FIFO
+        # without a writer blocks); a file is read up to the size limit.
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            raise ControllerFileError(path, "not a regular file (expected a JSON controller file)")
+        with open(path, "rb") as file:
+            data = file.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:
+            raise ControllerFileError(path, f"more than the {MAX_FILE_BYTES:,} bytes a "
+                                      "controller file may have")
+        text = data.decode("utf-8")
     except OSError as exc:
         raise ControllerFileError(path, f"cannot read the file ({exc.strerror or exc})") from None
     except UnicodeDecodeError:
         raise ControllerFileError(path, "not a text file (expected a JSON controller)") from None
     try:
-        spec = json.loads(text)
+        # Integers as floats: no digit limit, and a too large one becomes inf.
+        spec = json.loads(text, parse_int=float)
     except json.JSONDecodeError as exc:
         raise ControllerFileError(path, f"not valid JSON ({exc.msg} at line {exc.lineno}, "
                                   f"column {exc.colno})") from None
+    except RecursionError:
+        raise ControllerFileError(path, "not a controller: its JSON is nested too deeply") from None
     try:
         return from_dict(spec)
     except ControllerError as exc:

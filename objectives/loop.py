@@ -41,6 +41,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -413,11 +414,16 @@ def fill_template(template: str, **values) -> str:
 def compile_library(name: str, functions: list[ca.Function], driver: str) -> Path | None:
     """Build ``functions`` and a rollout driver into a cached shared library.
 
-    The library exports ``<name>_rollout``; ``driver`` is its C source.
+    The library exports ``<name>_rollout``; ``driver`` is its C source. A
+    cached library is used only if its checksum matches the one written
+    beside it when it was built and it exports that symbol; otherwise
+    (truncated, garbage, empty, another library under the name) it is built
+    again: loading a truncated library crashes the process (SIGBUS).
     """
     compiler = os.environ.get("CC") or "cc"
     if os.environ.get("TUNER_NO_COMPILE") or shutil.which(compiler) is None:
         return None
+    symbol = f"{name}_rollout"
     with tempfile.TemporaryDirectory() as tmp:
         generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for function in functions:
@@ -429,21 +435,69 @@ def compile_library(name: str, functions: list[ca.Function], driver: str) -> Pat
                   + fill_template(_WORK, prefix=name, works=works) + driver)
         digest = hashlib.sha256((source + compiler + " ".join(_COMPILE_FLAGS)).encode()).hexdigest()
         target = cache_dir() / f"{name}_{digest[:16]}.so"
-        if target.exists():
+        checksum = target.with_suffix(".sha256")
+        if _verified(target, checksum, symbol):
             return target
+        if target.exists():
+            log.warning("the cached rollout %s cannot be verified (no checksum, or another "
+                        "one); building it again", target.name)
         Path(tmp, "rollout.c").write_text(source)
+        partial = None
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
+            _remove_stale_parts(target.parent)
             partial = Path(tempfile.mkstemp(dir=target.parent, suffix=".so.part")[1])
             subprocess.run([compiler, *_COMPILE_FLAGS, str(Path(tmp, "rollout.c")), "-o", str(partial)],
                            check=True, capture_output=True, text=True)
+            _load(partial, symbol)   # a compiler that wrote nothing usable (CC=/bin/true) fails here
+            _write_atomically(checksum, hashlib.sha256(partial.read_bytes()).hexdigest())
             os.replace(partial, target)  # atomic: concurrent builders never see half a file
-        except (OSError, subprocess.CalledProcessError) as exc:
+        except (OSError, AttributeError, subprocess.CalledProcessError) as exc:
             detail = getattr(exc, "stderr", "") or str(exc)
             log.warning("compiling the rollout failed, using CasADi's VM (slower): %s",
                         detail.strip().splitlines()[-1] if detail.strip() else exc)
             return None
+        finally:
+            if partial is not None:
+                partial.unlink(missing_ok=True)
     return target
+
+
+def _load(library: Path, symbol: str):
+    """The exported rollout of ``library``; OSError or AttributeError if it has none."""
+    return getattr(ctypes.CDLL(str(library)), symbol)
+
+
+def _verified(library: Path, checksum: Path, symbol: str) -> bool:
+    """Whether ``library`` is the one built here: its checksum matches and it
+    names ``symbol``. Not loaded to find out: a process keeps the first
+    library it loaded from a path, even after the file is replaced."""
+    try:
+        data = library.read_bytes()
+        return (checksum.read_text().strip() == hashlib.sha256(data).hexdigest()
+                and symbol.encode() in data)
+    except OSError:
+        return False
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    partial = path.with_name(f"{path.name}.{os.getpid()}.part")
+    partial.write_text(text)
+    os.replace(partial, path)
+
+
+#: Build leftovers older than this are a killed build's (a build takes seconds).
+_STALE_PART_S = 3600.0
+
+
+def _remove_stale_parts(folder: Path) -> None:
+    now = time.time()
+    for part in folder.glob("*.part"):
+        try:
+            if now - part.stat().st_mtime > _STALE_PART_S:
+                part.unlink()
+        except OSError:
+            pass   # another process removed or is writing it
 
 
 def _compile_rollout(order: int, method: str) -> tuple[Path, str] | None:
@@ -483,10 +537,14 @@ class Rollout:
         self.exact_step = exact_step_function(order) if method == "exact" else None
         self._sample = self.exact_step if method == "exact" else self.step
         built = _compile_rollout(order, method) if compiled else None
-        self.compiled = built is not None
+        function = None
+        if built is not None:
+            try:
+                function = _load(*built)
+            except (OSError, AttributeError) as exc:   # verified, yet not loadable here
+                log.warning("loading the rollout failed, using CasADi's VM (slower): %s", exc)
+        self.compiled = function is not None
         if self.compiled:
-            library, symbol = built
-            function = getattr(ctypes.CDLL(str(library)), symbol)
             double_p = ctypes.POINTER(ctypes.c_double)
             function.argtypes = [double_p, double_p, double_p, ctypes.c_long, double_p, double_p,
                                  ctypes.POINTER(ctypes.c_long)]

@@ -37,6 +37,26 @@ BAD_FILES = {
     "negative_tf": ({**PID, "Tf": -0.001}, "'Tf' must be >= 0"),
     "not_object": ([1, 2, 3], "must be a JSON object"),
     "bad_json": ("{type: pid", "not valid JSON"),
+    # Found in a hostile trial: each was a traceback, a hang or silently accepted.
+    "int_beyond_float": ('{"type": "pid", "Kp": 1' + "0" * 400 + ', "Ki": 1, "Kd": 1, "Tf": 0.01}',
+                         "'Kp' must be finite"),
+    "int_of_5000_digits": ('{"type": "tf", "num": [1' + "0" * 5000 + '], "den": [1]}',
+                           "'num' must hold finite numbers"),
+    "deep_nesting": ('{"type": "tf", "num": ' + "[" * 100_000 + "]" * 100_000 + ', "den": [1]}',
+                     "nested too deeply"),
+    "ss_deep_nesting": ({"type": "ss", "A": [[[0.5]]], "B": [1], "C": [1], "D": 0},
+                        "'A' must be a number, a list of numbers or a list of such lists"),
+    "text_in_array": ({"type": "tf", "num": ["1", "2"], "den": [1, -0.5]}, "'num' must hold numbers only"),
+    "text_as_D": ({"type": "ss", "A": [[0.5]], "B": [1], "C": [1], "D": "0"}, "'D' must hold numbers only"),
+    "tiny_den0": ({"type": "tf", "num": [1, 1], "den": [1e-320, 1]}, "'den[0]' = 1e-320 is too small"),
+    "huge_coefficient": ({**PID, "Kp": 1e308}, "'Kp' must be at most 1e+12 in magnitude"),
+    "huge_entry": ({"type": "tf", "num": [1e300, 1], "den": [1, -0.5]}, "'num' must hold numbers of at most 1e+12"),
+    "order_too_high": ({"type": "tf", "num": [1], "den": [1] + [0.0] * 100},
+                       "order 100 is above the maximum 40"),
+    "ss_order_too_high": ({"type": "ss", "A": np.diag(np.full(60, 0.5)).tolist(), "B": [1] * 60,
+                           "C": [1] * 60, "D": 0}, "order 60 is above the maximum 40"),
+    "too_large": ('{"type": "tf", "num": [' + ", ".join(["0.5"] * 300_000) + '], "den": [1]}',
+                  "more than the 1,000,000 bytes a controller file may have"),
 }
 
 
@@ -58,6 +78,19 @@ def test_bad_file_is_one_line_exit_2(tmp_path, capsys, case):
     assert str(path) in lines[0] and message in lines[0], lines[0]
 
 
+@pytest.mark.parametrize("kind", ["device", "fifo", "folder"])
+def test_not_a_regular_file_is_one_line(tmp_path, capsys, kind):
+    # /dev/zero and a FIFO without a writer hung the command; nothing is read now.
+    import os
+
+    path = {"device": "/dev/zero", "fifo": tmp_path / "pipe.json", "folder": tmp_path}[kind]
+    if kind == "fifo":
+        os.mkfifo(path)
+    assert main(["evaluate", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{path}: not a regular file" in err, err
+
+
 def test_bad_c1_file_is_named(tmp_path, capsys):
     good = write(tmp_path, "good", PID)
     bad = write(tmp_path, "bad_c1", {**PID, "Kd": None})
@@ -65,9 +98,8 @@ def test_bad_c1_file_is_named(tmp_path, capsys):
     assert str(bad) in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("target", ["missing", "directory"])
-def test_unreadable_file(tmp_path, capsys, target):
-    path = tmp_path / "nowhere.json" if target == "missing" else tmp_path
+def test_unreadable_file(tmp_path, capsys):
+    path = tmp_path / "nowhere.json"
     assert main(["evaluate", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cannot read the file" in err and str(path) in err

@@ -257,15 +257,20 @@ def test_dashboard_style_readers_do_not_fail_the_run(tmp_path):
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
-def test_ctrl_c_stops_after_the_current_trial(tmp_path):
+@pytest.mark.parametrize("sent", ["SIGINT", "SIGTERM", "SIGHUP"])
+def test_ctrl_c_sigterm_and_sighup_stop_after_the_current_trial(tmp_path, sent):
+    # SIGTERM and SIGHUP killed the run at once, silently, leaving a RUNNING trial.
     study_file = write_study(tmp_path, n_trials=1000)
     process = subprocess.Popen([sys.executable, "-m", "tuner", "run", str(study_file)], cwd=tmp_path,
                                env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for(lambda: _states(tmp_path).get("COMPLETE", 0) >= 3)
-    process.send_signal(signal.SIGINT)
+    number = getattr(signal, sent)
+    process.send_signal(number)
     out, err = process.communicate(timeout=120)
-    assert process.returncode == 130, err
-    assert "stopping after the current trial" in out and "Traceback" not in err
+    assert process.returncode == 128 + number, err
+    name = "Ctrl-C" if sent == "SIGINT" else sent
+    assert f"{name}: stopping after the current trial" in out and "Traceback" not in err
+    assert "every completed trial is saved" in out
     states = _states(tmp_path)
     assert states.get("RUNNING", 0) == 0 and states.get("FAIL", 0) == 0 and states["COMPLETE"] >= 3
 

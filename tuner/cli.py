@@ -15,7 +15,7 @@ from pathlib import Path
 from objectives import benchmark as bm
 from objectives.controller import ControllerFileError, load
 from objectives.evaluate import Evaluation, Evaluator
-from tuner.errors import InputError
+from tuner.errors import InputError, storage_failure
 
 EXIT_INPUT_ERROR = 2
 
@@ -288,3 +288,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{parser.prog} {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        message = storage_failure(exc)
+        if message is None:
+            raise
+        print(f"{parser.prog} {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_INPUT_ERROR

@@ -1,5 +1,27 @@
-"""The one error type the command line turns into a one-line message and exit 2."""
+"""The errors the command line turns into a one-line message and exit 2."""
+
+from __future__ import annotations
 
 
 class InputError(Exception):
     """Bad user input (a file, a field, a value); the message is the line shown."""
+
+
+def storage_failure(exc: BaseException) -> str | None:
+    """One line for a database that failed under a run (disk full, file
+    removed, server gone), or None if ``exc`` is not such a failure.
+
+    Each trial is stored in its own transaction, so what failed is only the
+    write in flight: the trials stored before it are kept.
+    """
+    import optuna
+    import sqlalchemy.exc
+
+    if not isinstance(exc, (optuna.exceptions.StorageInternalError, sqlalchemy.exc.SQLAlchemyError)):
+        return None
+    cause = exc
+    while cause.__cause__ is not None:
+        cause = cause.__cause__
+    reason = str(getattr(cause, "orig", None) or cause).strip().splitlines()
+    return (f"the study's storage failed: {reason[0] if reason else type(cause).__name__} "
+            "(the trials stored before are kept; fix the cause and run the same command to continue)")

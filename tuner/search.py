@@ -19,12 +19,14 @@ retries (Optuna's stale-trial handling with ``RetryFailedTrialCallback``).
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import logging
 import math
 import signal
 import sqlite3
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -210,6 +212,8 @@ def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
     if database is not None and not database.exists():
         return result
     try:
+        if database is not None and not _has_optuna_tables(database):
+            return result   # an empty file (a dashboard started first), a killed creation
         storage = optuna.storages.get_storage(study.storage_url) if database is None else \
             RDBStorage(study.storage_url, skip_table_creation=True,
                        engine_kwargs={"connect_args": {"timeout": _SQLITE_TIMEOUT_S}})
@@ -222,6 +226,16 @@ def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
         if stored is not None:
             result[role] = stored.user_attrs.get("definition", {})
     return result
+
+
+def _has_optuna_tables(database: Path) -> bool:
+    """Whether the SQLite file holds all of Optuna's tables (read only)."""
+    from optuna.storages._rdb import models
+
+    with contextlib.closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True,
+                                            timeout=_SQLITE_TIMEOUT_S)) as db:
+        names = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    return set(models.BaseModel.metadata.tables) <= names
 
 
 def check_resumable(loaded: LoadedStudy) -> None:
@@ -532,9 +546,30 @@ class Progress:
         self.bar.close()
 
 
+class _RunLog(logging.FileHandler):
+    """The run log; a write that fails (disk full) is one line on stderr,
+    once, instead of logging's traceback per record, and the run goes on."""
+
+    failed = False
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        if not self.failed:
+            self.failed = True
+            error = sys.exc_info()[1]
+            print(f"warning: cannot write the run log {self.baseFilename} ({error}); "
+                  "the run goes on without it", file=sys.stderr)
+
+    def close(self) -> None:
+        try:   # its last flush fails on a full disk: not the error to report
+            super().close()
+        except OSError as error:
+            self.stream = None
+            self.handleError(logging.makeLogRecord({"msg": str(error)}))
+
+
 def _setup_log(results_dir: Path) -> logging.Handler:
     results_dir.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(results_dir / "run.log")
+    handler = _RunLog(results_dir / "run.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     for name in ("tuner", "optuna", "objectives"):
         logger = logging.getLogger(name)
@@ -546,25 +581,45 @@ def _setup_log(results_dir: Path) -> logging.Handler:
 
 
 class _StopOnInterrupt:
-    """First Ctrl-C: finish the current trial, then stop. Second: stop now."""
+    """First Ctrl-C, SIGTERM or SIGHUP: finish the current trial, then stop.
+    A second one: stop now (the trial in flight is marked failed)."""
+
+    SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
+                    if hasattr(signal, name))
 
     def __init__(self):
         self.requested = False
-        self._previous = None
+        self.signal: int | None = None   # the first one received
+        self._previous: dict[int, Any] = {}
 
     def __enter__(self):
-        self._previous = signal.signal(signal.SIGINT, self._handle)
+        for number in self.SIGNALS:
+            self._previous[number] = signal.signal(number, self._handle)
         return self
 
     def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self._previous)
+        for number, previous in self._previous.items():
+            signal.signal(number, previous)
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal's number, as a shell reports a process it stopped."""
+        return 128 + (self.signal or signal.SIGINT)
 
     def _handle(self, signum, frame):
         if self.requested:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+            for number in self.SIGNALS:
+                signal.signal(number, signal.default_int_handler if number == signal.SIGINT
+                              else signal.SIG_DFL)
             raise KeyboardInterrupt
-        self.requested = True
-        print("\nstopping after the current trial (Ctrl-C again to stop now)", flush=True)
+        self.requested, self.signal = True, signum
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        try:   # after SIGHUP the terminal may be gone
+            print(f"\n{name}: stopping after the current trial ({name} again to stop now)",
+                  flush=True)
+        except OSError:
+            pass
+        log.info("%s received: stopping after the current trial", name)
 
     def callback(self, study: optuna.Study, trial: FrozenTrial) -> None:
         if self.requested:
@@ -735,7 +790,7 @@ def run_study(loaded: LoadedStudy) -> int:
             refine_study(loaded, top=settings.refine_top)
         if stopper.requested:
             print("interrupted: every completed trial is saved; run the same command to continue")
-            return 130
+            return stopper.exit_code
         return 0
     except KeyboardInterrupt:
         print("\ninterrupted: completed trials are saved, the current one is marked failed; "

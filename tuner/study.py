@@ -8,6 +8,7 @@ file and the field.
 from __future__ import annotations
 
 import os
+import tempfile
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -48,9 +49,11 @@ class StudyFileError(InputError):
 class Study(BaseModel):
     """The contents of a study file."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Strict: a TOML string or boolean is never taken for a number.
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", max_length=100)
+    # Not "." or "..": the name is a folder under results/.
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", max_length=100)
     storage: str | None = None                    # relative sqlite paths: to this file's folder
     results: str | None = None                    # folder of run logs and exports (the same)
     target: Literal["c1", "c2", "both"] = "c2"
@@ -62,13 +65,20 @@ class Study(BaseModel):
                                                   # (default: on for cmaes)
     seed: int | None = None
     n_trials: PositiveInt | None = None
-    timeout: PositiveFloat | None = None          # seconds, per search
+    timeout: PositiveFloat | None = Field(default=None, allow_inf_nan=False)  # seconds, per search
     n_jobs: PositiveInt | None = None             # threads per evaluation (default: all cores)
     objectives: list[str] | None = None
     enqueue: list[str] = Field(default_factory=list)   # controller files, relative to this file
     refine_top: int = Field(default=0, ge=0)      # refine the K best trials after the run
     heartbeat_interval: PositiveInt = 10          # seconds between trial heartbeats
     grace_period: PositiveInt | None = None       # seconds before a silent trial is failed
+
+    @field_validator("storage")
+    @classmethod
+    def _storage_given(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
+            raise ValueError("empty; remove the key for the default sqlite:///results/NAME.db")
+        return value
 
     @field_validator("structure")
     @classmethod
@@ -203,7 +213,7 @@ def load_study_file(path: str | Path) -> LoadedStudy:
         message = error["msg"].removeprefix("Value error, ")
         if error["type"] == "extra_forbidden":
             message = f"unknown key (allowed: {', '.join(Study.model_fields)})"
-        elif error["type"] == "literal_error":
+        elif error["type"] == "literal_error" or error["type"].endswith(("_type", "_parsing")):
             message = f"{message}, got {error['input']!r}"
         where = f"field '{_field(error['loc'])}'" if error["loc"] else "study"
         raise StudyFileError(f"{path}: {where}: {message}") from None
@@ -252,13 +262,26 @@ def _check_storage(path: Path, url: str) -> None:
                              "(e.g. sqlite:///results/NAME.db)")
     database = sqlite_path(url)
     if database is None:
+        if url.startswith("sqlite:"):
+            raise StudyFileError(f"{path}: field 'storage': an in-memory SQLite database keeps "
+                                 "nothing after the run; name a file, e.g. sqlite:///results/NAME.db")
         return
     folder = database.parent
     existing = folder
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK) or not _can_create(existing):
         raise StudyFileError(f"{path}: field 'storage': cannot write {folder} "
                              f"(check the path and its permissions)")
-    if database.exists() and (database.is_dir() or not os.access(database, os.R_OK | os.W_OK)):
+    if database.exists() and (not database.is_file() or not os.access(database, os.R_OK | os.W_OK)):
         raise StudyFileError(f"{path}: field 'storage': cannot write {database}")
+
+
+def _can_create(folder: Path) -> bool:
+    """Whether a file can be created in ``folder``: permissions do not tell for
+    /proc, /sys or a read-only mount, so try (the file is removed at once)."""
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
