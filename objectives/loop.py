@@ -42,6 +42,7 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -411,19 +412,21 @@ def fill_template(template: str, **values) -> str:
     return template
 
 
-def compile_library(name: str, functions: list[ca.Function], driver: str) -> Path | None:
+def compile_library(name: str, functions: list[ca.Function], driver: str,
+                    symbols: Sequence[str] | None = None) -> Path | None:
     """Build ``functions`` and a rollout driver into a cached shared library.
 
-    The library exports ``<name>_rollout``; ``driver`` is its C source. A
-    cached library is used only if its checksum matches the one written
-    beside it when it was built and it exports that symbol; otherwise
+    ``driver`` is the C source of the library's entry points, ``symbols``
+    (default ``<name>_rollout``). A cached library is used only if its
+    checksum matches the one written beside it when it was built and it
+    names those symbols; otherwise
     (truncated, garbage, empty, another library under the name) it is built
     again: loading a truncated library crashes the process (SIGBUS).
     """
     compiler = os.environ.get("CC") or "cc"
     if os.environ.get("TUNER_NO_COMPILE") or shutil.which(compiler) is None:
         return None
-    symbol = f"{name}_rollout"
+    symbols = tuple(symbols or (f"{name}_rollout",))
     with tempfile.TemporaryDirectory() as tmp:
         generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for function in functions:
@@ -436,7 +439,7 @@ def compile_library(name: str, functions: list[ca.Function], driver: str) -> Pat
         digest = hashlib.sha256((source + compiler + " ".join(_COMPILE_FLAGS)).encode()).hexdigest()
         target = cache_dir() / f"{name}_{digest[:16]}.so"
         checksum = target.with_suffix(".sha256")
-        if _verified(target, checksum, symbol):
+        if _verified(target, checksum, symbols):
             return target
         if target.exists():
             log.warning("the cached rollout %s cannot be verified (no checksum, or another "
@@ -449,7 +452,8 @@ def compile_library(name: str, functions: list[ca.Function], driver: str) -> Pat
             partial = Path(tempfile.mkstemp(dir=target.parent, suffix=".so.part")[1])
             subprocess.run([compiler, *_COMPILE_FLAGS, str(Path(tmp, "rollout.c")), "-o", str(partial)],
                            check=True, capture_output=True, text=True)
-            _load(partial, symbol)   # a compiler that wrote nothing usable (CC=/bin/true) fails here
+            for symbol in symbols:   # a compiler that wrote nothing usable (CC=/bin/true) fails here
+                _load(partial, symbol)
             _write_atomically(checksum, hashlib.sha256(partial.read_bytes()).hexdigest())
             os.replace(partial, target)  # atomic: concurrent builders never see half a file
         except (OSError, AttributeError, subprocess.CalledProcessError) as exc:
@@ -468,14 +472,14 @@ def _load(library: Path, symbol: str):
     return getattr(ctypes.CDLL(str(library)), symbol)
 
 
-def _verified(library: Path, checksum: Path, symbol: str) -> bool:
+def _verified(library: Path, checksum: Path, symbols: Sequence[str]) -> bool:
     """Whether ``library`` is the one built here: its checksum matches and it
-    names ``symbol``. Not loaded to find out: a process keeps the first
+    names ``symbols``. Not loaded to find out: a process keeps the first
     library it loaded from a path, even after the file is replaced."""
     try:
         data = library.read_bytes()
         return (checksum.read_text().strip() == hashlib.sha256(data).hexdigest()
-                and symbol.encode() in data)
+                and all(symbol.encode() in data for symbol in symbols))
     except OSError:
         return False
 

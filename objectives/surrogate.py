@@ -389,7 +389,8 @@ class Engine:
             driver = loop.fill_template(_DRIVER, name=self.name, step=self.step.name(),
                                 adjoint=self.adjoint_step.name(), ns=self.n_state, nr=self.n_real,
                                 zbound=repr(float(bm.Z_BOUND)))
-            library = loop.compile_library(self.name, [self.step, self.adjoint_step], driver)
+            library = loop.compile_library(self.name, [self.step, self.adjoint_step], driver,
+                                           (f"{self.name}_forward", f"{self.name}_adjoint"))
         self.compiled = library is not None
         if self.compiled:
             lib = ctypes.CDLL(str(library))

@@ -135,8 +135,12 @@ def test_recomputing_the_states_gives_the_same_gradient(pid):
 
 
 def test_virtual_machine_fallback_matches_the_compiled_code(pid):
-    if not S.engine(2).compiled:
+    import os
+    import shutil
+
+    if shutil.which(os.environ.get("CC") or "cc") is None:
         pytest.skip("no C compiler: both would be the VM")
+    assert S.engine(2).compiled   # with a compiler, the surrogate is built and loaded
     controller = dense(pid)
     compiled = S.Surrogate("C1", n_samples=2500).value_and_gradient(controller)
     vm = S.Surrogate("C1", n_samples=2500, compiled=False).value_and_gradient(controller)
