@@ -26,10 +26,11 @@ STRUCTURES = ("pid", "tf", "ss")
 #: time grow with it (order 60 takes 20 s to build, order 500 over 400 s and
 #: 3 GB); the benchmark's own designs are of order 3 to 13.
 MAX_ORDER = 40
-#: The largest coefficient magnitude accepted: far above any design that can
-#: be stable at 0.5 ms (a realization's entries, z^-1 coefficients), far below
-#: where squares and sums of the loop's signals overflow.
-MAX_MAGNITUDE = 1e12
+#: The largest coefficient magnitude accepted: far above the entries of the
+#: realizations the search makes (up to ~1e18 for the order-13 structure's
+#: cascade), far below where products in the loop, the frequency responses
+#: and the report's figures overflow (Kp = 1e308 crashed the report).
+MAX_MAGNITUDE = 1e50
 #: The largest controller file read, bytes (an order-40 ss file is ~40 kB).
 MAX_FILE_BYTES = 1_000_000
 _REQUIRED = {"pid": ("Kp", "Ki", "Kd", "Tf"), "tf": ("num", "den"), "ss": ("A", "B", "C", "D")}

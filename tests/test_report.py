@@ -336,3 +336,18 @@ def test_compare_needs_two_designs(tmp_path):
     done = tuner(ROOT, "compare", REFERENCE)
     assert done.returncode == 2 and "at least two controller files" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("design", [{"type": "pid", "Kp": 1e50, "Ki": 1e49, "Kd": 1e48, "Tf": 0.001},
+                                    {"type": "tf", "num": [1e50, -1e50, 3e49], "den": [1, -1.5, 0.56]}])
+def test_report_of_an_extreme_design_that_evaluate_scores(tmp_path, design):
+    # Kp = 1e308 or entries of 1e300 crashed the report; finite designs up to
+    # the controller file's magnitude limit (1e50) are reported like any other.
+    path = tmp_path / "extreme.json"
+    path.write_text(__import__("json").dumps(design))
+    done = tuner(tmp_path, "report", path, "--out", tmp_path / "report", timeout=600)
+    assert done.returncode == 0, done.stderr
+    for name in CONTROLLER_FIGURES:
+        png_size(tmp_path / "report" / name)
+    assert "feasible" in (tmp_path / "report" / "tables.md").read_text()

@@ -97,7 +97,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from tuner.search import run_study
     from tuner.study import load_study_file
 
-    return run_study(load_study_file(args.study))
+    return run_study(load_study_file(args.study), workers=args.workers, cluster=args.cluster)
 
 
 def cmd_refine(args: argparse.Namespace) -> int:
@@ -196,6 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "stored study; Ctrl-C stops after the current trial. "
                     f"Structures: {structure_help()}. Samplers: {sampler_help()}.")
     run.add_argument("study", metavar="STUDY.toml", help="study file, e.g. studies/quick.toml")
+    run.add_argument("--workers", type=_positive_int, metavar="N",
+                     help="processes on the study, each with its share of the cores "
+                          "(default: the file's workers, 1)")
+    run.add_argument("--cluster", metavar="tcp://HOST:8786",
+                     help="run the workers on this Dask scheduler's cluster (default: the "
+                          "file's cluster; none: this machine)")
     run.set_defaults(handler=cmd_run)
 
     refine = commands.add_parser(

@@ -19,14 +19,15 @@ retries (Optuna's stale-trial handling with ``RetryFailedTrialCallback``).
 
 from __future__ import annotations
 
-import contextlib
 import datetime
 import json
 import logging
 import math
+import os
 import signal
 import sqlite3
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -62,6 +63,16 @@ _SQLITE_TIMEOUT_S = 60
 
 # --- Storage -------------------------------------------------------------------
 
+def storage_backend(study: optuna.Study) -> RDBStorage:
+    """The RDB storage under a study (Optuna wraps it in a cache)."""
+    return getattr(study._storage, "_backend", study._storage)
+
+
+class TrialLimitReached(Exception):
+    """A new trial would take the study past its ``n_trials`` (other
+    workers finished it); nothing was stored."""
+
+
 class TunerStorage(RDBStorage):
     """Optuna's RDB storage, writing a trial's many rows at once.
 
@@ -78,9 +89,59 @@ class TunerStorage(RDBStorage):
     def __init__(self, *args: Any, **kwargs: Any):
         super().__init__(*args, **kwargs)
         self._checked: dict[tuple[int, str], optuna.distributions.BaseDistribution] = {}
+        #: study_id -> the most trials (running, complete or pruned) it may have.
+        self.trial_limits: dict[int, int] = {}
 
     def _get_prepared_new_trial(self, study_id: int, template_trial: FrozenTrial | None,
                                 session: sqlalchemy.orm.Session):
+        trial = self._prepare(study_id, template_trial, session)
+        limit = self.trial_limits.get(study_id)
+        if limit is not None and trial.state != TrialState.WAITING:
+            self._check_limit(session, study_id, trial.trial_id, limit)
+        return trial
+
+    def progress(self, study_id: int) -> tuple[int, float | None]:
+        """The study's finished trials (complete or pruned) and its best
+        feasible first objective, in two queries (for a live display)."""
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+
+        trials, values, attrs = models.TrialModel, models.TrialValueModel, models.TrialUserAttributeModel
+        with _create_scoped_session(self.scoped_session) as session:
+            finished = (session.query(sqlalchemy.func.count(trials.trial_id))
+                        .filter(trials.study_id == study_id,
+                                trials.state.in_([TrialState.COMPLETE, TrialState.PRUNED])).scalar())
+            best = (session.query(sqlalchemy.func.min(values.value))
+                    .join(trials, trials.trial_id == values.trial_id)
+                    .join(attrs, sqlalchemy.and_(attrs.trial_id == trials.trial_id,
+                                                 attrs.key == "feasible"))
+                    .filter(trials.study_id == study_id, trials.state == TrialState.COMPLETE,
+                            values.objective == 0, attrs.value_json == "true").scalar())
+        return finished, best
+
+    @staticmethod
+    def _check_limit(session: sqlalchemy.orm.Session, study_id: int, trial_id: int,
+                     limit: int) -> None:
+        """Refuse the trial being created if the study has ``limit`` trials.
+
+        Counted after the trial's insert, inside its transaction: SQLite has
+        granted this writer the database, PostgreSQL this study's row (Optuna
+        locks it for the trial's number), so concurrent workers count one
+        after another and the total is exact.
+        """
+        from optuna.storages._rdb import models
+
+        counted = (session.query(sqlalchemy.func.count(models.TrialModel.trial_id))
+                   .filter(models.TrialModel.study_id == study_id,
+                           models.TrialModel.trial_id != trial_id,
+                           models.TrialModel.state.in_(
+                               [TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED]))
+                   .scalar())
+        if counted >= limit:
+            raise TrialLimitReached(f"the study has its n_trials = {limit} trials")
+
+    def _prepare(self, study_id: int, template_trial: FrozenTrial | None,
+                 session: sqlalchemy.orm.Session):
         if template_trial is None:
             return super()._get_prepared_new_trial(study_id, template_trial, session)
         from optuna.storages._rdb import models
@@ -212,11 +273,16 @@ def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
     if database is not None and not database.exists():
         return result
     try:
-        if database is not None and not _has_optuna_tables(database):
-            return result   # an empty file (a dashboard started first), a killed creation
-        storage = optuna.storages.get_storage(study.storage_url) if database is None else \
-            RDBStorage(study.storage_url, skip_table_creation=True,
-                       engine_kwargs={"connect_args": {"timeout": _SQLITE_TIMEOUT_S}})
+        engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}} if database else {}
+        engine = sqlalchemy.create_engine(study.storage_url, **engine_kwargs)
+        try:
+            if not _has_optuna_tables(engine):
+                # An empty database or file (a dashboard started first), or a
+                # creation killed or still under way in another process.
+                return result
+        finally:
+            engine.dispose()
+        storage = RDBStorage(study.storage_url, skip_table_creation=True, engine_kwargs=engine_kwargs)
         names = {s.study_name: s for s in storage.get_all_studies()}
     except Exception as exc:  # noqa: BLE001 - any database failure is the user's storage
         raise StudyFileError(f"{loaded.path}: field 'storage': cannot open "
@@ -228,14 +294,11 @@ def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
     return result
 
 
-def _has_optuna_tables(database: Path) -> bool:
-    """Whether the SQLite file holds all of Optuna's tables (read only)."""
+def _has_optuna_tables(engine: sqlalchemy.engine.Engine) -> bool:
+    """Whether the database holds all of Optuna's tables (read only)."""
     from optuna.storages._rdb import models
 
-    with contextlib.closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True,
-                                            timeout=_SQLITE_TIMEOUT_S)) as db:
-        names = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-    return set(models.BaseModel.metadata.tables) <= names
+    return set(models.BaseModel.metadata.tables) <= set(sqlalchemy.inspect(engine).get_table_names())
 
 
 def check_resumable(loaded: LoadedStudy) -> None:
@@ -485,12 +548,15 @@ def warm_start(study: optuna.Study, loaded: LoadedStudy) -> dict[str, float] | N
     return None
 
 
-def study_sampler(study: optuna.Study, loaded: LoadedStudy) -> optuna.samplers.BaseSampler:
-    """The study file's sampler, started at the study's :func:`warm_start`
-    and, for CMA-ES, told the best stored trial as the point to restart at."""
+def study_sampler(study: optuna.Study, loaded: LoadedStudy, seed: int | None = None
+                  ) -> optuna.samplers.BaseSampler:
+    """The study file's sampler (seeded with ``seed``, else the file's),
+    started at the study's :func:`warm_start` and, for CMA-ES, told the best
+    stored trial as the point to restart at."""
     settings = loaded.study
     sampler = make_sampler(settings.sampler_name, loaded.structure.distributions(loaded.space),
-                           settings.seed, warm_start(study, loaded), settings.sigma0_value)
+                           settings.seed if seed is None else seed, warm_start(study, loaded),
+                           settings.sigma0_value)
     best = best_trial(study)
     if isinstance(sampler, WarmStartCmaEs) and best is not None and len(best.values) == 1:
         sampler.incumbent(best.params, best.values[0])
@@ -502,13 +568,14 @@ def study_sampler(study: optuna.Study, loaded: LoadedStudy) -> optuna.samplers.B
 class Progress:
     """Terminal progress and the run log: trials, best feasible, rate, ETA."""
 
-    def __init__(self, label: str, total: int | None, names: list[str]):
+    def __init__(self, label: str, total: int | None, names: list[str], quiet: bool = False):
         from tqdm import tqdm
 
         self.names = names
         self.started = time.monotonic()
         self.new = 0
         self.bar = tqdm(total=total, initial=0, desc=label, unit="trial", dynamic_ncols=True,
+                        disable=quiet,
                         bar_format="{desc}: {n_fmt}/{total_fmt} trials |{bar}| "
                                    "{elapsed}<{remaining}{postfix}" if total else
                                    "{desc}: {n_fmt} trials, {elapsed}{postfix}")
@@ -567,10 +634,12 @@ class _RunLog(logging.FileHandler):
             self.handleError(logging.makeLogRecord({"msg": str(error)}))
 
 
-def _setup_log(results_dir: Path) -> logging.Handler:
+def _setup_log(results_dir: Path, label: str | None = None) -> logging.Handler:
+    """The run log, ``results_dir/run.log`` (appended; ``label``: a worker's)."""
     results_dir.mkdir(parents=True, exist_ok=True)
     handler = _RunLog(results_dir / "run.log")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.setFormatter(logging.Formatter(
+        "%(asctime)s %(levelname)s %(name)s" + (f" ({label})" if label else "") + ": %(message)s"))
     for name in ("tuner", "optuna", "objectives"):
         logger = logging.getLogger(name)
         logger.addHandler(handler)
@@ -587,14 +656,16 @@ class _StopOnInterrupt:
     SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
                     if hasattr(signal, name))
 
-    def __init__(self):
+    def __init__(self, quiet: bool = False):
         self.requested = False
+        self.quiet = quiet   # a worker's: the process that started it speaks
         self.signal: int | None = None   # the first one received
         self._previous: dict[int, Any] = {}
 
     def __enter__(self):
-        for number in self.SIGNALS:
-            self._previous[number] = signal.signal(number, self._handle)
+        if threading.current_thread() is threading.main_thread():  # not in a Dask task's thread
+            for number in self.SIGNALS:
+                self._previous[number] = signal.signal(number, self._handle)
         return self
 
     def __exit__(self, *exc):
@@ -615,8 +686,9 @@ class _StopOnInterrupt:
         self.requested, self.signal = True, signum
         name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
         try:   # after SIGHUP the terminal may be gone
-            print(f"\n{name}: stopping after the current trial ({name} again to stop now)",
-                  flush=True)
+            if not self.quiet:
+                print(f"\n{name}: stopping after the current trial ({name} again to stop now)",
+                      flush=True)
         except OSError:
             pass
         log.info("%s received: stopping after the current trial", name)
@@ -683,36 +755,58 @@ def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_
     return failed
 
 
-def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
-             stopper: _StopOnInterrupt, starts: Sequence[tuple[str, dict[str, float]]] = ()
-             ) -> optuna.Study:
-    """Create or continue the Optuna study of one role and optimize it.
+def open_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
+              starts: Sequence[tuple[str, dict[str, float]]] = ()) -> tuple[optuna.Study, int | None]:
+    """Create the Optuna study of one role, or load it; returns it (with its
+    sampler) and the seed this run's samplers derive from.
 
-    A new study first evaluates the file's enqueued controllers and
-    ``starts`` (label, parameters of the structure); the search then starts
-    at the best of them.
+    The process that creates it (one of any started at once: the storage's
+    unique study name decides) evaluates the file's enqueued controllers and
+    ``starts`` (label, parameters of the structure) first and seeds with the
+    file's seed. One that loads it fails the trials a killed run left RUNNING
+    and seeds with the file's seed and its process id: runs started side by
+    side on one study never draw the same samples.
     """
+    from tuner.workers import worker_seed
+
     settings = loaded.study
     names = settings.objective_names(role)
     study_name = settings.study_name(role)
-    new = study_name not in {s.study_name for s in storage.get_all_studies()}
-    study = optuna.create_study(study_name=study_name, storage=storage, load_if_exists=True,
-                                sampler=optuna.samplers.RandomSampler(settings.seed),
-                                directions=["minimize"] * len(names))
-    start = warm_start(study, loaded)
-    study.sampler = study_sampler(study, loaded)
-    objective = Objective(loaded, role, evaluator, study)
-    if new:
-        study.set_user_attr("definition", settings.definition(role, loaded.space))
-        with warnings.catch_warnings():  # experimental since Optuna 3.2, stable in use
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            study.set_metric_names(names)  # the dashboard's axis labels
-        _enqueue(study, loaded, objective, starts)
-        if warm_start(study, loaded) != start:  # a later start is better: search from there
-            study.sampler = study_sampler(study, loaded)
-    else:
+    try:
+        study = optuna.create_study(study_name=study_name, storage=storage,
+                                    directions=["minimize"] * len(names))
+    except optuna.exceptions.DuplicatedStudyError:
+        study = optuna.load_study(study_name=study_name, storage=storage)
         for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
             log.info("trial %d: left RUNNING by a killed run, marked failed and retried", number)
+        seed = worker_seed(settings.seed, os.getpid())
+        study.sampler = study_sampler(study, loaded, seed)
+        return study, seed
+    study.set_user_attr("definition", settings.definition(role, loaded.space))
+    with warnings.catch_warnings():  # experimental since Optuna 3.2, stable in use
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        study.set_metric_names(names)  # the dashboard's axis labels
+    start = warm_start(study, loaded)
+    study.sampler = study_sampler(study, loaded)   # CMA-ES counts the enqueued trials in
+    _enqueue(study, loaded, Objective(loaded, role, evaluator, study), starts)
+    if warm_start(study, loaded) != start:  # a later start is better: search from there
+        study.sampler = study_sampler(study, loaded)
+    return study, settings.seed
+
+
+def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: Evaluator,
+                stopper: _StopOnInterrupt, quiet: bool = False) -> optuna.Study:
+    """Optimize a role's study (from :func:`open_role`, with its sampler)
+    until ``n_trials`` (the study's total), the timeout or a stop.
+
+    ``quiet``: one of several workers on the study; no terminal output, and
+    it stops when the process that started the workers asks.
+    """
+    settings = loaded.study
+    names = settings.objective_names(role)
+    study_name = study.study_name
+    storage = storage_backend(study)
+    objective = Objective(loaded, role, evaluator, study)
     # n_trials counts the trials evaluated to the end or stopped early.
     complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
     stopped = len(study.get_trials(deepcopy=False, states=(TrialState.PRUNED,)))
@@ -720,33 +814,72 @@ def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Eva
             + (f" and {stopped:,} stopped early or diverged" if stopped else ""))
     remaining = None if settings.n_trials is None else max(settings.n_trials - complete - stopped, 0)
     if remaining == 0:
-        print(f"{study_name}: already has {done} (n_trials = "
-              f"{settings.n_trials}); raise n_trials in {loaded.path} to continue")
+        if not quiet:
+            print(f"{study_name}: already has {done} (n_trials = "
+                  f"{settings.n_trials}); raise n_trials in {loaded.path} to continue")
         return study
-    if complete and not new:
+    if settings.n_trials is not None and isinstance(storage, TunerStorage):
+        storage.trial_limits[study._study_id] = settings.n_trials   # exact with many workers
+    if complete > 1 and not quiet:
         print(f"{study_name}: continuing with {done}")
-    progress = Progress(study_name, remaining, names)
+    progress = Progress(study_name, remaining, names, quiet=quiet)
     stored_best = best_trial(study)
     if stored_best is not None:  # the enqueued start or an earlier run's best
         progress.best = list(stored_best.values)
+    callbacks = [progress, stopper.callback]
+    if quiet:
+        callbacks.append(_StopRequested(study))
     started = time.monotonic()
     why = "interrupt"   # unless the search returns
     try:
-        if isinstance(study.sampler, WarmStartCmaEs) and len(names) == 1:
-            optimize_in_memory(study, objective, study.sampler, remaining, settings.timeout,
-                               callbacks=[progress, stopper.callback])
-        else:
-            study.optimize(objective, n_trials=remaining, timeout=settings.timeout,
-                           callbacks=[progress, stopper.callback], gc_after_trial=False)
+        try:
+            if isinstance(study.sampler, WarmStartCmaEs) and len(names) == 1:
+                optimize_in_memory(study, objective, study.sampler, remaining, settings.timeout,
+                                   callbacks=callbacks)
+            else:
+                study.optimize(objective, n_trials=remaining, timeout=settings.timeout,
+                               callbacks=callbacks, gc_after_trial=False)
+            limit = False
+        except TrialLimitReached:
+            limit = True   # other workers finished the study's n_trials
         elapsed = time.monotonic() - started
-        why = ("interrupt" if stopper.requested
-               else "n_trials" if remaining is not None and progress.new >= remaining
+        why = ("interrupt" if stopper.requested or (quiet and callbacks[-1].requested)
+               else "n_trials" if limit or (remaining is not None and progress.new >= remaining)
                else "timeout" if settings.timeout is not None and elapsed >= settings.timeout
                else "finished")
     finally:
         progress.close()
-        _record_last_run(study, why, progress.new, time.monotonic() - started)
+        if not quiet:
+            _record_last_run(study, why, progress.new, time.monotonic() - started)
     return study
+
+
+def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
+             stopper: _StopOnInterrupt, starts: Sequence[tuple[str, dict[str, float]]] = ()
+             ) -> optuna.Study:
+    """:func:`open_role`, then :func:`search_role`, in this process."""
+    study, _ = open_role(loaded, role, storage, evaluator, starts)
+    return search_role(loaded, role, study, evaluator, stopper)
+
+
+class _StopRequested:
+    """A worker's callback: stop once the process that started the workers
+    asked (a study system attribute, so that it reaches a cluster too)."""
+
+    def __init__(self, study: optuna.Study):
+        self.study = study
+        self.started = time.time()
+        self.requested = False
+
+    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        asked = study._storage.get_study_system_attrs(study._study_id).get(STOP_KEY)
+        if asked is not None and asked >= self.started:
+            self.requested = True
+            study.stop()
+
+
+#: The study system attribute a stop request is written to (its time, s since the epoch).
+STOP_KEY = "tuner:stop_requested"
 
 
 def _record_last_run(study: optuna.Study, why: str, trials: int, seconds: float) -> None:
@@ -759,10 +892,16 @@ def _record_last_run(study: optuna.Study, why: str, trials: int, seconds: float)
         log.warning("could not record how the run ended: %s", exc)
 
 
-def run_study(loaded: LoadedStudy) -> int:
-    """Run (or continue) every search of a study file; returns the exit code."""
+def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | None = None) -> int:
+    """Run (or continue) every search of a study file; returns the exit code.
+
+    ``workers`` processes (default: the file's ``workers``, 1) share each
+    search, on a Dask cluster at ``cluster`` if given (:mod:`tuner.workers`).
+    """
     check_resumable(loaded)
     settings = loaded.study
+    workers = workers or settings.workers
+    cluster = cluster or settings.cluster
     handler = _setup_log(settings.results_dir)
     try:
         storage = open_storage(settings)
@@ -780,7 +919,13 @@ def run_study(loaded: LoadedStudy) -> int:
                 starts = [] if best_c2 is None or not best_c2.params else [
                     (f"best of {studies['C2'].study_name}, trial {best_c2.number}",
                      dict(best_c2.params))]
-                studies[role] = run_role(loaded, role, storage, evaluator, stopper, starts)
+                if workers == 1 and cluster is None:
+                    studies[role] = run_role(loaded, role, storage, evaluator, stopper, starts)
+                else:
+                    from tuner.workers import run_workers
+
+                    study, seed = open_role(loaded, role, storage, evaluator, starts)
+                    studies[role] = run_workers(loaded, role, study, seed, workers, cluster, stopper)
                 if stopper.requested:
                     break
         _print_summary(loaded, studies)
@@ -812,4 +957,5 @@ def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> Non
 
 
 __all__ = ["Objective", "check_resumable", "constraint_value", "study_sampler", "warm_start",
-           "objective_value", "open_storage", "run_role", "run_study", "trial_attributes"]
+           "objective_value", "open_role", "open_storage", "run_role", "run_study", "search_role",
+           "storage_backend", "trial_attributes", "TrialLimitReached", "TunerStorage"]

@@ -66,7 +66,10 @@ class Study(BaseModel):
     seed: int | None = None
     n_trials: PositiveInt | None = None
     timeout: PositiveFloat | None = Field(default=None, allow_inf_nan=False)  # seconds, per search
-    n_jobs: PositiveInt | None = None             # threads per evaluation (default: all cores)
+    n_jobs: PositiveInt | None = None             # threads per evaluation (default: all cores,
+                                                  # shared out among the workers)
+    workers: PositiveInt = Field(default=1, le=256)   # processes on the study
+    cluster: str | None = Field(default=None, pattern=r"^(tcp|tls|inproc|ucx)://\S+$")  # Dask scheduler
     objectives: list[str] | None = None
     enqueue: list[str] = Field(default_factory=list)   # controller files, relative to this file
     refine_top: int = Field(default=0, ge=0)      # refine the K best trials after the run

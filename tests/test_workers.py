@@ -1,0 +1,93 @@
+"""Many workers on one study, on SQLite and on a real PostgreSQL server.
+
+``--workers N`` processes, and N separate runs started at the same moment,
+end with exactly ``n_trials`` trials: none lost, none repeated, the enqueued
+controller evaluated once, no error output.
+"""
+
+import subprocess
+import sys
+import uuid
+from collections import Counter
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from test_run import ENV, FINISHED, REFERENCE
+
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+@pytest.fixture(scope="session")
+def postgres_server(tmp_path_factory):
+    """A PostgreSQL server of the pgserver wheel, on a Unix socket, for the session."""
+    import pgserver
+
+    server = pgserver.get_server(tmp_path_factory.mktemp("pgdata"), cleanup_mode="stop")
+    yield server
+    server.cleanup()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def storage_url(request, tmp_path):
+    """A new, empty database of each kind."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path}/study.db"
+    server = request.getfixturevalue("postgres_server")
+    name = f"t_{uuid.uuid4().hex[:12]}"
+    server.psql(f"CREATE DATABASE {name};")
+    socket = server.get_uri().partition("host=")[2]
+    return f"postgresql+psycopg://postgres@/{name}?host={socket}"
+
+
+def write_study(folder, storage_url, sampler, n_trials, extra=""):
+    path = folder / "tiny.toml"
+    path.write_text(
+        f'name = "tiny"\nstorage = "{storage_url}"\ntarget = "c2"\nstructure = "pid"\n'
+        f'sampler = "{sampler}"\nseed = 3\nn_trials = {n_trials}\nn_jobs = 1\n'
+        f'enqueue = ["{REFERENCE}"]\n{extra}\n'
+        "[space]\nKp = [5.0, 100.0]\nKi = [5.0, 1000.0]\nKd = [0.3, 10.0]\nTf = [0.001, 0.02]\n")
+    return path
+
+
+def start(folder, *args):
+    return subprocess.Popen([sys.executable, "-m", "tuner", "run", *map(str, args)], cwd=folder,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def check_exact(storage_url, n_trials):
+    trials = optuna.load_study(study_name="tiny", storage=storage_url).trials
+    states = Counter(t.state for t in trials)
+    assert states[TrialState.COMPLETE] + states[TrialState.PRUNED] == n_trials == len(trials), states
+    assert len({tuple(sorted(t.params.items())) for t in trials}) == n_trials   # none repeated
+    assert sum(t.user_attrs.get("source", "").startswith("enqueued") for t in trials) == 1
+
+
+def no_errors(process):
+    out, err = process.communicate(timeout=600)
+    assert process.returncode == 0, err
+    assert "Traceback" not in err and "error" not in err.lower() and "warning" not in err.lower(), err
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sampler", ["cmaes", "tpe"])
+def test_three_workers_finish_exactly_n_trials(tmp_path, storage_url, sampler):
+    study_file = write_study(tmp_path, storage_url, sampler, n_trials=24)
+    out = no_errors(start(tmp_path, study_file, "--workers", "3"))
+    assert "3 workers on this machine, 1 thread each" in out
+    check_exact(storage_url, 24)
+    # Running again: the study is complete, nothing more is evaluated.
+    again = start(tmp_path, study_file, "--workers", "3")
+    assert "already has 24 trials" in no_errors(again)
+    check_exact(storage_url, 24)
+
+
+@pytest.mark.slow
+def test_three_runs_started_at_once_on_a_new_study(tmp_path, storage_url):
+    study_file = write_study(tmp_path, storage_url, "tpe", n_trials=24)
+    runs = [start(tmp_path, study_file) for _ in range(3)]
+    for run in runs:
+        no_errors(run)
+    check_exact(storage_url, 24)
