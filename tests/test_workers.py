@@ -78,6 +78,12 @@ def test_three_workers_finish_exactly_n_trials(tmp_path, storage_url, sampler):
     out = no_errors(start(tmp_path, study_file, "--workers", "3"))
     assert "3 workers on this machine, 1 thread each" in out
     check_exact(storage_url, 24)
+    # Each trial is logged once, under its stored number, by the worker that ran it.
+    logged = [int(line.split(": trial ")[1].split(":")[0])
+              for line in (tmp_path / "results" / "tiny" / "run.log").read_text().splitlines()
+              if "(worker " in line and ": trial " in line]
+    # (the enqueued trial 0: by the run for cmaes, by a worker for tpe)
+    assert len(logged) == len(set(logged)) and set(range(1, 24)) <= set(logged) <= set(range(24))
     # Running again: the study is complete, nothing more is evaluated.
     again = start(tmp_path, study_file, "--workers", "3")
     assert "already has 24 trials" in no_errors(again)

@@ -91,6 +91,9 @@ class TunerStorage(RDBStorage):
         self._checked: dict[tuple[int, str], optuna.distributions.BaseDistribution] = {}
         #: study_id -> the most trials (running, complete or pruned) it may have.
         self.trial_limits: dict[int, int] = {}
+        #: The number of the trial this process created last (``add_trial``
+        #: returns none; with several workers it is not the local count).
+        self.last_number: int | None = None
 
     def _get_prepared_new_trial(self, study_id: int, template_trial: FrozenTrial | None,
                                 session: sqlalchemy.orm.Session):
@@ -98,6 +101,7 @@ class TunerStorage(RDBStorage):
         limit = self.trial_limits.get(study_id)
         if limit is not None and trial.state != TrialState.WAITING:
             self._check_limit(session, study_id, trial.trial_id, limit)
+        self.last_number = trial.number
         return trial
 
     def progress(self, study_id: int) -> tuple[int, float | None]:
@@ -484,9 +488,9 @@ def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaE
                  number: int) -> FrozenTrial:
     """Store a finished trial (one write) and tell the sampler.
 
-    Returns the trial with ``number`` (the count of trials before it, for the
-    progress line and log; re-reading the stored trials costs a quarter of
-    the write).
+    Returns the trial with its stored number (for the progress line and
+    log; ``number``, the count of trials before it, on other storages:
+    re-reading the stored trial costs a quarter of the write).
     """
     study.add_trial(trial)
     if trial.state == TrialState.COMPLETE:
@@ -495,7 +499,9 @@ def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaE
         bound = (trial.intermediate_values[max(trial.intermediate_values)]
                  if trial.intermediate_values else DIVERGED_VALUE)
         sampler.tell(trial.params, bound, False)
-    trial.number = number
+    backend = storage_backend(study)
+    stored = backend.last_number if isinstance(backend, TunerStorage) else None
+    trial.number = number if stored is None else stored
     return trial
 
 
