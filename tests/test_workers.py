@@ -34,7 +34,11 @@ def storage_url(request, tmp_path):
     """A new, empty database of each kind."""
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path}/study.db"
-    server = request.getfixturevalue("postgres_server")
+    return new_database(request.getfixturevalue("postgres_server"))
+
+
+def new_database(server) -> str:
+    """The URL of a new, empty database on the PostgreSQL ``server``."""
     name = f"t_{uuid.uuid4().hex[:12]}"
     server.psql(f"CREATE DATABASE {name};")
     socket = server.get_uri().partition("host=")[2]
@@ -97,3 +101,27 @@ def test_three_runs_started_at_once_on_a_new_study(tmp_path, storage_url):
     for run in runs:
         no_errors(run)
     check_exact(storage_url, 24)
+
+
+@pytest.mark.slow
+def test_a_study_runs_on_a_dask_cluster_against_postgresql(tmp_path, postgres_server):
+    from distributed import LocalCluster
+
+    storage_url = new_database(postgres_server)
+    study_file = write_study(tmp_path, storage_url, "cmaes", n_trials=16)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        out = no_errors(start(tmp_path, study_file, "--workers", "2",
+                              "--cluster", cluster.scheduler_address))
+    assert f"2 workers on {cluster.scheduler_address}" in out
+    check_exact(storage_url, 16)
+
+
+@pytest.mark.slow
+def test_an_unreachable_cluster_is_one_line_exit_2(tmp_path):
+    study_file = write_study(tmp_path, f"sqlite:///{tmp_path}/study.db", "cmaes", n_trials=4)
+    process = start(tmp_path, study_file, "--workers", "2", "--cluster", "tcp://127.0.0.1:9")
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 2, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in lines[0], err

@@ -80,9 +80,19 @@ class _Executor:
 
             self._pool = ProcessPoolExecutor(max_workers=workers)
         else:
-            from distributed import Client
+            from tuner.errors import InputError
 
-            self._pool = Client(cluster, timeout="20s")
+            try:
+                from distributed import Client
+            except ImportError:
+                raise InputError(f"--cluster {cluster} needs the package distributed "
+                                 "(python -m pip install '.[cluster]')") from None
+            try:
+                self._pool = Client(cluster, timeout="20s")
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise InputError(f"cannot reach the Dask scheduler at {cluster} "
+                                 f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+                                 "; start it with: dask scheduler") from None
 
     def submit(self, function, *args):
         if self.cluster is None:
