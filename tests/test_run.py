@@ -71,6 +71,7 @@ def test_run_resume_export_evaluate(tmp_path):
     write_study(tmp_path, n_trials=11)
     more = tuner(tmp_path, "run", study_file)
     assert more.returncode == 0, more.stderr
+    assert "tiny: continuing with" in more.stdout and "continuing" not in first.stdout
     assert len(load(tmp_path).get_trials(states=FINISHED)) == 11
     after = load(tmp_path).get_trials(states=(TrialState.COMPLETE,))
     assert [(t.number, t.values) for t in after[:len(trials)]] == [(t.number, t.values) for t in trials]

@@ -826,7 +826,7 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
         return study
     if settings.n_trials is not None and isinstance(storage, TunerStorage):
         storage.trial_limits[study._study_id] = settings.n_trials   # exact with many workers
-    if complete > 1 and not quiet:
+    if "last_run" in study.user_attrs and not quiet:   # an earlier run searched it
         print(f"{study_name}: continuing with {done}")
     progress = Progress(study_name, remaining, names, quiet=quiet)
     stored_best = best_trial(study)
