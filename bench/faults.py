@@ -1,0 +1,166 @@
+"""Fault injection: kill, signal and damage real runs, then check nothing was lost.
+
+Each fault runs the tiny PID study of ``tests/test_run.py`` in a fresh folder
+(new study) or on one with trials (old study), injects the fault, then runs
+the same command again and checks: the completed trials before the fault are
+all there with the same values (none lost), and the next run ends with exit
+code 0 (the study is usable). Prints one line per fault and the counts, which
+must all be 0.
+
+    python bench/faults.py [--kills 10] [--seed 1]
+
+Faults: kill -9 at a random moment of a new and of an old study; three
+workers on a new study; a 0-byte database file (optuna-dashboard started
+first); SIGTERM and SIGHUP mid-run; a truncated, a garbage and an empty
+compiled rollout in the cache.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import closing
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+REFERENCE = ROOT / "studies" / "reference_pid.json"
+
+
+def write_study(folder: Path, n_trials: int) -> Path:
+    path = folder / "tiny.toml"
+    path.write_text(
+        f'name = "tiny"\nstorage = "sqlite:///{folder}/tiny.db"\ntarget = "c2"\n'
+        f'structure = "pid"\nseed = 3\nn_trials = {n_trials}\nn_jobs = 1\n'
+        f'heartbeat_interval = 1\ngrace_period = 2\nenqueue = ["{REFERENCE}"]\n'
+        "[space]\nKp = [5.0, 100.0]\nKi = [5.0, 1000.0]\nKd = [0.3, 10.0]\nTf = [0.001, 0.02]\n")
+    return path
+
+
+def run(folder: Path, *args: str, env: dict | None = None) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "tuner", "run", str(folder / "tiny.toml"), *args],
+                            cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
+
+
+def completed(folder: Path) -> dict[int, float]:
+    """trial_id -> value of the complete trials (read only; {} before the tables exist)."""
+    database = folder / "tiny.db"
+    if not database.exists():
+        return {}
+    try:
+        with closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True, timeout=30)) as db:
+            return dict(db.execute("SELECT t.trial_id, v.value FROM trials t JOIN trial_values v "
+                                   "ON v.trial_id = t.trial_id WHERE t.state = 'COMPLETE'"))
+    except sqlite3.OperationalError:   # tables not created yet
+        return {}
+
+
+def check(folder: Path, before: dict[int, float], env: dict | None = None) -> tuple[int, bool]:
+    """(trials lost, usable): run the study on to 10 more trials after the fault."""
+    time.sleep(2.5)   # past the grace period: a killed trial is stale
+    write_study(folder, n_trials=len(completed(folder)) + 10)
+    again = run(folder, env=env)
+    _, err = again.communicate(timeout=600)
+    after = completed(folder)
+    lost = sum(1 for trial_id, value in before.items() if after.get(trial_id) != value)
+    return lost, again.returncode == 0 and "Traceback" not in err
+
+
+def kill_at_random(folder: Path, rng: random.Random, old: bool) -> dict[int, float]:
+    if old:
+        write_study(folder, n_trials=5)
+        run(folder).wait(timeout=600)
+    write_study(folder, n_trials=1000)
+    process = run(folder)
+    time.sleep(rng.uniform(0.0, 4.0))
+    before = completed(folder)
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=60)
+    return before
+
+
+def signal_mid_run(folder: Path, number: int) -> dict[int, float]:
+    write_study(folder, n_trials=1000)
+    process = run(folder)
+    while len(completed(folder)) < 3:
+        time.sleep(0.05)
+    process.send_signal(number)
+    process.wait(timeout=120)
+    if process.returncode != 128 + number:
+        raise RuntimeError(f"{signal.Signals(number).name}: exit code {process.returncode}")
+    return completed(folder)
+
+
+def workers_on_a_new_study(folder: Path) -> dict[int, float]:
+    write_study(folder, n_trials=12)
+    process = run(folder, "--workers", "3")
+    _, err = process.communicate(timeout=600)
+    with closing(sqlite3.connect(folder / "tiny.db")) as db:
+        finished = db.execute("SELECT COUNT(*) FROM trials WHERE state IN ('COMPLETE', 'PRUNED')"
+                              ).fetchone()[0]
+    if process.returncode != 0 or finished != 12:
+        raise RuntimeError(f"three workers: exit {process.returncode}, {finished} trials for "
+                           f"n_trials = 12: {err.strip()[-200:]}")
+    return completed(folder)
+
+
+def empty_database(folder: Path) -> dict[int, float]:
+    (folder / "tiny.db").write_bytes(b"")
+    return {}
+
+
+def damaged_cache(folder: Path, damage: str) -> dict[int, float]:
+    cache = folder / "cache"
+    write_study(folder, n_trials=2)
+    run(folder, env={"TUNER_CACHE_DIR": str(cache)}).wait(timeout=600)   # builds the library
+    for library in cache.glob("*.so"):
+        data = library.read_bytes()
+        library.write_bytes({"truncated": data[:len(data) // 2], "garbage": os.urandom(len(data)),
+                             "empty": b""}[damage])
+    return completed(folder)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--kills", type=int, default=10, help="random kill -9 moments (half on new studies)")
+    parser.add_argument("--seed", type=int, default=1)
+    args = parser.parse_args()
+    rng = random.Random(args.seed)
+    faults = [(f"kill -9, {'old' if i % 2 else 'new'} study", lambda f, i=i: kill_at_random(f, rng, i % 2 == 1), None)
+              for i in range(args.kills)]
+    faults += [("three workers, new study", workers_on_a_new_study, None),
+               ("0-byte database file", empty_database, None),
+               ("SIGTERM mid-run", lambda f: signal_mid_run(f, signal.SIGTERM), None),
+               ("SIGHUP mid-run", lambda f: signal_mid_run(f, signal.SIGHUP), None)]
+    faults += [(f"{damage} compiled rollout", lambda f, d=damage: damaged_cache(f, d), damage)
+               for damage in ("truncated", "garbage", "empty")]
+    lost_total = unusable = errors = 0
+    for label, inject, cache in faults:
+        with tempfile.TemporaryDirectory() as name:
+            folder = Path(name)
+            env = {"TUNER_CACHE_DIR": str(folder / "cache")} if cache else None
+            try:
+                before = inject(folder)
+                lost, usable = check(folder, before, env)
+            except Exception as exc:  # noqa: BLE001 - counted and shown
+                errors += 1
+                print(f"{label:<28} error: {exc}")
+                continue
+            lost_total += lost
+            unusable += not usable
+            print(f"{label:<28} trials before {len(before):>4}  lost {lost}  "
+                  f"{'usable' if usable else 'UNUSABLE'}")
+    print(f"faults injected {len(faults)}, trials lost {lost_total}, studies left unusable "
+          f"{unusable}, faults that went wrong {errors}")
+    sys.exit(1 if lost_total or unusable or errors else 0)
+
+
+if __name__ == "__main__":
+    main()
