@@ -64,7 +64,8 @@ def truth_study(tmp_path_factory):
     storage = open_storage(loaded.study)
     study = optuna.create_study(study_name="truth", storage=storage,
                                 sampler=optuna.samplers.RandomSampler(seed=0))
-    study.set_metric_names(["V_C2"])   # as run does: the dashboard's axis label
+    with pytest.warns(optuna.exceptions.ExperimentalWarning):   # run hides it from users
+        study.set_metric_names(["V_C2"])   # as run does: the dashboard's axis label
     for params in (FEASIBLE, INFEASIBLE, DIVERGED):
         study.enqueue_trial(params)
     objective = Objective(loaded, "C2", Evaluator(n_jobs=2), study)
