@@ -63,9 +63,9 @@ _SQLITE_TIMEOUT_S = 60
 
 # --- Storage -------------------------------------------------------------------
 
-def storage_backend(study: optuna.Study) -> RDBStorage:
-    """The RDB storage under a study (Optuna wraps it in a cache)."""
-    return getattr(study._storage, "_backend", study._storage)
+def storage_backend(storage: optuna.storages.BaseStorage) -> RDBStorage:
+    """The RDB storage under a study's or trial's storage (Optuna wraps it in a cache)."""
+    return getattr(storage, "_backend", storage)
 
 
 class TrialLimitReached(Exception):
@@ -112,9 +112,7 @@ class TunerStorage(RDBStorage):
 
         trials, values, attrs = models.TrialModel, models.TrialValueModel, models.TrialUserAttributeModel
         with _create_scoped_session(self.scoped_session) as session:
-            finished = (session.query(sqlalchemy.func.count(trials.trial_id))
-                        .filter(trials.study_id == study_id,
-                                trials.state.in_([TrialState.COMPLETE, TrialState.PRUNED])).scalar())
+            finished = self._count_trials(session, study_id, (TrialState.COMPLETE, TrialState.PRUNED))
             best = (session.query(sqlalchemy.func.min(values.value))
                     .join(trials, trials.trial_id == values.trial_id)
                     .join(attrs, sqlalchemy.and_(attrs.trial_id == trials.trial_id,
@@ -124,7 +122,19 @@ class TunerStorage(RDBStorage):
         return finished, best
 
     @staticmethod
-    def _check_limit(session: sqlalchemy.orm.Session, study_id: int, trial_id: int,
+    def _count_trials(session: sqlalchemy.orm.Session, study_id: int,
+                      states: Sequence[TrialState], but: int | None = None) -> int:
+        """The study's trials in ``states``, leaving out trial_id ``but``."""
+        from optuna.storages._rdb import models
+
+        trials = models.TrialModel
+        query = session.query(sqlalchemy.func.count(trials.trial_id)).filter(
+            trials.study_id == study_id, trials.state.in_(list(states)))
+        if but is not None:
+            query = query.filter(trials.trial_id != but)
+        return query.scalar()
+
+    def _check_limit(self, session: sqlalchemy.orm.Session, study_id: int, trial_id: int,
                      limit: int) -> None:
         """Refuse the trial being created if the study has ``limit`` trials.
 
@@ -133,14 +143,9 @@ class TunerStorage(RDBStorage):
         locks it for the trial's number), so concurrent workers count one
         after another and the total is exact.
         """
-        from optuna.storages._rdb import models
-
-        counted = (session.query(sqlalchemy.func.count(models.TrialModel.trial_id))
-                   .filter(models.TrialModel.study_id == study_id,
-                           models.TrialModel.trial_id != trial_id,
-                           models.TrialModel.state.in_(
-                               [TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED]))
-                   .scalar())
+        counted = self._count_trials(
+            session, study_id, (TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED),
+            but=trial_id)
         if counted >= limit:
             raise TrialLimitReached(f"the study has its n_trials = {limit} trials")
 
@@ -474,7 +479,7 @@ class Objective:
 
 def _set_attrs(trial: optuna.Trial, user_attrs: dict, system_attrs: dict) -> None:
     """A running trial's attributes, in one transaction on a :class:`TunerStorage`."""
-    backend = getattr(trial.storage, "_backend", trial.storage)   # under Optuna's cache
+    backend = storage_backend(trial.storage)
     if isinstance(backend, TunerStorage):
         backend.set_trial_attrs(trial._trial_id, user_attrs, system_attrs)
         return
@@ -499,7 +504,7 @@ def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaE
         bound = (trial.intermediate_values[max(trial.intermediate_values)]
                  if trial.intermediate_values else DIVERGED_VALUE)
         sampler.tell(trial.params, bound, False)
-    backend = storage_backend(study)
+    backend = storage_backend(study._storage)
     stored = backend.last_number if isinstance(backend, TunerStorage) else None
     trial.number = number if stored is None else stored
     return trial
@@ -811,7 +816,7 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     settings = loaded.study
     names = settings.objective_names(role)
     study_name = study.study_name
-    storage = storage_backend(study)
+    storage = storage_backend(study._storage)
     objective = Objective(loaded, role, evaluator, study)
     # n_trials counts the trials evaluated to the end or stopped early.
     complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
@@ -832,9 +837,8 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     stored_best = best_trial(study)
     if stored_best is not None:  # the enqueued start or an earlier run's best
         progress.best = list(stored_best.values)
-    callbacks = [progress, stopper.callback]
-    if quiet:
-        callbacks.append(_StopRequested(study))
+    asked = _StopRequested() if quiet else None
+    callbacks = [progress, stopper.callback] + ([asked] if asked else [])
     started = time.monotonic()
     why = "interrupt"   # unless the search returns
     try:
@@ -848,11 +852,9 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
             limit = False
         except TrialLimitReached:
             limit = True   # other workers finished the study's n_trials
-        elapsed = time.monotonic() - started
-        why = ("interrupt" if stopper.requested or (quiet and callbacks[-1].requested)
-               else "n_trials" if limit or (remaining is not None and progress.new >= remaining)
-               else "timeout" if settings.timeout is not None and elapsed >= settings.timeout
-               else "finished")
+        why = stopped_by(stopper.requested or (asked is not None and asked.requested),
+                         limit or (remaining is not None and progress.new >= remaining),
+                         settings.timeout, time.monotonic() - started)
     finally:
         progress.close()
         if not quiet:
@@ -872,8 +874,7 @@ class _StopRequested:
     """A worker's callback: stop once the process that started the workers
     asked (a study system attribute, so that it reaches a cluster too)."""
 
-    def __init__(self, study: optuna.Study):
-        self.study = study
+    def __init__(self):
         self.started = time.time()
         self.requested = False
 
@@ -886,6 +887,15 @@ class _StopRequested:
 
 #: The study system attribute a stop request is written to (its time, s since the epoch).
 STOP_KEY = "tuner:stop_requested"
+
+
+def stopped_by(interrupted: bool, reached_n_trials: bool, timeout: float | None,
+               elapsed: float) -> str:
+    """Why a search ended, a key of :data:`tuner.export.STOPPED_BY`."""
+    return ("interrupt" if interrupted
+            else "n_trials" if reached_n_trials
+            else "timeout" if timeout is not None and elapsed >= timeout
+            else "finished")
 
 
 def _record_last_run(study: optuna.Study, why: str, trials: int, seconds: float) -> None:

@@ -112,10 +112,10 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     by :func:`tuner.search.open_role`) and show its progress until they end."""
     from tqdm import tqdm
 
-    from tuner.search import STOP_KEY, _record_last_run, storage_backend
+    from tuner.search import STOP_KEY, _record_last_run, storage_backend, stopped_by
 
     settings = loaded.study
-    storage = storage_backend(study)
+    storage = storage_backend(study._storage)
     initial, best = storage.progress(study._study_id)
     remaining = None if settings.n_trials is None else max(settings.n_trials - initial, 0)
     if remaining == 0:
@@ -133,6 +133,7 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
                bar_format="{desc}: {n_fmt}/{total_fmt} trials |{bar}| {elapsed}<{remaining}{postfix}"
                if remaining else "{desc}: {n_fmt} trials, {elapsed}{postfix}")
     asked = False
+    futures: list = []
     try:
         futures = [executor.submit(work, loaded, role, seed, i, workers) for i in range(workers)]
         while not all(f.done() for f in futures):
@@ -152,11 +153,9 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
         bar.refresh()
     finally:
         bar.close()
-        executor.close(now=not all(f.done() for f in locals().get("futures", [])))
+        executor.close(now=not all(f.done() for f in futures))
     elapsed = time.monotonic() - started
-    why = ("interrupt" if stopper.requested
-           else "n_trials" if remaining is not None and finished - initial >= remaining
-           else "timeout" if settings.timeout is not None and elapsed >= settings.timeout
-           else "finished")
+    why = stopped_by(stopper.requested, remaining is not None and finished - initial >= remaining,
+                     settings.timeout, elapsed)
     _record_last_run(study, why, finished - initial, elapsed)
     return study
