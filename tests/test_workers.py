@@ -94,6 +94,64 @@ def test_three_workers_finish_exactly_n_trials(tmp_path, storage_url, sampler):
     check_exact(storage_url, 24)
 
 
+def test_many_runs_open_a_new_database_at_once(tmp_path, storage_url):
+    """Each creates Optuna's tables if missing; the losers of the race see them."""
+    import threading
+
+    from tuner.search import existing_definitions, open_storage
+    from tuner.study import load_study_file
+
+    loaded = load_study_file(write_study(tmp_path, storage_url, "tpe", n_trials=2))
+    start_together = threading.Barrier(8)
+    errors = []
+
+    def open_new():
+        start_together.wait()
+        try:
+            existing_definitions(loaded)
+            open_storage(loaded.study).engine.dispose()
+        except Exception as exc:  # noqa: BLE001 - collected for the assertion
+            errors.append(exc)
+
+    threads = [threading.Thread(target=open_new) for _ in range(8)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not errors, errors
+
+
+def test_a_new_study_is_never_seen_without_its_definition(tmp_path, storage_url):
+    """What a run started at the same moment reads, after each commit of the
+    run creating the study: no study, or the study with its definition
+    (CI once saw 'made with target = None' on PostgreSQL)."""
+    import sqlalchemy.orm
+
+    from objectives.evaluate import Evaluator
+    from tuner.search import check_resumable, existing_definitions, open_role, open_storage
+    from tuner.study import load_study_file
+
+    loaded = load_study_file(write_study(tmp_path, storage_url, "tpe", n_trials=2))
+    storage = open_storage(loaded.study)
+    seen = []
+
+    def read_after_commit(session):
+        if session.bind is not storage.engine:
+            return   # the reader's own sessions
+        stored = existing_definitions(loaded)["C2"]
+        seen.append(None if stored is None else stored.get("target"))
+        check_resumable(loaded)
+
+    sqlalchemy.event.listen(sqlalchemy.orm.Session, "after_commit", read_after_commit)
+    try:
+        study, seed = open_role(loaded, "C2", storage, Evaluator(n_jobs=1))
+    finally:
+        sqlalchemy.event.remove(sqlalchemy.orm.Session, "after_commit", read_after_commit)
+    assert seed == 3 and len(study.trials) == 1   # this run created it and ran the enqueued trial
+    assert seen and set(seen) == {"c2"}, seen
+    assert study.metric_names == ["V_C2"]   # the dashboard's axis label
+
+
 @pytest.mark.slow
 def test_three_runs_started_at_once_on_a_new_study(tmp_path, storage_url):
     study_file = write_study(tmp_path, storage_url, "tpe", n_trials=24)

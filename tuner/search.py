@@ -36,7 +36,9 @@ from typing import Any
 
 import optuna
 import sqlalchemy
+import sqlalchemy.orm
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
+from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, TrialState
 
 from objectives.controller import Controller
@@ -103,6 +105,31 @@ class TunerStorage(RDBStorage):
             self._check_limit(session, study_id, trial.trial_id, limit)
         self.last_number = trial.number
         return trial
+
+    def create_study_with_attrs(self, study_name: str, directions: Sequence[StudyDirection],
+                                user_attrs: dict[str, Any], system_attrs: dict[str, Any]) -> int:
+        """Create a study with its attributes in one transaction; its id.
+
+        Runs started at once on a new study must never see it without its
+        definition (the check against the study file would fail). Raises
+        ``optuna.exceptions.DuplicatedStudyError`` if the name is taken.
+        """
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+
+        try:
+            with _create_scoped_session(self.scoped_session) as session:
+                session.add(models.StudyModel(
+                    study_name=study_name,
+                    directions=[models.StudyDirectionModel(objective=i, direction=d)
+                                for i, d in enumerate(directions)],
+                    user_attributes=[models.StudyUserAttributeModel(key=k, value_json=json.dumps(v))
+                                     for k, v in user_attrs.items()],
+                    system_attributes=[models.StudySystemAttributeModel(key=k, value_json=json.dumps(v))
+                                       for k, v in system_attrs.items()]))
+        except sqlalchemy.exc.IntegrityError:
+            raise optuna.exceptions.DuplicatedStudyError(study_name) from None
+        return self.get_study_id_from_name(study_name)
 
     def progress(self, study_id: int) -> tuple[int, float | None]:
         """The study's finished trials (complete or pruned) and its best
@@ -257,9 +284,10 @@ def open_storage(study: Study) -> RDBStorage:
                     grace_period=study.grace_period_s,
                     heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
             break
-        except sqlalchemy.exc.IntegrityError:
+        except sqlalchemy.exc.DatabaseError:
             # Another process (a second run, a dashboard) created the tables or
-            # their version row at the same moment: they exist now.
+            # their version row at the same moment: they exist now. (SQLite
+            # says "table already exists", PostgreSQL a unique violation.)
             if attempt == 2:
                 raise
             time.sleep(0.2)
@@ -275,12 +303,20 @@ def open_storage(study: Study) -> RDBStorage:
 
 
 def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
-    """Stored definitions of the file's studies, read without writing anything."""
+    """Stored definitions of the file's studies, read without writing anything.
+
+    Read straight from Optuna's tables: opening an ``RDBStorage`` would
+    write (its schema version), and race another run creating the database.
+    """
+    from optuna.storages._rdb import models
+
     study = loaded.study
     database = sqlite_path(study.storage_url)
     result: dict[str, dict | None] = {role: None for role in study.roles}
     if database is not None and not database.exists():
         return result
+    names = {study.study_name(role): role for role in study.roles}
+    studies, attrs = models.StudyModel, models.StudyUserAttributeModel
     try:
         engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}} if database else {}
         engine = sqlalchemy.create_engine(study.storage_url, **engine_kwargs)
@@ -289,17 +325,18 @@ def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
                 # An empty database or file (a dashboard started first), or a
                 # creation killed or still under way in another process.
                 return result
+            with sqlalchemy.orm.Session(engine) as session:
+                rows = (session.query(studies.study_name, attrs.value_json)
+                        .outerjoin(attrs, sqlalchemy.and_(attrs.study_id == studies.study_id,
+                                                          attrs.key == "definition"))
+                        .filter(studies.study_name.in_(list(names))).all())
         finally:
             engine.dispose()
-        storage = RDBStorage(study.storage_url, skip_table_creation=True, engine_kwargs=engine_kwargs)
-        names = {s.study_name: s for s in storage.get_all_studies()}
     except Exception as exc:  # noqa: BLE001 - any database failure is the user's storage
         raise StudyFileError(f"{loaded.path}: field 'storage': cannot open "
                              f"{study.storage_url} ({type(exc).__name__}: {exc})".splitlines()[0]) from None
-    for role in study.roles:
-        stored = names.get(study.study_name(role))
-        if stored is not None:
-            result[role] = stored.user_attrs.get("definition", {})
+    for name, definition in rows:
+        result[names[name]] = {} if definition is None else json.loads(definition)
     return result
 
 
@@ -784,8 +821,11 @@ def open_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Ev
     names = settings.objective_names(role)
     study_name = settings.study_name(role)
     try:
-        study = optuna.create_study(study_name=study_name, storage=storage,
-                                    directions=["minimize"] * len(names))
+        # The dashboard's axis labels are a system attribute (set_metric_names).
+        storage.create_study_with_attrs(
+            study_name, [StudyDirection.MINIMIZE] * len(names),
+            user_attrs={"definition": settings.definition(role, loaded.space)},
+            system_attrs={"study:metric_names": names})
     except optuna.exceptions.DuplicatedStudyError:
         study = optuna.load_study(study_name=study_name, storage=storage)
         for number in fail_orphaned_trials(study, storage, settings.grace_period_s):
@@ -793,10 +833,7 @@ def open_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Ev
         seed = worker_seed(settings.seed, os.getpid())
         study.sampler = study_sampler(study, loaded, seed)
         return study, seed
-    study.set_user_attr("definition", settings.definition(role, loaded.space))
-    with warnings.catch_warnings():  # experimental since Optuna 3.2, stable in use
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        study.set_metric_names(names)  # the dashboard's axis labels
+    study = optuna.load_study(study_name=study_name, storage=storage)
     start = warm_start(study, loaded)
     study.sampler = study_sampler(study, loaded)   # CMA-ES counts the enqueued trials in
     _enqueue(study, loaded, Objective(loaded, role, evaluator, study), starts)
