@@ -25,7 +25,7 @@ import optuna
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tuner.search import TunerStorage  # noqa: E402
+from tuner.storage import TunerStorage  # noqa: E402
 
 DISTRIBUTIONS = {f"p{i}": optuna.distributions.FloatDistribution(0.1, 10.0, log=True)
                  for i in range(11)}

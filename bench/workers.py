@@ -1,20 +1,22 @@
 """Trials per second of one study with one worker and with N workers, side by side.
 
 Runs a copy of ``studies/NAME.toml`` (default ``c2_pid``) for the same wall
-time, one after the other with the whole machine each: one process with all
-cores' threads (``workers = 1``), then ``--workers N`` processes (default:
-the cores) with their share of the threads, each on a fresh SQLite file.
-Early stopping is off, so that every trial is the same work (a full
-evaluation of the 23 runs). Prints the trials finished per second of each
-(from the run's own record, worker start-up included) and the ratio.
+time: one process with all cores' threads (``workers = 1``), then
+``--workers N`` processes (default: the cores) with their share of the
+threads, each on a fresh SQLite file; ``--repeats`` such pairs, one after
+the other, so that the machine's load changes hit both alike. Early stopping
+is off, so that every trial is the same work (a full evaluation of the 23
+runs). Prints the trials finished per second of each (from the run's own
+record, worker start-up included), their medians and the ratio of medians.
 
-    python bench/workers.py [--study c2_pid] [--seconds 60] [--workers N]
+    python bench/workers.py [--study c2_pid] [--seconds 30] [--repeats 3] [--workers N]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -51,19 +53,27 @@ def trials_per_second(name: str, folder: Path, seconds: float, workers: int) -> 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--study", default="c2_pid")
-    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     cores = os.cpu_count() or 1
-    with tempfile.TemporaryDirectory() as folder:
-        one = trials_per_second(args.study, Path(folder), args.seconds, 1)
-        many = trials_per_second(args.study, Path(folder), args.seconds, args.workers)
-    print(f"{args.study}, {args.seconds:g} s each, one after the other, {cores} cores")
-    print(f"{'workers':>8}  {'threads each':>12}  {'trials':>7}  {'trials/s':>8}")
-    print(f"{1:>8}  {cores:>12}  {one[1]:>7,}  {one[0]:8.2f}")
-    print(f"{args.workers:>8}  {max(1, cores // args.workers):>12}  {many[1]:>7,}  {many[0]:8.2f}")
-    print(f"ratio: {many[0] / one[0]:.2f} x the trials per second")
+    one, many = [], []
+    print(f"{args.study}, {args.seconds:g} s each, {args.repeats} pairs one after the other, "
+          f"{cores} cores")
+    print(f"{'pair':>4}  {'workers':>7}  {'threads each':>12}  {'trials':>7}  {'trials/s':>8}")
+    for pair in range(1, args.repeats + 1):
+        with tempfile.TemporaryDirectory() as folder:
+            for workers, runs in ((1, one), (args.workers, many)):
+                rate, trials = trials_per_second(args.study, Path(folder), args.seconds, workers)
+                runs.append(rate)
+                print(f"{pair:>4}  {workers:>7}  {max(1, cores // workers):>12}  {trials:>7,}  "
+                      f"{rate:8.2f}", flush=True)
+    print(f"median trials/s: {statistics.median(one):.2f} with 1 worker, "
+          f"{statistics.median(many):.2f} with {args.workers}")
+    print(f"ratio: {statistics.median(many) / statistics.median(one):.2f} x the trials per second "
+          f"(pairs: {', '.join(f'{m / o:.2f}' for o, m in zip(one, many))})")
 
 
 if __name__ == "__main__":

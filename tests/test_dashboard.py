@@ -29,7 +29,7 @@ from optuna.trial import TrialState
 from conftest import ROOT
 from objectives import benchmark as bm
 from tuner.dashboard import FeasibleBestStorage, dashboard_app
-from tuner.search import CONSTRAINTS_KEY, Objective, open_storage
+from tuner.search import CONSTRAINTS_KEY, Objective
 from tuner.study import load_study_file
 from objectives.evaluate import Evaluator
 
@@ -61,7 +61,7 @@ def truth_study(tmp_path_factory):
     path = folder / "truth.toml"
     path.write_text(STUDY_FILE.format(db=(folder / "truth.db").as_posix()))
     loaded = load_study_file(path)
-    storage = open_storage(loaded.study)
+    storage = loaded.study.open_storage()
     study = optuna.create_study(study_name="truth", storage=storage,
                                 sampler=optuna.samplers.RandomSampler(seed=0))
     with pytest.warns(optuna.exceptions.ExperimentalWarning):   # run hides it from users
@@ -171,7 +171,8 @@ def test_rendered_page_shows_the_feasible_best(truth_study, dashboard):
 def test_trial_attributes_written_at_once(tmp_path):
     """TunerStorage.set_trial_attrs: the same stored attributes as one
     set_user_attr / set_trial_system_attr call each, in one statement."""
-    from tuner.search import TunerStorage, _set_attrs
+    from tuner.search import _set_attrs
+    from tuner.storage import TunerStorage
 
     storage = TunerStorage(f"sqlite:///{(tmp_path / 'attrs.db').as_posix()}")
     study = optuna.create_study(study_name="attrs", storage=storage)
@@ -190,7 +191,7 @@ def test_trial_attributes_written_at_once(tmp_path):
 def test_finished_trials_written_at_once_as_optuna_writes_them(tmp_path):
     """TunerStorage's one-flush ``add_trial``: the trials Optuna's own
     RDBStorage stores, field by field, and its distribution check kept."""
-    from tuner.search import TunerStorage
+    from tuner.storage import TunerStorage
 
     a = optuna.distributions.FloatDistribution(0.1, 10.0, log=True)
     b = optuna.distributions.FloatDistribution(-1.0, 1.0)

@@ -14,7 +14,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from test_run import ENV, FINISHED, REFERENCE
+from test_run import ENV, REFERENCE
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -98,7 +98,7 @@ def test_many_runs_open_a_new_database_at_once(tmp_path, storage_url):
     """Each creates Optuna's tables if missing; the losers of the race see them."""
     import threading
 
-    from tuner.search import existing_definitions, open_storage
+    from tuner.search import existing_definitions
     from tuner.study import load_study_file
 
     loaded = load_study_file(write_study(tmp_path, storage_url, "tpe", n_trials=2))
@@ -109,7 +109,7 @@ def test_many_runs_open_a_new_database_at_once(tmp_path, storage_url):
         start_together.wait()
         try:
             existing_definitions(loaded)
-            open_storage(loaded.study).engine.dispose()
+            loaded.study.open_storage().engine.dispose()
         except Exception as exc:  # noqa: BLE001 - collected for the assertion
             errors.append(exc)
 
@@ -128,11 +128,11 @@ def test_a_new_study_is_never_seen_without_its_definition(tmp_path, storage_url)
     import sqlalchemy.orm
 
     from objectives.evaluate import Evaluator
-    from tuner.search import check_resumable, existing_definitions, open_role, open_storage
+    from tuner.search import check_resumable, existing_definitions, open_role
     from tuner.study import load_study_file
 
     loaded = load_study_file(write_study(tmp_path, storage_url, "tpe", n_trials=2))
-    storage = open_storage(loaded.study)
+    storage = loaded.study.open_storage()
     seen = []
 
     def read_after_commit(session):

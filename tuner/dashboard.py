@@ -26,7 +26,8 @@ from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, TrialState
 
 from tuner.errors import InputError
-from tuner.study import LoadedStudy, sqlite_path
+from tuner.storage import sqlite_path
+from tuner.study import LoadedStudy
 
 __all__ = ["FeasibleBestStorage", "dashboard_app", "serve"]
 

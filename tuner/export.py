@@ -30,7 +30,8 @@ import pandas as pd
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerError, from_dict, save
 from tuner.errors import InputError
-from tuner.study import sqlite_path, study_names
+from tuner.storage import sqlite_path
+from tuner.study import study_names
 
 ROLES = ("C1", "C2")
 MEASURE_SETS = ("nom", "M1", "M2")

@@ -28,7 +28,7 @@ from objectives.controller import Controller
 from objectives.evaluate import Evaluator
 from tuner.errors import InputError
 from tuner.export import load_studies
-from tuner.search import Objective, constraint_attrs, open_storage
+from tuner.search import Objective, constraint_attrs
 from tuner.study import DEFAULT_OBJECTIVE, LoadedStudy
 
 #: Relative step of the central differences of the parameter-to-realization map.
@@ -231,7 +231,7 @@ def refine_study(loaded: LoadedStudy, top: int, max_iterations: int = 30) -> int
 
     settings = loaded.study
     studies = load_studies(settings.storage_url, settings.name, settings.target)
-    storage = open_storage(settings)
+    storage = settings.open_storage()
     evaluator = Evaluator(n_jobs=settings.n_jobs)
     for role, stored in studies.items():
         study = optuna.load_study(study_name=stored.study_name, storage=storage)

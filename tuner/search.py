@@ -20,24 +20,18 @@ retries (Optuna's stale-trial handling with ``RetryFailedTrialCallback``).
 from __future__ import annotations
 
 import datetime
-import json
 import logging
 import math
 import os
 import signal
-import sqlite3
 import sys
 import threading
 import time
-import warnings
 from pathlib import Path
 from collections.abc import Sequence
 from typing import Any
 
 import optuna
-import sqlalchemy
-import sqlalchemy.orm
-from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, TrialState
 
@@ -47,7 +41,9 @@ from tuner.errors import InputError
 from tuner.export import best_trial, is_diverged, measure_key, plural, summary
 from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
 from tuner.spaces import suggest
-from tuner.study import LoadedStudy, Study, StudyFileError, sqlite_path
+from tuner.storage import (TrialLimitReached, TunerStorage, fail_orphaned_trials,
+                           read_definitions, storage_backend)
+from tuner.study import LoadedStudy, StudyFileError
 
 log = logging.getLogger("tuner.run")
 
@@ -60,291 +56,19 @@ _CONSTRAINT_ATTR = "violation"  # user attribute: the constraint value
 #: Optuna's system attribute of a trial's constraints, in the list form that
 #: optuna-dashboard reads too (``Trial.set_constraint``'s keyed form it does not).
 CONSTRAINTS_KEY = "constraints"
-_SQLITE_TIMEOUT_S = 60
-
-
-# --- Storage -------------------------------------------------------------------
-
-def storage_backend(storage: optuna.storages.BaseStorage) -> RDBStorage:
-    """The RDB storage under a study's or trial's storage (Optuna wraps it in a cache)."""
-    return getattr(storage, "_backend", storage)
-
-
-class TrialLimitReached(Exception):
-    """A new trial would take the study past its ``n_trials`` (other
-    workers finished it); nothing was stored."""
-
-
-class TunerStorage(RDBStorage):
-    """Optuna's RDB storage, writing a trial's many rows at once.
-
-    A trial stores ~60 attributes (the V's, 45 measures, ..); one commit each
-    took 80 ms a trial on SQLite, more than the trial's evaluation. Here they
-    go in one transaction, through the statements ``set_trial_user_attr``
-    runs. A finished trial (``Study.add_trial``) is written in one flush:
-    Optuna's own path queries the study's earlier parameters once per
-    parameter (52 ms for a stopped trial of 11 parameters, four times its
-    evaluation). Both use Optuna's internals (its table models);
-    ``tests/test_dashboard.py`` reads what they write back through Optuna.
-    """
-
-    def __init__(self, *args: Any, **kwargs: Any):
-        super().__init__(*args, **kwargs)
-        self._checked: dict[tuple[int, str], optuna.distributions.BaseDistribution] = {}
-        #: study_id -> the most trials (running, complete or pruned) it may have.
-        self.trial_limits: dict[int, int] = {}
-        #: The number of the trial this process created last (``add_trial``
-        #: returns none; with several workers it is not the local count).
-        self.last_number: int | None = None
-
-    def _get_prepared_new_trial(self, study_id: int, template_trial: FrozenTrial | None,
-                                session: sqlalchemy.orm.Session):
-        trial = self._prepare(study_id, template_trial, session)
-        limit = self.trial_limits.get(study_id)
-        if limit is not None and trial.state != TrialState.WAITING:
-            self._check_limit(session, study_id, trial.trial_id, limit)
-        self.last_number = trial.number
-        return trial
-
-    def create_study_with_attrs(self, study_name: str, directions: Sequence[StudyDirection],
-                                user_attrs: dict[str, Any], system_attrs: dict[str, Any]) -> int:
-        """Create a study with its attributes in one transaction; its id.
-
-        Runs started at once on a new study must never see it without its
-        definition (the check against the study file would fail). Raises
-        ``optuna.exceptions.DuplicatedStudyError`` if the name is taken.
-        """
-        from optuna.storages._rdb import models
-        from optuna.storages._rdb.storage import _create_scoped_session
-
-        try:
-            with _create_scoped_session(self.scoped_session) as session:
-                session.add(models.StudyModel(
-                    study_name=study_name,
-                    directions=[models.StudyDirectionModel(objective=i, direction=d)
-                                for i, d in enumerate(directions)],
-                    user_attributes=[models.StudyUserAttributeModel(key=k, value_json=json.dumps(v))
-                                     for k, v in user_attrs.items()],
-                    system_attributes=[models.StudySystemAttributeModel(key=k, value_json=json.dumps(v))
-                                       for k, v in system_attrs.items()]))
-        except sqlalchemy.exc.IntegrityError:
-            raise optuna.exceptions.DuplicatedStudyError(study_name) from None
-        return self.get_study_id_from_name(study_name)
-
-    def progress(self, study_id: int) -> tuple[int, float | None]:
-        """The study's finished trials (complete or pruned) and its best
-        feasible first objective, in two queries (for a live display)."""
-        from optuna.storages._rdb import models
-        from optuna.storages._rdb.storage import _create_scoped_session
-
-        trials, values, attrs = models.TrialModel, models.TrialValueModel, models.TrialUserAttributeModel
-        with _create_scoped_session(self.scoped_session) as session:
-            finished = self._count_trials(session, study_id, (TrialState.COMPLETE, TrialState.PRUNED))
-            best = (session.query(sqlalchemy.func.min(values.value))
-                    .join(trials, trials.trial_id == values.trial_id)
-                    .join(attrs, sqlalchemy.and_(attrs.trial_id == trials.trial_id,
-                                                 attrs.key == "feasible"))
-                    .filter(trials.study_id == study_id, trials.state == TrialState.COMPLETE,
-                            values.objective == 0, attrs.value_json == "true").scalar())
-        return finished, best
-
-    @staticmethod
-    def _count_trials(session: sqlalchemy.orm.Session, study_id: int,
-                      states: Sequence[TrialState], but: int | None = None) -> int:
-        """The study's trials in ``states``, leaving out trial_id ``but``."""
-        from optuna.storages._rdb import models
-
-        trials = models.TrialModel
-        query = session.query(sqlalchemy.func.count(trials.trial_id)).filter(
-            trials.study_id == study_id, trials.state.in_(list(states)))
-        if but is not None:
-            query = query.filter(trials.trial_id != but)
-        return query.scalar()
-
-    def _check_limit(self, session: sqlalchemy.orm.Session, study_id: int, trial_id: int,
-                     limit: int) -> None:
-        """Refuse the trial being created if the study has ``limit`` trials.
-
-        Counted after the trial's insert, inside its transaction: SQLite has
-        granted this writer the database, PostgreSQL this study's row (Optuna
-        locks it for the trial's number), so concurrent workers count one
-        after another and the total is exact.
-        """
-        counted = self._count_trials(
-            session, study_id, (TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED),
-            but=trial_id)
-        if counted >= limit:
-            raise TrialLimitReached(f"the study has its n_trials = {limit} trials")
-
-    def _prepare(self, study_id: int, template_trial: FrozenTrial | None,
-                 session: sqlalchemy.orm.Session):
-        if template_trial is None:
-            return super()._get_prepared_new_trial(study_id, template_trial, session)
-        from optuna.storages._rdb import models
-
-        trial = models.TrialModel(study_id=study_id, number=None, state=template_trial.state,
-                                  datetime_start=template_trial.datetime_start,
-                                  datetime_complete=template_trial.datetime_complete)
-        session.add(trial)
-        session.flush()   # its trial_id, for the rows below
-        tid = trial.trial_id
-        rows: dict[type, list[dict[str, Any]]] = {
-            models.TrialValueModel: [], models.TrialParamModel: [],
-            models.TrialUserAttributeModel: [], models.TrialSystemAttributeModel: [],
-            models.TrialIntermediateValueModel: []}
-        for objective, value in enumerate(template_trial.values or ()):
-            stored, kind = models.TrialValueModel.value_to_stored_repr(value)
-            rows[models.TrialValueModel].append(dict(
-                trial_id=tid, objective=objective, value=stored, value_type=kind))
-        for name, value in template_trial.params.items():
-            distribution = template_trial.distributions[name]
-            self._check_distribution(session, study_id, name, distribution)
-            rows[models.TrialParamModel].append(dict(
-                trial_id=tid, param_name=name, param_value=distribution.to_internal_repr(value),
-                distribution_json=optuna.distributions.distribution_to_json(distribution)))
-        for model, attrs in ((models.TrialUserAttributeModel, template_trial.user_attrs),
-                             (models.TrialSystemAttributeModel, template_trial.system_attrs)):
-            rows[model].extend(dict(trial_id=tid, key=key, value_json=json.dumps(value))
-                               for key, value in attrs.items())
-        for step, value in template_trial.intermediate_values.items():
-            stored, kind = models.TrialIntermediateValueModel.intermediate_value_to_stored_repr(value)
-            rows[models.TrialIntermediateValueModel].append(dict(
-                trial_id=tid, step=step, intermediate_value=stored, intermediate_value_type=kind))
-        for model, values in rows.items():
-            if values:   # one executemany per table, not an ORM object per row
-                session.execute(sqlalchemy.insert(model), values)
-        trial.number = trial.count_past_trials(session)
-        return trial
-
-    def _check_distribution(self, session: sqlalchemy.orm.Session, study_id: int, name: str,
-                            distribution: optuna.distributions.BaseDistribution) -> None:
-        """Optuna's check that a parameter keeps its distribution within a
-        study, against the study's stored parameter once per process."""
-        from optuna.storages._rdb import models
-
-        key = (study_id, name)
-        if key not in self._checked:
-            stored = (session.query(models.TrialParamModel).join(models.TrialModel)
-                      .filter(models.TrialModel.study_id == study_id)
-                      .filter(models.TrialParamModel.param_name == name).first())
-            self._checked[key] = (distribution if stored is None else
-                                  optuna.distributions.json_to_distribution(stored.distribution_json))
-        optuna.distributions.check_distribution_compatibility(self._checked[key], distribution)
-
-    def set_trial_attrs(self, trial_id: int, user_attrs: dict[str, Any],
-                        system_attrs: dict[str, Any]) -> None:
-        """``set_trial_user_attr`` and ``set_trial_system_attr`` for every
-        item, committed together."""
-        from optuna.storages._rdb import models
-        from optuna.storages._rdb.storage import _create_scoped_session
-        from sqlalchemy.dialects import postgresql, sqlite
-
-        dialect = {"sqlite": sqlite, "postgresql": postgresql}.get(self.engine.name)
-        with _create_scoped_session(self.scoped_session, True) as session:
-            trial = models.TrialModel.find_or_raise_by_id(trial_id, session)
-            self.check_trial_is_updatable(trial_id, trial.state)
-            for model, attrs in ((models.TrialUserAttributeModel, user_attrs),
-                                 (models.TrialSystemAttributeModel, system_attrs)):
-                if not attrs:
-                    continue
-                if dialect is None:  # e.g. MySQL: Optuna's own statement per attribute
-                    for key, value in attrs.items():
-                        self._set_trial_attr_without_commit(session, model, trial_id, key, value)
-                    continue
-                # One upsert of every row, as Optuna's per-attribute upsert does each.
-                insert = dialect.insert(model).values(
-                    [{"trial_id": trial_id, "key": key, "value_json": json.dumps(value)}
-                     for key, value in attrs.items()])
-                session.execute(insert.on_conflict_do_update(
-                    index_elements=[model.trial_id, model.key],
-                    set_={"value_json": insert.excluded.value_json}))
-
-
-def open_storage(study: Study) -> RDBStorage:
-    """The study's RDB storage, creating SQLite files in WAL mode."""
-    url = study.storage_url
-    engine_kwargs: dict[str, Any] = {}
-    database = sqlite_path(url)
-    if database is not None:
-        database.parent.mkdir(parents=True, exist_ok=True)
-        # WAL is a property of the file, kept across connections: readers
-        # (the dashboard) no longer block the writer. The busy timeout makes
-        # a writer wait for a lock instead of failing at once.
-        with sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S) as connection:
-            connection.execute("PRAGMA journal_mode=WAL")
-        engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}}
-    # Heartbeats and the retry callback are flagged experimental; they are
-    # Optuna's documented way to recover killed trials.
-    for attempt in range(3):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                storage = TunerStorage(
-                    url, engine_kwargs=engine_kwargs, heartbeat_interval=study.heartbeat_interval,
-                    grace_period=study.grace_period_s,
-                    heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
-            break
-        except sqlalchemy.exc.DatabaseError:
-            # Another process (a second run, a dashboard) created the tables or
-            # their version row at the same moment: they exist now. (SQLite
-            # says "table already exists", PostgreSQL a unique violation.)
-            if attempt == 2:
-                raise
-            time.sleep(0.2)
-    if database is not None:
-        # Optuna commits every attribute on its own; with WAL, synchronous=NORMAL
-        # syncs at checkpoints instead of every commit: a killed process loses
-        # nothing (only a power cut may lose the last commits), and a trial's
-        # writes no longer cost as much as its evaluation.
-        sqlalchemy.event.listen(storage.engine, "connect",
-                                lambda connection, _: connection.execute("PRAGMA synchronous=NORMAL"))
-        storage.engine.dispose()  # reconnect with the setting
-    return storage
 
 
 def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
-    """Stored definitions of the file's studies, read without writing anything.
-
-    Read straight from Optuna's tables: opening an ``RDBStorage`` would
-    write (its schema version), and race another run creating the database.
-    """
-    from optuna.storages._rdb import models
-
+    """Stored definitions of the file's studies by role (None: not stored yet),
+    read without writing anything."""
     study = loaded.study
-    database = sqlite_path(study.storage_url)
-    result: dict[str, dict | None] = {role: None for role in study.roles}
-    if database is not None and not database.exists():
-        return result
-    names = {study.study_name(role): role for role in study.roles}
-    studies, attrs = models.StudyModel, models.StudyUserAttributeModel
+    names = {role: study.study_name(role) for role in study.roles}
     try:
-        engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}} if database else {}
-        engine = sqlalchemy.create_engine(study.storage_url, **engine_kwargs)
-        try:
-            if not _has_optuna_tables(engine):
-                # An empty database or file (a dashboard started first), or a
-                # creation killed or still under way in another process.
-                return result
-            with sqlalchemy.orm.Session(engine) as session:
-                rows = (session.query(studies.study_name, attrs.value_json)
-                        .outerjoin(attrs, sqlalchemy.and_(attrs.study_id == studies.study_id,
-                                                          attrs.key == "definition"))
-                        .filter(studies.study_name.in_(list(names))).all())
-        finally:
-            engine.dispose()
+        stored = read_definitions(study.storage_url, list(names.values()))
     except Exception as exc:  # noqa: BLE001 - any database failure is the user's storage
         raise StudyFileError(f"{loaded.path}: field 'storage': cannot open "
                              f"{study.storage_url} ({type(exc).__name__}: {exc})".splitlines()[0]) from None
-    for name, definition in rows:
-        result[names[name]] = {} if definition is None else json.loads(definition)
-    return result
-
-
-def _has_optuna_tables(engine: sqlalchemy.engine.Engine) -> bool:
-    """Whether the database holds all of Optuna's tables (read only)."""
-    from optuna.storages._rdb import models
-
-    return set(models.BaseModel.metadata.tables) <= set(sqlalchemy.inspect(engine).get_table_names())
+    return {role: stored[name] for role, name in names.items()}
 
 
 def check_resumable(loaded: LoadedStudy) -> None:
@@ -686,8 +410,7 @@ def _setup_log(results_dir: Path, label: str | None = None) -> logging.Handler:
     """The run log, ``results_dir/run.log`` (appended; ``label``: a worker's)."""
     results_dir.mkdir(parents=True, exist_ok=True)
     handler = _RunLog(results_dir / "run.log")
-    handler.setFormatter(logging.Formatter(
-        "%(asctime)s %(levelname)s %(name)s" + (f" ({label})" if label else "") + ": %(message)s"))
+    label_log(handler, label)
     for name in ("tuner", "optuna", "objectives"):
         logger = logging.getLogger(name)
         logger.addHandler(handler)
@@ -695,6 +418,12 @@ def _setup_log(results_dir: Path, label: str | None = None) -> logging.Handler:
     # Optuna's per-trial lines go to the log file, not over the progress bar.
     optuna.logging.disable_default_handler()
     return handler
+
+
+def label_log(handler: logging.Handler, label: str | None) -> None:
+    """Mark the run log's lines from now on with ``label`` (a worker's), or not."""
+    handler.setFormatter(logging.Formatter(
+        "%(asctime)s %(levelname)s %(name)s" + (f" ({label})" if label else "") + ": %(message)s"))
 
 
 class _StopOnInterrupt:
@@ -777,33 +506,7 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
             system_attrs=constraint_attrs(attrs[_CONSTRAINT_ATTR])))
 
 
-def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_s: float) -> list[int]:
-    """Fail (and retry) RUNNING trials killed before their first heartbeat.
-
-    Optuna's stale-trial check only sees trials with a heartbeat; a run
-    killed between creating a trial and its first heartbeat would leave the
-    trial RUNNING for ever. Such a trial older than the grace period has no
-    live process behind it (a live trial beats at once).
-    """
-    cutoff = datetime.datetime.now() - datetime.timedelta(seconds=grace_period_s)
-    query = sqlalchemy.text(
-        "SELECT t.trial_id FROM trials t LEFT JOIN trial_heartbeats h ON h.trial_id = t.trial_id "
-        "WHERE t.study_id = :study AND t.state = 'RUNNING' AND h.trial_id IS NULL")
-    with storage.engine.connect() as connection:
-        study_id = storage.get_study_id_from_name(study.study_name)
-        ids = {row[0] for row in connection.execute(query, {"study": study_id})}
-    failed = []
-    callback = storage.get_heartbeat_stale_trial_callback()
-    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        if trial._trial_id in ids and trial.datetime_start and trial.datetime_start < cutoff:
-            if storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
-                failed.append(trial.number)
-                if callback is not None:
-                    callback(study, storage.get_trial(trial._trial_id))
-    return failed
-
-
-def open_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
+def open_role(loaded: LoadedStudy, role: str, storage: TunerStorage, evaluator: Evaluator,
               starts: Sequence[tuple[str, dict[str, float]]] = ()) -> tuple[optuna.Study, int | None]:
     """Create the Optuna study of one role, or load it; returns it (with its
     sampler) and the seed this run's samplers derive from.
@@ -843,12 +546,14 @@ def open_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Ev
 
 
 def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: Evaluator,
-                stopper: _StopOnInterrupt, quiet: bool = False) -> optuna.Study:
+                stopper: _StopOnInterrupt, quiet: bool = False,
+                callbacks: Sequence[Any] = ()) -> optuna.Study:
     """Optimize a role's study (from :func:`open_role`, with its sampler)
     until ``n_trials`` (the study's total), the timeout or a stop.
 
     ``quiet``: one of several workers on the study; no terminal output, and
-    it stops when the process that started the workers asks.
+    it stops when the process that started the workers asks. ``callbacks``:
+    more of Optuna's trial callbacks.
     """
     settings = loaded.study
     names = settings.objective_names(role)
@@ -875,7 +580,7 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     if stored_best is not None:  # the enqueued start or an earlier run's best
         progress.best = list(stored_best.values)
     asked = _StopRequested() if quiet else None
-    callbacks = [progress, stopper.callback] + ([asked] if asked else [])
+    callbacks = [progress, stopper.callback] + ([asked] if asked else []) + list(callbacks)
     started = time.monotonic()
     why = "interrupt"   # unless the search returns
     try:
@@ -899,7 +604,7 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     return study
 
 
-def run_role(loaded: LoadedStudy, role: str, storage: RDBStorage, evaluator: Evaluator,
+def run_role(loaded: LoadedStudy, role: str, storage: TunerStorage, evaluator: Evaluator,
              stopper: _StopOnInterrupt, starts: Sequence[tuple[str, dict[str, float]]] = ()
              ) -> optuna.Study:
     """:func:`open_role`, then :func:`search_role`, in this process."""
@@ -911,11 +616,19 @@ class _StopRequested:
     """A worker's callback: stop once the process that started the workers
     asked (a study system attribute, so that it reaches a cluster too)."""
 
+    #: Seconds between looks at the storage (a query per trial would cost
+    #: every worker's trials for a stop that comes once).
+    INTERVAL_S = 0.5
+
     def __init__(self):
         self.started = time.time()
+        self.looked = 0.0
         self.requested = False
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        if time.monotonic() - self.looked < self.INTERVAL_S:
+            return
+        self.looked = time.monotonic()
         asked = study._storage.get_study_system_attrs(study._study_id).get(STOP_KEY)
         if asked is not None and asked >= self.started:
             self.requested = True
@@ -957,7 +670,7 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
     cluster = cluster or settings.cluster
     handler = _setup_log(settings.results_dir)
     try:
-        storage = open_storage(settings)
+        storage = settings.open_storage()
         evaluator = Evaluator(n_jobs=settings.n_jobs)
         log.info("run %s: target %s, structure %s, sampler %s, storage %s", settings.name,
                  settings.target, settings.structure, settings.sampler_name, settings.storage_url)
@@ -978,7 +691,8 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
                     from tuner.workers import run_workers
 
                     study, seed = open_role(loaded, role, storage, evaluator, starts)
-                    studies[role] = run_workers(loaded, role, study, seed, workers, cluster, stopper)
+                    studies[role] = run_workers(loaded, role, study, seed, workers, cluster, stopper,
+                                                 handler)
                 if stopper.requested:
                     break
         _print_summary(loaded, studies)
@@ -1009,6 +723,6 @@ def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> Non
         print(f"stored in {settings.storage_url}; run the same command to continue")
 
 
-__all__ = ["Objective", "check_resumable", "constraint_value", "study_sampler", "warm_start",
-           "objective_value", "open_role", "open_storage", "run_role", "run_study", "search_role",
-           "storage_backend", "trial_attributes", "TrialLimitReached", "TunerStorage"]
+__all__ = ["Objective", "check_resumable", "constraint_value", "existing_definitions",
+           "objective_value", "open_role", "run_role", "run_study", "search_role", "study_sampler",
+           "trial_attributes", "warm_start"]

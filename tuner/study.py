@@ -7,12 +7,9 @@ file and the field.
 
 from __future__ import annotations
 
-import os
-import tempfile
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
-from urllib.parse import unquote
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError, field_validator, model_validator
 
@@ -21,6 +18,7 @@ from objectives.controller import Controller, ControllerFileError, load
 from tuner.errors import InputError
 from tuner.samplers import SAMPLERS, sampler_help
 from tuner.spaces import SpaceError, Structure, get_structure
+from tuner.storage import TunerStorage, open_storage, resolve_sqlite_url, storage_problem
 
 TARGETS = ("c1", "c2", "both")
 #: CMA-ES's default step, as a fraction of each parameter's (log) range; chosen
@@ -171,6 +169,10 @@ class Study(BaseModel):
     def grace_period_s(self) -> int:
         return self.grace_period or 2 * self.heartbeat_interval
 
+    def open_storage(self) -> TunerStorage:
+        """The study's storage (created if missing), with its heartbeat settings."""
+        return open_storage(self.storage_url, self.heartbeat_interval, self.grace_period_s)
+
     def definition(self, role: str, space: dict) -> dict[str, Any]:
         """What must not change between runs of one stored study."""
         return {"name": self.name, "target": self.target, "role": role,
@@ -234,57 +236,10 @@ def load_study_file(path: str | Path) -> LoadedStudy:
         except ControllerFileError as exc:
             raise StudyFileError(f"{path}: field 'enqueue[{i}]': {exc}") from None
     # Relative paths are the study file's, so that any folder can run or show it.
-    study = study.model_copy(update={"storage": _resolve_storage(path.parent, study.storage_url),
+    study = study.model_copy(update={"storage": resolve_sqlite_url(path.parent, study.storage_url),
                                      "results": str((path.parent / (study.results or "results"))
                                                     .resolve())})
-    _check_storage(path, study.storage_url)
+    problem = storage_problem(study.storage_url)
+    if problem is not None:
+        raise StudyFileError(f"{path}: field 'storage': {problem}")
     return LoadedStudy(path, study, structure, space, enqueued)
-
-
-def _resolve_storage(folder: Path, url: str) -> str:
-    """A ``sqlite:///relative/path`` URL made absolute against ``folder``; other URLs as they are."""
-    database = sqlite_path(url)
-    if database is None or database.is_absolute():
-        return url
-    query = url[len("sqlite:///"):].partition("?")[2]
-    return f"sqlite:///{(folder / database).resolve().as_posix()}" + (f"?{query}" if query else "")
-
-
-def sqlite_path(url: str) -> Path | None:
-    """The file of a ``sqlite:///`` URL (None for other databases or in-memory)."""
-    if not url.startswith("sqlite:///"):
-        return None
-    name = unquote(url[len("sqlite:///"):].split("?")[0])
-    return None if name in ("", ":memory:") else Path(name)
-
-
-def _check_storage(path: Path, url: str) -> None:
-    """Fail early, and without writing, if the storage cannot be written."""
-    if "://" not in url:
-        raise StudyFileError(f"{path}: field 'storage': {url!r} is not a database URL "
-                             "(e.g. sqlite:///results/NAME.db)")
-    database = sqlite_path(url)
-    if database is None:
-        if url.startswith("sqlite:"):
-            raise StudyFileError(f"{path}: field 'storage': an in-memory SQLite database keeps "
-                                 "nothing after the run; name a file, e.g. sqlite:///results/NAME.db")
-        return
-    folder = database.parent
-    existing = folder
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK) or not _can_create(existing):
-        raise StudyFileError(f"{path}: field 'storage': cannot write {folder} "
-                             f"(check the path and its permissions)")
-    if database.exists() and (not database.is_file() or not os.access(database, os.R_OK | os.W_OK)):
-        raise StudyFileError(f"{path}: field 'storage': cannot write {database}")
-
-
-def _can_create(folder: Path) -> bool:
-    """Whether a file can be created in ``folder``: permissions do not tell for
-    /proc, /sys or a read-only mount, so try (the file is removed at once)."""
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            return True
-    except OSError:
-        return False

@@ -1,11 +1,11 @@
 """Many processes on one study: ``--workers N``, on this machine or a Dask cluster.
 
-Each worker is a process that runs the study's search (:func:`tuner.search.run_role`)
+Each worker is a process that runs the study's search (:func:`tuner.search.search_role`)
 against the shared storage, with its share of the threads and its own seed;
 the process that starts them sets the study up first (the enqueued
-controllers, once), then shows the study's progress from the storage until
-they end. ``n_trials`` is the study's total: the storage refuses a trial
-beyond it (:class:`tuner.search.TunerStorage`), so N workers stop at exactly
+controllers, once), then searches as the first worker (on this machine) and
+shows the study's progress from the storage until they all end. ``n_trials`` is the study's total: the storage refuses a trial
+beyond it (:class:`tuner.storage.TunerStorage`), so N workers stop at exactly
 ``n_trials`` trials.
 
 Workers run as tasks of an executor with ``submit``: loky's process pool
@@ -50,13 +50,12 @@ def work(loaded: Any, role: str, seed: int | None, index: int, workers: int) -> 
     import optuna
 
     from objectives.evaluate import Evaluator
-    from tuner.search import (_setup_log, _StopOnInterrupt, open_storage, search_role,
-                              study_sampler)
-
+    from tuner.search import _setup_log, _StopOnInterrupt, search_role, study_sampler
+    
     settings = loaded.study
     handler = _setup_log(settings.results_dir, label=f"worker {index + 1}/{workers}")
     try:
-        storage = open_storage(settings)
+        storage = settings.open_storage()
         study = optuna.load_study(study_name=settings.study_name(role), storage=storage)
         study.sampler = study_sampler(study, loaded, worker_seed(seed, index))
         evaluator = Evaluator(n_jobs=worker_threads(settings.n_jobs, workers))
@@ -107,12 +106,21 @@ class _Executor:
 
 
 def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: int,
-                cluster: str | None, stopper: Any) -> Any:
+                cluster: str | None, stopper: Any, log_handler: logging.Handler | None = None) -> Any:
     """Run ``workers`` workers on the role's ``study`` (created and enqueued
-    by :func:`tuner.search.open_role`) and show its progress until they end."""
+    by :func:`tuner.search.open_role`, with its sampler) and show its
+    progress until they end.
+
+    On this machine, this process is the first worker and starts the others:
+    it searches while they start up (about 3 s of imports each). On a
+    cluster, all run there and this process only watches. ``log_handler``:
+    the run log, whose lines of this process's trials get its worker label.
+    """
     from tqdm import tqdm
 
-    from tuner.search import STOP_KEY, _record_last_run, storage_backend, stopped_by
+    from objectives.evaluate import Evaluator
+    from tuner.search import STOP_KEY, _record_last_run, label_log, search_role, stopped_by
+    from tuner.storage import storage_backend
 
     settings = loaded.study
     storage = storage_backend(study._storage)
@@ -127,35 +135,81 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     print(f"{study.study_name}: {workers} workers on {where}, {threads} thread"
           f"{'s' if threads > 1 else ''} each")
     log.info("%s: %d workers on %s", study.study_name, workers, where)
-    executor = _Executor(workers, cluster)
+    here = 1 if cluster is None else 0   # this process is worker 1, or none
+    executor = _Executor(workers - here, cluster) if workers > here else None
     started = time.monotonic()
     bar = tqdm(total=remaining, desc=study.study_name, unit="trial", dynamic_ncols=True,
                bar_format="{desc}: {n_fmt}/{total_fmt} trials |{bar}| {elapsed}<{remaining}{postfix}"
                if remaining else "{desc}: {n_fmt} trials, {elapsed}{postfix}")
-    asked = False
+    watch = _Watch(study, storage, bar, initial, started, stopper, STOP_KEY)
     futures: list = []
     try:
-        futures = [executor.submit(work, loaded, role, seed, i, workers) for i in range(workers)]
+        if executor is not None:
+            futures = [executor.submit(work, loaded, role, seed, i, workers)
+                       for i in range(here, workers)]
+        if here:
+            if log_handler is not None:
+                label_log(log_handler, f"worker 1/{workers}")
+            try:
+                search_role(loaded, role, study, Evaluator(n_jobs=threads), stopper, quiet=True,
+                            callbacks=[watch])
+            finally:
+                if log_handler is not None:
+                    label_log(log_handler, None)
+            if stopper.requested:
+                watch.ask_to_stop()
         while not all(f.done() for f in futures):
             time.sleep(0.5)
-            finished, best = storage.progress(study._study_id)
-            bar.n = finished - initial
-            minutes = max((time.monotonic() - started) / 60, 1e-9)
-            bar.set_postfix_str(f"best feasible: {'none yet' if best is None else f'{best:.2f}'}, "
-                                f"{bar.n / minutes:.0f}/min", refresh=True)
-            if stopper.requested and not asked:   # every worker ends its current trial
-                study.set_system_attr(STOP_KEY, time.time())
-                asked = True
+            watch.update()
         for future in futures:
             future.result()   # a worker's error is the run's
-        finished, _ = storage.progress(study._study_id)
-        bar.n = finished - initial
-        bar.refresh()
+        watch.update(force=True)
     finally:
+        if not all(f.done() for f in futures):
+            watch.ask_to_stop()   # this process failed: the others end too
         bar.close()
-        executor.close(now=not all(f.done() for f in futures))
+        if executor is not None:
+            executor.close(now=not all(f.done() for f in futures))
     elapsed = time.monotonic() - started
+    finished = watch.finished
     why = stopped_by(stopper.requested, remaining is not None and finished - initial >= remaining,
                      settings.timeout, elapsed)
     _record_last_run(study, why, finished - initial, elapsed)
     return study
+
+
+class _Watch:
+    """The study's progress bar, from the storage (every worker's trials),
+    and the stop request to the workers on Ctrl-C; also a trial callback of
+    this process's own search."""
+
+    INTERVAL_S = 0.5
+
+    def __init__(self, study: Any, storage: Any, bar: Any, initial: int, started: float,
+                 stopper: Any, stop_key: str):
+        self.study, self.storage, self.bar, self.stopper = study, storage, bar, stopper
+        self.initial, self.started, self.stop_key = initial, started, stop_key
+        self.finished = initial
+        self.looked = 0.0
+        self.asked = False
+
+    def __call__(self, study: Any, trial: Any) -> None:
+        self.update()
+
+    def update(self, force: bool = False) -> None:
+        if self.stopper.requested:
+            self.ask_to_stop()
+        if not force and time.monotonic() - self.looked < self.INTERVAL_S:
+            return
+        self.looked = time.monotonic()
+        self.finished, best = self.storage.progress(self.study._study_id)
+        self.bar.n = self.finished - self.initial
+        minutes = max((time.monotonic() - self.started) / 60, 1e-9)
+        self.bar.set_postfix_str(f"best feasible: {'none yet' if best is None else f'{best:.2f}'}, "
+                                 f"{self.bar.n / minutes:.0f}/min", refresh=True)
+
+    def ask_to_stop(self) -> None:
+        """Every worker ends its current trial (a study attribute: it reaches a cluster)."""
+        if not self.asked:
+            self.study.set_system_attr(self.stop_key, time.time())
+            self.asked = True

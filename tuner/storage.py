@@ -1,0 +1,400 @@
+"""The study storage: the one place that knows which database is behind a URL.
+
+Any Optuna RDB URL (SQLite, PostgreSQL, MySQL); SQLite files get WAL
+journaling, a busy timeout and ``synchronous=NORMAL``, so a dashboard reads
+the live file and a trial's writes cost little. :class:`TunerStorage` writes
+a trial's many rows at once, creates a study with its definition in one
+transaction, and refuses trials past a study's ``n_trials`` (exact with many
+workers). Also here: a storage URL's checks before anything is written,
+reading stored definitions without writing, and failing the trials a killed
+run left RUNNING.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import sqlite3
+import tempfile
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+from urllib.parse import unquote
+
+import optuna
+import sqlalchemy
+import sqlalchemy.orm
+from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
+from optuna.study import StudyDirection
+from optuna.trial import FrozenTrial, TrialState
+
+__all__ = ["TrialLimitReached", "TunerStorage", "fail_orphaned_trials", "has_optuna_tables",
+           "open_storage", "read_definitions", "resolve_sqlite_url", "sqlite_path",
+           "storage_backend", "storage_problem"]
+
+_SQLITE_TIMEOUT_S = 60
+
+
+# --- URLs ----------------------------------------------------------------------------
+
+def sqlite_path(url: str) -> Path | None:
+    """The file of a ``sqlite:///`` URL (None for other databases or in-memory)."""
+    if not url.startswith("sqlite:///"):
+        return None
+    name = unquote(url[len("sqlite:///"):].split("?")[0])
+    return None if name in ("", ":memory:") else Path(name)
+
+
+def resolve_sqlite_url(folder: Path, url: str) -> str:
+    """A ``sqlite:///relative/path`` URL made absolute against ``folder``; other URLs as they are."""
+    database = sqlite_path(url)
+    if database is None or database.is_absolute():
+        return url
+    query = url[len("sqlite:///"):].partition("?")[2]
+    return f"sqlite:///{(folder / database).resolve().as_posix()}" + (f"?{query}" if query else "")
+
+
+def storage_problem(url: str) -> str | None:
+    """Why a run could not store its study at ``url``, found without writing; None if it can."""
+    if "://" not in url:
+        return f"{url!r} is not a database URL (e.g. sqlite:///results/NAME.db)"
+    database = sqlite_path(url)
+    if database is None:
+        if url.startswith("sqlite:"):
+            return ("an in-memory SQLite database keeps nothing after the run; name a file, "
+                    "e.g. sqlite:///results/NAME.db")
+        return None
+    folder = database.parent
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK) or not _can_create(existing):
+        return f"cannot write {folder} (check the path and its permissions)"
+    if database.exists() and (not database.is_file() or not os.access(database, os.R_OK | os.W_OK)):
+        return f"cannot write {database}"
+    return None
+
+
+def _can_create(folder: Path) -> bool:
+    """Whether a file can be created in ``folder``: permissions do not tell for
+    /proc, /sys or a read-only mount, so try (the file is removed at once)."""
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+# --- Opening -----------------------------------------------------------------------
+
+def storage_backend(storage: optuna.storages.BaseStorage) -> RDBStorage:
+    """The RDB storage under a study's or trial's storage (Optuna wraps it in a cache)."""
+    return getattr(storage, "_backend", storage)
+
+
+class TrialLimitReached(Exception):
+    """A new trial would take the study past its ``n_trials`` (other
+    workers finished it); nothing was stored."""
+
+
+class TunerStorage(RDBStorage):
+    """Optuna's RDB storage, writing a trial's many rows at once.
+
+    A trial stores ~60 attributes (the V's, 45 measures, ..); one commit each
+    took 80 ms a trial on SQLite, more than the trial's evaluation. Here they
+    go in one transaction, through the statements ``set_trial_user_attr``
+    runs. A finished trial (``Study.add_trial``) is written in one flush:
+    Optuna's own path queries the study's earlier parameters once per
+    parameter (52 ms for a stopped trial of 11 parameters, four times its
+    evaluation). Both use Optuna's internals (its table models);
+    ``tests/test_dashboard.py`` reads what they write back through Optuna.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self._checked: dict[tuple[int, str], optuna.distributions.BaseDistribution] = {}
+        #: study_id -> the most trials (running, complete or pruned) it may have.
+        self.trial_limits: dict[int, int] = {}
+        #: The number of the trial this process created last (``add_trial``
+        #: returns none; with several workers it is not the local count).
+        self.last_number: int | None = None
+
+    def _get_prepared_new_trial(self, study_id: int, template_trial: FrozenTrial | None,
+                                session: sqlalchemy.orm.Session):
+        trial = self._prepare(study_id, template_trial, session)
+        limit = self.trial_limits.get(study_id)
+        if limit is not None and trial.state != TrialState.WAITING:
+            self._check_limit(session, study_id, trial.trial_id, limit)
+        self.last_number = trial.number
+        return trial
+
+    def create_study_with_attrs(self, study_name: str, directions: Sequence[StudyDirection],
+                                user_attrs: dict[str, Any], system_attrs: dict[str, Any]) -> int:
+        """Create a study with its attributes in one transaction; its id.
+
+        Runs started at once on a new study must never see it without its
+        definition (the check against the study file would fail). Raises
+        ``optuna.exceptions.DuplicatedStudyError`` if the name is taken.
+        """
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+
+        try:
+            with _create_scoped_session(self.scoped_session) as session:
+                session.add(models.StudyModel(
+                    study_name=study_name,
+                    directions=[models.StudyDirectionModel(objective=i, direction=d)
+                                for i, d in enumerate(directions)],
+                    user_attributes=[models.StudyUserAttributeModel(key=k, value_json=json.dumps(v))
+                                     for k, v in user_attrs.items()],
+                    system_attributes=[models.StudySystemAttributeModel(key=k, value_json=json.dumps(v))
+                                       for k, v in system_attrs.items()]))
+        except sqlalchemy.exc.IntegrityError:
+            raise optuna.exceptions.DuplicatedStudyError(study_name) from None
+        return self.get_study_id_from_name(study_name)
+
+    def progress(self, study_id: int) -> tuple[int, float | None]:
+        """The study's finished trials (complete or pruned) and its best
+        feasible first objective, in two queries (for a live display)."""
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+
+        trials, values, attrs = models.TrialModel, models.TrialValueModel, models.TrialUserAttributeModel
+        with _create_scoped_session(self.scoped_session) as session:
+            finished = self._count_trials(session, study_id, (TrialState.COMPLETE, TrialState.PRUNED))
+            best = (session.query(sqlalchemy.func.min(values.value))
+                    .join(trials, trials.trial_id == values.trial_id)
+                    .join(attrs, sqlalchemy.and_(attrs.trial_id == trials.trial_id,
+                                                 attrs.key == "feasible"))
+                    .filter(trials.study_id == study_id, trials.state == TrialState.COMPLETE,
+                            values.objective == 0, attrs.value_json == "true").scalar())
+        return finished, best
+
+    @staticmethod
+    def _count_trials(session: sqlalchemy.orm.Session, study_id: int,
+                      states: Sequence[TrialState], but: int | None = None) -> int:
+        """The study's trials in ``states``, leaving out trial_id ``but``."""
+        from optuna.storages._rdb import models
+
+        trials = models.TrialModel
+        query = session.query(sqlalchemy.func.count(trials.trial_id)).filter(
+            trials.study_id == study_id, trials.state.in_(list(states)))
+        if but is not None:
+            query = query.filter(trials.trial_id != but)
+        return query.scalar()
+
+    def _check_limit(self, session: sqlalchemy.orm.Session, study_id: int, trial_id: int,
+                     limit: int) -> None:
+        """Refuse the trial being created if the study has ``limit`` trials.
+
+        Counted after the trial's insert, inside its transaction: SQLite has
+        granted this writer the database, PostgreSQL this study's row (Optuna
+        locks it for the trial's number), so concurrent workers count one
+        after another and the total is exact.
+        """
+        counted = self._count_trials(
+            session, study_id, (TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED),
+            but=trial_id)
+        if counted >= limit:
+            raise TrialLimitReached(f"the study has its n_trials = {limit} trials")
+
+    def _prepare(self, study_id: int, template_trial: FrozenTrial | None,
+                 session: sqlalchemy.orm.Session):
+        if template_trial is None:
+            return super()._get_prepared_new_trial(study_id, template_trial, session)
+        from optuna.storages._rdb import models
+
+        trial = models.TrialModel(study_id=study_id, number=None, state=template_trial.state,
+                                  datetime_start=template_trial.datetime_start,
+                                  datetime_complete=template_trial.datetime_complete)
+        session.add(trial)
+        session.flush()   # its trial_id, for the rows below
+        tid = trial.trial_id
+        rows: dict[type, list[dict[str, Any]]] = {
+            models.TrialValueModel: [], models.TrialParamModel: [],
+            models.TrialUserAttributeModel: [], models.TrialSystemAttributeModel: [],
+            models.TrialIntermediateValueModel: []}
+        for objective, value in enumerate(template_trial.values or ()):
+            stored, kind = models.TrialValueModel.value_to_stored_repr(value)
+            rows[models.TrialValueModel].append(dict(
+                trial_id=tid, objective=objective, value=stored, value_type=kind))
+        for name, value in template_trial.params.items():
+            distribution = template_trial.distributions[name]
+            self._check_distribution(session, study_id, name, distribution)
+            rows[models.TrialParamModel].append(dict(
+                trial_id=tid, param_name=name, param_value=distribution.to_internal_repr(value),
+                distribution_json=optuna.distributions.distribution_to_json(distribution)))
+        for model, attrs in ((models.TrialUserAttributeModel, template_trial.user_attrs),
+                             (models.TrialSystemAttributeModel, template_trial.system_attrs)):
+            rows[model].extend(dict(trial_id=tid, key=key, value_json=json.dumps(value))
+                               for key, value in attrs.items())
+        for step, value in template_trial.intermediate_values.items():
+            stored, kind = models.TrialIntermediateValueModel.intermediate_value_to_stored_repr(value)
+            rows[models.TrialIntermediateValueModel].append(dict(
+                trial_id=tid, step=step, intermediate_value=stored, intermediate_value_type=kind))
+        for model, values in rows.items():
+            if values:   # one executemany per table, not an ORM object per row
+                session.execute(sqlalchemy.insert(model), values)
+        trial.number = trial.count_past_trials(session)
+        return trial
+
+    def _check_distribution(self, session: sqlalchemy.orm.Session, study_id: int, name: str,
+                            distribution: optuna.distributions.BaseDistribution) -> None:
+        """Optuna's check that a parameter keeps its distribution within a
+        study, against the study's stored parameter once per process."""
+        from optuna.storages._rdb import models
+
+        key = (study_id, name)
+        if key not in self._checked:
+            stored = (session.query(models.TrialParamModel).join(models.TrialModel)
+                      .filter(models.TrialModel.study_id == study_id)
+                      .filter(models.TrialParamModel.param_name == name).first())
+            self._checked[key] = (distribution if stored is None else
+                                  optuna.distributions.json_to_distribution(stored.distribution_json))
+        optuna.distributions.check_distribution_compatibility(self._checked[key], distribution)
+
+    def set_trial_attrs(self, trial_id: int, user_attrs: dict[str, Any],
+                        system_attrs: dict[str, Any]) -> None:
+        """``set_trial_user_attr`` and ``set_trial_system_attr`` for every
+        item, committed together."""
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+        from sqlalchemy.dialects import postgresql, sqlite
+
+        dialect = {"sqlite": sqlite, "postgresql": postgresql}.get(self.engine.name)
+        with _create_scoped_session(self.scoped_session, True) as session:
+            trial = models.TrialModel.find_or_raise_by_id(trial_id, session)
+            self.check_trial_is_updatable(trial_id, trial.state)
+            for model, attrs in ((models.TrialUserAttributeModel, user_attrs),
+                                 (models.TrialSystemAttributeModel, system_attrs)):
+                if not attrs:
+                    continue
+                if dialect is None:  # e.g. MySQL: Optuna's own statement per attribute
+                    for key, value in attrs.items():
+                        self._set_trial_attr_without_commit(session, model, trial_id, key, value)
+                    continue
+                # One upsert of every row, as Optuna's per-attribute upsert does each.
+                insert = dialect.insert(model).values(
+                    [{"trial_id": trial_id, "key": key, "value_json": json.dumps(value)}
+                     for key, value in attrs.items()])
+                session.execute(insert.on_conflict_do_update(
+                    index_elements=[model.trial_id, model.key],
+                    set_={"value_json": insert.excluded.value_json}))
+
+
+def open_storage(url: str, heartbeat_interval: int | None = None,
+                 grace_period_s: int | None = None) -> TunerStorage:
+    """The RDB storage at ``url``, creating Optuna's tables if missing and
+    SQLite files in WAL mode; trials beat every ``heartbeat_interval`` s and
+    one silent for ``grace_period_s`` is failed and retried."""
+    engine_kwargs: dict[str, Any] = {}
+    database = sqlite_path(url)
+    if database is not None:
+        database.parent.mkdir(parents=True, exist_ok=True)
+        # WAL is a property of the file, kept across connections: readers
+        # (the dashboard) no longer block the writer. The busy timeout makes
+        # a writer wait for a lock instead of failing at once.
+        with sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S) as connection:
+            connection.execute("PRAGMA journal_mode=WAL")
+        engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}}
+    # Heartbeats and the retry callback are flagged experimental; they are
+    # Optuna's documented way to recover killed trials.
+    for attempt in range(3):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                storage = TunerStorage(
+                    url, engine_kwargs=engine_kwargs, heartbeat_interval=heartbeat_interval,
+                    grace_period=grace_period_s,
+                    heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+            break
+        except sqlalchemy.exc.DatabaseError:
+            # Another process (a second run, a dashboard) created the tables or
+            # their version row at the same moment: they exist now. (SQLite
+            # says "table already exists", PostgreSQL a unique violation.)
+            if attempt == 2:
+                raise
+            time.sleep(0.2)
+    if database is not None:
+        # Optuna commits every attribute on its own; with WAL, synchronous=NORMAL
+        # syncs at checkpoints instead of every commit: a killed process loses
+        # nothing (only a power cut may lose the last commits), and a trial's
+        # writes no longer cost as much as its evaluation.
+        sqlalchemy.event.listen(storage.engine, "connect",
+                                lambda connection, _: connection.execute("PRAGMA synchronous=NORMAL"))
+        storage.engine.dispose()  # reconnect with the setting
+    return storage
+
+
+def read_definitions(url: str, study_names: Sequence[str]) -> dict[str, dict | None]:
+    """The stored ``definition`` user attribute of each named study ({} if it
+    has none, None if there is no such study), read without writing anything.
+
+    Read straight from Optuna's tables: opening an ``RDBStorage`` would
+    write (its schema version), and race another run creating the database.
+    A database error is raised as it is.
+    """
+    from optuna.storages._rdb import models
+
+    result: dict[str, dict | None] = {name: None for name in study_names}
+    database = sqlite_path(url)
+    if database is not None and not database.exists():
+        return result
+    studies, attrs = models.StudyModel, models.StudyUserAttributeModel
+    engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}} if database else {}
+    engine = sqlalchemy.create_engine(url, **engine_kwargs)
+    try:
+        if not has_optuna_tables(engine):
+            # An empty database or file (a dashboard started first), or a
+            # creation killed or still under way in another process.
+            return result
+        with sqlalchemy.orm.Session(engine) as session:
+            rows = (session.query(studies.study_name, attrs.value_json)
+                    .outerjoin(attrs, sqlalchemy.and_(attrs.study_id == studies.study_id,
+                                                      attrs.key == "definition"))
+                    .filter(studies.study_name.in_(list(study_names))).all())
+    finally:
+        engine.dispose()
+    for name, definition in rows:
+        result[name] = {} if definition is None else json.loads(definition)
+    return result
+
+
+def has_optuna_tables(engine: sqlalchemy.engine.Engine) -> bool:
+    """Whether the database holds all of Optuna's tables (read only)."""
+    from optuna.storages._rdb import models
+
+    return set(models.BaseModel.metadata.tables) <= set(sqlalchemy.inspect(engine).get_table_names())
+
+
+# --- Killed runs ---------------------------------------------------------------------
+
+def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_s: float) -> list[int]:
+    """Fail (and retry) RUNNING trials killed before their first heartbeat.
+
+    Optuna's stale-trial check only sees trials with a heartbeat; a run
+    killed between creating a trial and its first heartbeat would leave the
+    trial RUNNING for ever. Such a trial older than the grace period has no
+    live process behind it (a live trial beats at once).
+    """
+    from optuna.storages._rdb import models
+
+    cutoff = datetime.datetime.now() - datetime.timedelta(seconds=grace_period_s)
+    trials, beats = models.TrialModel, models.TrialHeartbeatModel
+    with sqlalchemy.orm.Session(storage.engine) as session:
+        ids = {trial_id for trial_id, in session.query(trials.trial_id)
+               .outerjoin(beats, beats.trial_id == trials.trial_id)
+               .filter(trials.study_id == study._study_id, trials.state == TrialState.RUNNING,
+                       beats.trial_id.is_(None))}
+    failed = []
+    callback = storage.get_heartbeat_stale_trial_callback()
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if trial._trial_id in ids and trial.datetime_start and trial.datetime_start < cutoff:
+            if storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
+                failed.append(trial.number)
+                if callback is not None:
+                    callback(study, storage.get_trial(trial._trial_id))
+    return failed
