@@ -3,18 +3,19 @@
 One evaluation is the 21 regular runs (Mnom with C1, M1 and M2 with C2, and
 Mnom with C2 when C2 differs from C1) plus the robustness runs on Mnom (gain
 x2.5 and Td = 2 ms, for C1 and C2), each with its linear stability check.
-Runs execute in parallel threads through joblib: the compiled rollout
-releases the GIL.
+Runs execute in strided shares on a :class:`objectives.executor.StridedExecutor`:
+this process's threads by default (the compiled rollout releases the GIL),
+or any ``concurrent.futures`` executor.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import functools
 import math
-import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
-import joblib
 import numpy as np
 
 from objectives import benchmark as bm
@@ -22,6 +23,7 @@ from objectives import constraints
 from objectives.controller import Controller
 from objectives.cost import c2_share, total_cost, weighted_sum, worst_case
 from objectives.disturbances import disturbances
+from objectives.executor import StridedExecutor
 from objectives.loop import simulate
 from objectives.measures import is_bounded, limit_cycle_um, measures
 from objectives.models import SET_NAMES, Model, model_sets
@@ -180,15 +182,21 @@ class Evaluator:
     Parameters
     ----------
     n_jobs : int, optional
-        Parallel threads for the runs (default: all cores).
+        Parallel shares of the runs (default: all cores): threads of this
+        process unless ``executor`` is given.
     compiled : bool
         Use the compiled rollout when a C compiler is available.
     method : {"exact", "rk4"}
         How the plant advances over a sample (see :mod:`objectives.loop`).
+    executor : concurrent.futures.Executor, optional
+        Where the shares run (see :mod:`objectives.executor`); default: a
+        pool of ``n_jobs`` threads kept for the evaluator's lifetime.
     """
 
-    def __init__(self, n_jobs: int | None = None, compiled: bool = True, method: str = "exact"):
-        self.n_jobs = n_jobs or os.cpu_count() or 1
+    def __init__(self, n_jobs: int | None = None, compiled: bool = True, method: str = "exact",
+                 executor: concurrent.futures.Executor | None = None):
+        self.executor = StridedExecutor(n_jobs, executor)
+        self.n_jobs = self.executor.n_jobs
         self.compiled = compiled
         self.method = method
 
@@ -204,12 +212,12 @@ class Evaluator:
 
     def _run(self, specs: list[RunSpec], chosen: dict[str, Controller],
              radii: dict[int, dict[str, float]] | None = None) -> list[RunResult]:
-        # One task per thread, each a strided share of the runs: dispatching
-        # runs one by one costs joblib more than a run takes.
-        shares = [specs[i::self.n_jobs] for i in range(min(self.n_jobs, len(specs)))]
-        done = joblib.Parallel(n_jobs=len(shares), prefer="threads")(
-            joblib.delayed(self._run_share)(share, chosen, radii or {}) for share in shares)
-        return [r for share in done for r in share]
+        radii = radii or {}
+        results = self.executor.map(
+            functools.partial(_run_spec, chosen=chosen, compiled=self.compiled, method=self.method),
+            [(s, radii.get(id(s))) for s in specs])
+        # From another process, a result holds a copy of its spec: give it back ours.
+        return [r if r.spec is s else replace(r, spec=s) for s, r in zip(specs, results)]
 
     def evaluate_role(self, controller: Controller, role: str) -> Evaluation:
         """Evaluate one controller alone as C1 or C2 (:func:`role_specs`).
@@ -285,10 +293,13 @@ class Evaluator:
         by_spec = {id(r.spec): r for r in done}
         return summarize([by_spec[id(s)] for s in specs])
 
-    def _run_share(self, specs: list[RunSpec], chosen: dict[str, Controller],
-                   radii: dict[int, dict[str, float]]) -> list[RunResult]:
-        return [run_one(s, chosen[s.controller], self.compiled, self.method, radii.get(id(s)))
-                for s in specs]
+
+def _run_spec(task: tuple[RunSpec, dict[str, float] | None], chosen: dict[str, Controller],
+              compiled: bool, method: str) -> RunResult:
+    """One run of an evaluation, ``task`` = (spec, its spectral radii if known);
+    at module level, so that it pickles for a process executor."""
+    spec, radii = task
+    return run_one(spec, chosen[spec.controller], compiled, method, radii)
 
 
 def summarize(results: list[RunResult]) -> Evaluation:

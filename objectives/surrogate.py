@@ -95,8 +95,8 @@ Computation
     numpy. The cost's derivative with respect to each run's measures then
     seeds one reverse sweep per run (exact reverse-mode AD: the sample's
     transposed Jacobian applied backwards in time), accumulating the
-    derivative with respect to the realization. Runs execute in joblib
-    threads (ctypes releases the GIL). ``store_states=False`` recomputes each
+    derivative with respect to the realization. Runs execute in threads
+    (:mod:`objectives.executor`; ctypes releases the GIL). ``store_states=False`` recomputes each
     forward rollout in the reverse pass instead of keeping the states. Without
     a compiler (or with ``TUNER_NO_COMPILE=1``) the same Functions run in
     CasADi's virtual machine through ``mapaccum``, with the same numbers,
@@ -107,13 +107,11 @@ from __future__ import annotations
 
 import ctypes
 import math
-import os
 import threading
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import casadi as ca
-import joblib
 import numpy as np
 import scipy.linalg
 import scipy.special
@@ -121,6 +119,7 @@ import scipy.special
 from objectives import benchmark as bm
 from objectives import constraints, loop
 from objectives.controller import Controller, from_dict
+from objectives.executor import StridedExecutor
 from objectives.cost import c2_share
 from objectives.disturbances import disturbances
 from objectives.evaluate import RunSpec, role_specs
@@ -739,7 +738,8 @@ class Surrogate:
         if not 1 <= n_samples <= N:
             raise ValueError(f"n_samples must be 1..{N}, got {n_samples}")
         self.role, self.objective, self.settings = role, objective, settings
-        self.n_jobs = n_jobs or os.cpu_count() or 1
+        self.executor = StridedExecutor(n_jobs)   # threads: the runs share this object's engines
+        self.n_jobs = self.executor.n_jobs
         self.n_samples = n_samples
         self.compiled = compiled
         self.store_states = store_states
@@ -837,18 +837,7 @@ class Surrogate:
     def _parallel(self, function, tasks: list[tuple]) -> list:
         if tasks:
             self._engine(tasks[0][0])  # build (or load) once, not once per thread
-        jobs = min(self.n_jobs, len(tasks))
-        if jobs <= 1:
-            return [function(*t) for t in tasks]
-        shares = [list(range(i, len(tasks), jobs)) for i in range(jobs)]
-        done = joblib.Parallel(n_jobs=jobs, prefer="threads")(
-            joblib.delayed(lambda idx: [function(*tasks[i]) for i in idx])(share)
-            for share in shares)
-        result: list = [None] * len(tasks)
-        for share, values in zip(shares, done):
-            for i, value in zip(share, values):
-                result[i] = value
-        return result
+        return self.executor.map(lambda task: function(*task), tasks)
 
     def _hinge(self, value: float, threshold: float) -> tuple[float, float]:
         """``weight max(0, value / threshold - 1)^2`` and its derivative."""
