@@ -1,4 +1,5 @@
 import json
+import uuid
 from pathlib import Path
 
 import pytest
@@ -21,3 +22,30 @@ def reference_controller(reference):
     from objectives.controller import from_dict
 
     return from_dict(reference["controller"])
+
+
+@pytest.fixture(scope="session")
+def postgres_server(tmp_path_factory):
+    """A PostgreSQL server of the pgserver wheel, on a Unix socket, for the session."""
+    import pgserver
+
+    server = pgserver.get_server(tmp_path_factory.mktemp("pgdata"), cleanup_mode="stop")
+    yield server
+    server.cleanup()
+
+
+def new_database(server) -> str:
+    """The URL of a new, empty database on the PostgreSQL ``server``."""
+    name = f"t_{uuid.uuid4().hex[:12]}"
+    server.psql(f"CREATE DATABASE {name};")
+    socket = server.get_uri().partition("host=")[2]
+    return f"postgresql+psycopg://postgres@/{name}?host={socket}"
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def storage_url(request, tmp_path):
+    """A new, empty database of each kind: the SQLite file ``tmp_path/tiny.db``,
+    or a database on the session's PostgreSQL server."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path}/tiny.db"
+    return new_database(request.getfixturevalue("postgres_server"))

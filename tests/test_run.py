@@ -21,10 +21,11 @@ FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
-def write_study(folder, name="tiny", n_trials=8, extra=""):
+def write_study(folder, name="tiny", n_trials=8, extra="", storage=None):
     path = folder / f"{name}.toml"
+    storage = storage or f"sqlite:///{folder}/{name}.db"
     path.write_text(
-        f'name = "{name}"\nstorage = "sqlite:///{folder}/{name}.db"\ntarget = "c2"\n'
+        f'name = "{name}"\nstorage = "{storage}"\ntarget = "c2"\n'
         f'structure = "pid"\nsampler = "tpe"\nseed = 3\nn_trials = {n_trials}\nn_jobs = 1\n'
         f'heartbeat_interval = 1\ngrace_period = 2\nenqueue = ["{REFERENCE}"]\n{extra}\n'
         "[space]\nKp = [5.0, 100.0]\nKi = [5.0, 1000.0]\nKd = [0.3, 10.0]\nTf = [0.001, 0.02]\n")
@@ -36,16 +37,17 @@ def tuner(folder, *args, timeout=300):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def load(folder, name="tiny", database=None):
-    return optuna.load_study(study_name=name, storage=f"sqlite:///{folder}/{database or name}.db")
+def load(folder, name="tiny", database=None, storage=None):
+    return optuna.load_study(study_name=name,
+                             storage=storage or f"sqlite:///{folder}/{database or name}.db")
 
 
-def test_run_resume_export_evaluate(tmp_path):
-    study_file = write_study(tmp_path, n_trials=8)
+def test_run_resume_export_evaluate(tmp_path, storage_url):
+    study_file = write_study(tmp_path, n_trials=8, storage=storage_url)
     first = tuner(tmp_path, "run", study_file)
     assert first.returncode == 0, first.stderr
     assert "Warning" not in first.stderr  # stderr holds the progress line only
-    study = load(tmp_path)
+    study = load(tmp_path, storage=storage_url)
     assert len(study.get_trials(states=FINISHED)) == 8 == len(study.trials)
     trials = study.get_trials(states=(TrialState.COMPLETE,))
     # A diverged design is a result without a V: pruned, infeasible, the reason stored.
@@ -66,14 +68,14 @@ def test_run_resume_export_evaluate(tmp_path):
     again = tuner(tmp_path, "run", study_file)
     assert again.returncode == 0 and "already has" in again.stdout
     assert "(n_trials = 8)" in again.stdout
-    assert len(load(tmp_path).trials) == 8
+    assert len(load(tmp_path, storage=storage_url).trials) == 8
     # A larger n_trials continues the same study.
-    write_study(tmp_path, n_trials=11)
+    write_study(tmp_path, n_trials=11, storage=storage_url)
     more = tuner(tmp_path, "run", study_file)
     assert more.returncode == 0, more.stderr
     assert "tiny: continuing with" in more.stdout and "continuing" not in first.stdout
-    assert len(load(tmp_path).get_trials(states=FINISHED)) == 11
-    after = load(tmp_path).get_trials(states=(TrialState.COMPLETE,))
+    assert len(load(tmp_path, storage=storage_url).get_trials(states=FINISHED)) == 11
+    after = load(tmp_path, storage=storage_url).get_trials(states=(TrialState.COMPLETE,))
     assert [(t.number, t.values) for t in after[:len(trials)]] == [(t.number, t.values) for t in trials]
 
     exported = tuner(tmp_path, "export", study_file)
@@ -156,39 +158,56 @@ def _wait_for(predicate, timeout=120.0, interval=0.02):
     raise AssertionError("timed out waiting")
 
 
-def _states(folder):
-    try:
-        with sqlite3.connect(f"file:{folder}/tiny.db?mode=ro", uri=True, timeout=30) as db:
-            return dict(db.execute("SELECT state, COUNT(*) FROM trials GROUP BY state").fetchall())
-    except sqlite3.OperationalError:  # not created yet
-        return {}
+class _Peek:
+    """Reads a live study's tables (SQLite read-only, or PostgreSQL) without Optuna."""
 
+    def __init__(self, url):
+        import sqlalchemy
 
-def _running_with_heartbeat(folder):
-    with sqlite3.connect(f"file:{folder}/tiny.db?mode=ro", uri=True, timeout=30) as db:
-        return db.execute("SELECT COUNT(*) FROM trials t JOIN trial_heartbeats h ON "
-                          "h.trial_id = t.trial_id WHERE t.state = 'RUNNING'").fetchone()[0]
+        if url.startswith("sqlite:///"):   # read-only: never create the file
+            url = f"sqlite:///file:{url[len('sqlite:///'):]}?mode=ro&uri=true"
+        self.engine = sqlalchemy.create_engine(url)
+        self.text = sqlalchemy.text
+
+    def _query(self, sql):
+        import sqlalchemy
+
+        try:
+            with self.engine.connect() as connection:
+                return connection.execute(self.text(sql)).fetchall()
+        except sqlalchemy.exc.DBAPIError:   # no file or no tables yet
+            return None
+
+    def states(self):
+        rows = self._query("SELECT state, COUNT(*) FROM trials GROUP BY state")
+        return {} if rows is None else {str(state).split(".")[-1]: n for state, n in rows}
+
+    def running_with_heartbeat(self):
+        rows = self._query("SELECT COUNT(*) FROM trials t JOIN trial_heartbeats h ON "
+                           "h.trial_id = t.trial_id WHERE t.state = 'RUNNING'")
+        return 0 if rows is None else rows[0][0]
 
 
 @pytest.mark.parametrize("moment", ["evaluating", "just_created"])
-def test_sigkill_mid_trial_loses_nothing_and_retries(tmp_path, moment):
+def test_sigkill_mid_trial_loses_nothing_and_retries(tmp_path, moment, storage_url):
     """kill -9 while a trial evaluates (it has a heartbeat: Optuna's stale-trial
     check), or right after it was created (no heartbeat yet: our own check)."""
-    study_file = write_study(tmp_path, n_trials=1000)
+    study_file = write_study(tmp_path, n_trials=1000, storage=storage_url)
+    peek = _Peek(storage_url)
     process = subprocess.Popen([sys.executable, "-m", "tuner", "run", str(study_file)], cwd=tmp_path,
                                env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        _wait_for(lambda: _states(tmp_path).get("COMPLETE", 0) >= 4)
+        _wait_for(lambda: peek.states().get("COMPLETE", 0) >= 4)
         if moment == "evaluating":
-            _wait_for(lambda: _running_with_heartbeat(tmp_path) == 1, interval=0.001)
+            _wait_for(lambda: peek.running_with_heartbeat() == 1, interval=0.001)
         else:
-            _wait_for(lambda: _states(tmp_path).get("RUNNING", 0) == 1, interval=0.0002)
+            _wait_for(lambda: peek.states().get("RUNNING", 0) == 1, interval=0.0002)
         process.send_signal(signal.SIGKILL)
         process.wait(timeout=30)
     finally:
         if process.poll() is None:
             process.kill()
-    killed = load(tmp_path)
+    killed = load(tmp_path, storage=storage_url)
     running = [t for t in killed.trials if t.state == TrialState.RUNNING]
     complete = {t.number: t.values for t in killed.trials if t.state == TrialState.COMPLETE}
     finished = [t for t in killed.trials if t.state in FINISHED]
@@ -196,10 +215,10 @@ def test_sigkill_mid_trial_loses_nothing_and_retries(tmp_path, moment):
     stale = running[0].number
 
     time.sleep(2.5)  # past the grace period: the killed trial's heartbeat is stale
-    write_study(tmp_path, n_trials=len(finished) + 3)
+    write_study(tmp_path, n_trials=len(finished) + 3, storage=storage_url)
     resumed = tuner(tmp_path, "run", study_file)
     assert resumed.returncode == 0, resumed.stderr
-    trials = load(tmp_path).trials
+    trials = load(tmp_path, storage=storage_url).trials
     by_number = {t.number: t for t in trials}
     assert by_number[stale].state == TrialState.FAIL
     assert not [t for t in trials if t.state == TrialState.RUNNING]
@@ -264,7 +283,8 @@ def test_ctrl_c_sigterm_and_sighup_stop_after_the_current_trial(tmp_path, sent):
     study_file = write_study(tmp_path, n_trials=1000)
     process = subprocess.Popen([sys.executable, "-m", "tuner", "run", str(study_file)], cwd=tmp_path,
                                env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _wait_for(lambda: _states(tmp_path).get("COMPLETE", 0) >= 3)
+    peek = _Peek(f"sqlite:///{tmp_path}/tiny.db")
+    _wait_for(lambda: peek.states().get("COMPLETE", 0) >= 3)
     number = getattr(signal, sent)
     process.send_signal(number)
     out, err = process.communicate(timeout=120)
@@ -272,7 +292,7 @@ def test_ctrl_c_sigterm_and_sighup_stop_after_the_current_trial(tmp_path, sent):
     name = "Ctrl-C" if sent == "SIGINT" else sent
     assert f"{name}: stopping after the current trial" in out and "Traceback" not in err
     assert "every completed trial is saved" in out
-    states = _states(tmp_path)
+    states = peek.states()
     assert states.get("RUNNING", 0) == 0 and states.get("FAIL", 0) == 0 and states["COMPLETE"] >= 3
 
 

@@ -7,42 +7,16 @@ controller evaluated once, no error output.
 
 import subprocess
 import sys
-import uuid
 from collections import Counter
 
 import optuna
 import pytest
 from optuna.trial import TrialState
 
+from conftest import new_database
 from test_run import ENV, REFERENCE
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
-
-
-@pytest.fixture(scope="session")
-def postgres_server(tmp_path_factory):
-    """A PostgreSQL server of the pgserver wheel, on a Unix socket, for the session."""
-    import pgserver
-
-    server = pgserver.get_server(tmp_path_factory.mktemp("pgdata"), cleanup_mode="stop")
-    yield server
-    server.cleanup()
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def storage_url(request, tmp_path):
-    """A new, empty database of each kind."""
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path}/study.db"
-    return new_database(request.getfixturevalue("postgres_server"))
-
-
-def new_database(server) -> str:
-    """The URL of a new, empty database on the PostgreSQL ``server``."""
-    name = f"t_{uuid.uuid4().hex[:12]}"
-    server.psql(f"CREATE DATABASE {name};")
-    socket = server.get_uri().partition("host=")[2]
-    return f"postgresql+psycopg://postgres@/{name}?host={socket}"
 
 
 def write_study(folder, storage_url, sampler, n_trials, extra=""):
