@@ -7,12 +7,14 @@ all there with the same values (none lost), and the next run ends with exit
 code 0 (the study is usable). Prints one line per fault and the counts, which
 must all be 0.
 
-    python bench/faults.py [--kills 10] [--seed 1]
+    python bench/faults.py [--kills 10] [--seed 1] [--only LABEL]
 
 Faults: kill -9 at a random moment of a new and of an old study; three
-workers on a new study; a 0-byte database file (optuna-dashboard started
-first); SIGTERM and SIGHUP mid-run; a truncated, a garbage and an empty
-compiled rollout in the cache.
+workers on a new study; a 0-byte database file; optuna-dashboard started
+first on the new study's file and read while the run creates it; SIGTERM and
+SIGHUP mid-run; the disk full mid-run (a 3 MB tmpfs, where this user may
+mount one; the run must end with one line and exit code 2); a truncated, a
+garbage and an empty compiled rollout in the cache.
 """
 
 from __future__ import annotations
@@ -21,11 +23,13 @@ import argparse
 import os
 import random
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from contextlib import closing
 from pathlib import Path
 
@@ -116,6 +120,65 @@ def empty_database(folder: Path) -> dict[int, float]:
     return {}
 
 
+def dashboard_first(folder: Path) -> dict[int, float]:
+    """optuna-dashboard on the study's file before it exists, read during the first run."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    dashboard = subprocess.Popen(["optuna-dashboard", f"sqlite:///{folder}/tiny.db", "--port",
+                                  str(port), "--quiet"], cwd=folder, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.DEVNULL)
+    try:
+        def read() -> bool:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies", timeout=5) as r:
+                    return r.status == 200
+            except OSError:
+                return False
+
+        deadline = time.monotonic() + 60
+        while not read():
+            if time.monotonic() > deadline or dashboard.poll() is not None:
+                raise RuntimeError("optuna-dashboard did not start")
+            time.sleep(0.2)
+        write_study(folder, n_trials=8)
+        process = run(folder)
+        reads = 0
+        while process.poll() is None:
+            reads += read()
+            time.sleep(0.05)
+        _, err = process.communicate()
+        if process.returncode != 0 or not reads:
+            raise RuntimeError(f"run beside the dashboard: exit {process.returncode}, "
+                               f"{reads} reads: {err.strip()[-200:]}")
+    finally:
+        dashboard.terminate()
+        dashboard.wait(timeout=30)
+    return completed(folder)
+
+
+#: tmpfs mounts to undo after the fault's check.
+MOUNTS: list[Path] = []
+
+
+def disk_full(folder: Path) -> dict[int, float] | None:
+    """The disk fills up mid-run; None where no tmpfs can be mounted."""
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs",
+                                            str(folder)], capture_output=True).returncode != 0:
+        return None
+    MOUNTS.append(folder)
+    filler = folder / "filler"
+    filler.write_bytes(b"\0" * 2_200_000)   # room for the tables and a few trials
+    write_study(folder, n_trials=100_000)
+    process = run(folder)
+    _, err = process.communicate(timeout=600)
+    errors = [line for line in err.splitlines() if "error:" in line]
+    if process.returncode != 2 or "Traceback" in err or len(errors) != 1:
+        raise RuntimeError(f"disk full: exit {process.returncode}: {err.strip()[-300:]}")
+    filler.unlink()   # room again for the check's run
+    return completed(folder)
+
+
 def damaged_cache(folder: Path, damage: str) -> dict[int, float]:
     cache = folder / "cache"
     write_study(folder, n_trials=2)
@@ -131,34 +194,46 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kills", type=int, default=10, help="random kill -9 moments (half on new studies)")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--only", default="", help="run only the faults whose label contains this")
     args = parser.parse_args()
     rng = random.Random(args.seed)
     faults = [(f"kill -9, {'old' if i % 2 else 'new'} study", lambda f, i=i: kill_at_random(f, rng, i % 2 == 1), None)
               for i in range(args.kills)]
     faults += [("three workers, new study", workers_on_a_new_study, None),
                ("0-byte database file", empty_database, None),
+               ("dashboard first, new study", dashboard_first, None),
+               ("disk full mid-run", disk_full, None),
                ("SIGTERM mid-run", lambda f: signal_mid_run(f, signal.SIGTERM), None),
                ("SIGHUP mid-run", lambda f: signal_mid_run(f, signal.SIGHUP), None)]
     faults += [(f"{damage} compiled rollout", lambda f, d=damage: damaged_cache(f, d), damage)
                for damage in ("truncated", "garbage", "empty")]
-    lost_total = unusable = errors = 0
+    faults = [fault for fault in faults if args.only in fault[0]]
+    lost_total = unusable = errors = skipped = 0
     for label, inject, cache in faults:
         with tempfile.TemporaryDirectory() as name:
             folder = Path(name)
             env = {"TUNER_CACHE_DIR": str(folder / "cache")} if cache else None
             try:
                 before = inject(folder)
+                if before is None:
+                    skipped += 1
+                    print(f"{label:<28} skipped: this user cannot mount a tmpfs here")
+                    continue
                 lost, usable = check(folder, before, env)
             except Exception as exc:  # noqa: BLE001 - counted and shown
                 errors += 1
                 print(f"{label:<28} error: {exc}")
                 continue
+            finally:
+                while MOUNTS:
+                    subprocess.run(["umount", "--lazy", str(MOUNTS.pop())], check=True)
             lost_total += lost
             unusable += not usable
             print(f"{label:<28} trials before {len(before):>4}  lost {lost}  "
                   f"{'usable' if usable else 'UNUSABLE'}")
-    print(f"faults injected {len(faults)}, trials lost {lost_total}, studies left unusable "
-          f"{unusable}, faults that went wrong {errors}")
+    print(f"faults injected {len(faults) - skipped}, trials lost {lost_total}, studies left "
+          f"unusable {unusable}, faults that went wrong {errors}"
+          + (f" ({skipped} skipped)" if skipped else ""))
     sys.exit(1 if lost_total or unusable or errors else 0)
 
 

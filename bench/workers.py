@@ -9,7 +9,13 @@ is off, so that every trial is the same work (a full evaluation of the 23
 runs). Prints the trials finished per second of each (from the run's own
 record, worker start-up included), their medians and the ratio of medians.
 
+Then what bounds that ratio, evaluations per second of the reference PID
+without Optuna or a storage (``--evaluation-seconds`` each): one process with
+one thread, one with all cores' threads, and one single-thread process per
+core at the same moment.
+
     python bench/workers.py [--study c2_pid] [--seconds 30] [--repeats 3] [--workers N]
+                            [--evaluation-seconds 10]
 """
 
 from __future__ import annotations
@@ -50,12 +56,38 @@ def trials_per_second(name: str, folder: Path, seconds: float, workers: int) -> 
     return last["trials"] / last["seconds"], last["trials"]
 
 
+_EVALUATIONS = """
+import sys, time
+from objectives.controller import load
+from objectives.evaluate import Evaluator
+controller = load(sys.argv[1])
+evaluator = Evaluator(n_jobs=int(sys.argv[2]))
+evaluator.evaluate_role(controller, "C2")   # compiled library loaded, pool started
+start, count = time.monotonic(), 0
+while time.monotonic() - start < float(sys.argv[3]):
+    evaluator.evaluate_role(controller, "C2")
+    count += 1
+print(count / (time.monotonic() - start))
+"""
+
+
+def evaluations_per_second(threads: int, processes: int, seconds: float) -> list[float]:
+    """Each of ``processes`` processes started together: evaluations per second."""
+    command = [sys.executable, "-c", _EVALUATIONS, str(ROOT / "studies" / "reference_pid.json"),
+               str(threads), str(seconds)]
+    running = [subprocess.Popen(command, stdout=subprocess.PIPE, text=True,
+                                env={**os.environ, "PYTHONPATH": str(ROOT)})
+               for _ in range(processes)]
+    return [float(p.communicate()[0]) for p in running]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--study", default="c2_pid")
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 2)
+    parser.add_argument("--evaluation-seconds", type=float, default=10.0)
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     cores = os.cpu_count() or 1
@@ -74,6 +106,15 @@ def main() -> None:
           f"{statistics.median(many):.2f} with {args.workers}")
     print(f"ratio: {statistics.median(many) / statistics.median(one):.2f} x the trials per second "
           f"(pairs: {', '.join(f'{m / o:.2f}' for o, m in zip(one, many))})")
+    seconds = args.evaluation_seconds
+    single = evaluations_per_second(1, 1, seconds)[0]
+    threaded = evaluations_per_second(cores, 1, seconds)[0]
+    together = evaluations_per_second(1, cores, seconds)
+    print(f"evaluations/s of the reference PID, {seconds:g} s each: 1 process x 1 thread "
+          f"{single:.2f}; 1 process x {cores} threads {threaded:.2f} ({threaded / single:.2f} x); "
+          f"{cores} processes x 1 thread at once {' + '.join(f'{r:.2f}' for r in together)} "
+          f"({sum(together) / single:.2f} x)")
+    print(f"bound on the ratio from evaluation alone: {sum(together) / threaded:.2f} x")
 
 
 if __name__ == "__main__":
