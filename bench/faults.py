@@ -121,30 +121,35 @@ def empty_database(folder: Path) -> dict[int, float]:
 
 
 def dashboard_first(folder: Path) -> dict[int, float]:
-    """optuna-dashboard on the study's file before it exists, read during the first run."""
+    """optuna-dashboard on the study's file before it exists (it leaves a 0-byte
+    file and exits), then the run, read by a dashboard while it goes on."""
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    dashboard = subprocess.Popen(["optuna-dashboard", f"sqlite:///{folder}/tiny.db", "--port",
-                                  str(port), "--quiet"], cwd=folder, stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.DEVNULL)
-    try:
-        def read() -> bool:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies", timeout=5) as r:
-                    return r.status == 200
-            except OSError:
-                return False
 
-        deadline = time.monotonic() + 60
-        while not read():
-            if time.monotonic() > deadline or dashboard.poll() is not None:
-                raise RuntimeError("optuna-dashboard did not start")
+    def start_dashboard() -> subprocess.Popen:
+        return subprocess.Popen(["optuna-dashboard", f"sqlite:///{folder}/tiny.db", "--port",
+                                 str(port), "--quiet"], cwd=folder, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+
+    def read() -> bool:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies", timeout=5) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    dashboard = start_dashboard()
+    try:
+        deadline = time.monotonic() + 30
+        while dashboard.poll() is None and not read() and time.monotonic() < deadline:
             time.sleep(0.2)
-        write_study(folder, n_trials=8)
+        write_study(folder, n_trials=400)   # about 10 s: the dashboard starts in about 2
         process = run(folder)
         reads = 0
         while process.poll() is None:
+            if dashboard.poll() is not None and completed(folder):
+                dashboard = start_dashboard()   # the tables exist now
             reads += read()
             time.sleep(0.05)
         _, err = process.communicate()
