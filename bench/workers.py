@@ -6,7 +6,7 @@ time: one process with all cores' threads (``workers = 1``), then
 threads, each on a fresh SQLite file; ``--repeats`` such pairs, one after
 the other, so that the machine's load changes hit both alike. Early stopping
 is off, so that every trial is the same work (a full evaluation of the 23
-runs). Prints the trials finished per second of each (from the run's own
+runs), unless ``--early-stopping`` keeps the file's setting. Prints the trials finished per second of each (from the run's own
 record, worker start-up included), their medians and the ratio of medians.
 
 Then what bounds that ratio, evaluations per second of the reference PID
@@ -15,7 +15,7 @@ one thread, one with all cores' threads, and one single-thread process per
 core at the same moment.
 
     python bench/workers.py [--study c2_pid] [--seconds 30] [--repeats 3] [--workers N]
-                            [--evaluation-seconds 10]
+                            [--evaluation-seconds 10] [--early-stopping]
 """
 
 from __future__ import annotations
@@ -37,12 +37,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from search_progress import dump_toml  # noqa: E402
 
 
-def trials_per_second(name: str, folder: Path, seconds: float, workers: int) -> tuple[float, int]:
+def trials_per_second(name: str, folder: Path, seconds: float, workers: int,
+                      early_stopping: bool = False) -> tuple[float, int, float]:
+    """(trials per second, trials, share of them stopped early) of one timed run."""
     source = ROOT / "studies" / f"{name}.toml"
     raw = tomllib.loads(source.read_text())
     label = f"{name}-w{workers}"
     raw.update(name=label, storage=f"sqlite:///{folder / label}.db", timeout=float(seconds),
-               refine_top=0, workers=workers, early_stopping=False)
+               refine_top=0, workers=workers)
+    if not early_stopping:
+        raw["early_stopping"] = False
     for key in ("n_trials", "results", "n_jobs"):   # threads: the cores, shared out
         raw.pop(key, None)
     raw["enqueue"] = [str((source.parent / e).resolve()) for e in raw.get("enqueue", [])]
@@ -53,7 +57,34 @@ def trials_per_second(name: str, folder: Path, seconds: float, workers: int) -> 
                    env={**os.environ, "PYTHONPATH": str(ROOT)})
     study = optuna.load_study(study_name=label, storage=f"sqlite:///{folder / label}.db")
     last = study.user_attrs["last_run"]
-    return last["trials"] / last["seconds"], last["trials"]
+    return last["trials"] / last["seconds"], last["trials"], Mix(study, workers, last["seconds"])
+
+
+class Mix:
+    """A run's trials by kind (full evaluations, stopped early), to compare
+    rates at one mix: the mean duration of each kind and the time per trial
+    outside them (sampler, storage, start-up), from the stored trials."""
+
+    def __init__(self, study: optuna.Study, workers: int, seconds: float):
+        from optuna.trial import TrialState
+
+        trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED))
+        def mean(kind):
+            durations = [(t.datetime_complete - t.datetime_start).total_seconds()
+                         for t in trials if t.state == kind]
+            return statistics.mean(durations) if durations else 0.0
+        self.stopped = sum(t.state == TrialState.PRUNED for t in trials) / max(len(trials), 1)
+        self.full_s, self.stopped_s = mean(TrialState.COMPLETE), mean(TrialState.PRUNED)
+        self.workers = workers
+        busy = workers * seconds / max(len(trials), 1)   # process-seconds per trial
+        self.other_s = busy - self.trial_s(self.stopped)
+
+    def trial_s(self, stopped: float) -> float:
+        return stopped * self.stopped_s + (1 - stopped) * self.full_s
+
+    def rate_at(self, stopped: float) -> float:
+        """Trials per second had ``stopped`` of them been stopped early."""
+        return self.workers / (self.trial_s(stopped) + self.other_s)
 
 
 _EVALUATIONS = """
@@ -88,24 +119,36 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     parser.add_argument("--evaluation-seconds", type=float, default=10.0)
+    parser.add_argument("--early-stopping", action="store_true",
+                        help="keep the study file's early stopping (trials then differ in work)")
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     cores = os.cpu_count() or 1
-    one, many = [], []
+    one, many, alike = [], [], []
     print(f"{args.study}, {args.seconds:g} s each, {args.repeats} pairs one after the other, "
           f"{cores} cores")
-    print(f"{'pair':>4}  {'workers':>7}  {'threads each':>12}  {'trials':>7}  {'trials/s':>8}")
+    print(f"{'pair':>4}  {'workers':>7}  {'threads each':>12}  {'trials':>7}  {'trials/s':>8}  "
+          f"{'stopped early':>13}  {'trials/s at the 1-worker mix':>28}")
     for pair in range(1, args.repeats + 1):
         with tempfile.TemporaryDirectory() as folder:
             for workers, runs in ((1, one), (args.workers, many)):
-                rate, trials = trials_per_second(args.study, Path(folder), args.seconds, workers)
+                rate, trials, mix = trials_per_second(args.study, Path(folder), args.seconds,
+                                                      workers, args.early_stopping)
                 runs.append(rate)
+                if workers == 1:
+                    reference = mix.stopped
+                else:
+                    alike.append(mix.rate_at(reference))
                 print(f"{pair:>4}  {workers:>7}  {max(1, cores // workers):>12}  {trials:>7,}  "
-                      f"{rate:8.2f}", flush=True)
+                      f"{rate:8.2f}  {mix.stopped:>13.0%}  {mix.rate_at(reference):>28.2f}",
+                      flush=True)
     print(f"median trials/s: {statistics.median(one):.2f} with 1 worker, "
           f"{statistics.median(many):.2f} with {args.workers}")
     print(f"ratio: {statistics.median(many) / statistics.median(one):.2f} x the trials per second "
           f"(pairs: {', '.join(f'{m / o:.2f}' for o, m in zip(one, many))})")
+    if args.early_stopping:   # the workers stop a different share of their trials early
+        print(f"at the 1-worker run's mix of trials: ratio {statistics.median(alike) / statistics.median(one):.2f} x "
+              f"(pairs: {', '.join(f'{m / o:.2f}' for o, m in zip(one, alike))})")
     seconds = args.evaluation_seconds
     single = evaluations_per_second(1, 1, seconds)[0]
     threaded = evaluations_per_second(cores, 1, seconds)[0]
