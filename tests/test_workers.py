@@ -157,3 +157,32 @@ def test_an_unreachable_cluster_is_one_line_exit_2(tmp_path):
     assert process.returncode == 2, err
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in lines[0], err
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used")
+def test_a_trial_killed_before_its_first_heartbeat_is_failed_and_retried(tmp_path, storage_url):
+    """Optuna's stale-trial check needs a heartbeat; fail_orphaned_trials finds
+    RUNNING trials without one, past the grace period, on both databases."""
+    import time
+
+    from tuner.storage import fail_orphaned_trials
+    from tuner.study import load_study_file
+
+    loaded = load_study_file(write_study(tmp_path, storage_url, "tpe", n_trials=2))
+    storage = loaded.study.open_storage()
+    study = optuna.create_study(study_name="tiny", storage=storage)
+    done = study.ask()
+    study.tell(done, 1.0)
+    orphan = study.ask({"x": optuna.distributions.FloatDistribution(0, 1)})   # no heartbeat
+    beating = study.ask()
+    storage.record_heartbeat(beating._trial_id)   # alive: Optuna's own check's business
+    assert fail_orphaned_trials(study, storage, grace_period_s=60) == []   # too young
+    time.sleep(1.1)
+    assert fail_orphaned_trials(study, storage, grace_period_s=1) == [orphan.number]
+    states = {t.number: t.state for t in study.get_trials(deepcopy=False)}
+    assert states[orphan.number] == TrialState.FAIL and states[done.number] == TrialState.COMPLETE
+    assert states[beating.number] == TrialState.RUNNING
+    retried = [t for t in study.get_trials(deepcopy=False)
+               if t.system_attrs.get("failed_trial") == orphan.number]
+    assert len(retried) == 1 and retried[0].state == TrialState.WAITING
+    assert retried[0].params == orphan.params
