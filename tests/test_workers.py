@@ -186,3 +186,32 @@ def test_a_trial_killed_before_its_first_heartbeat_is_failed_and_retried(tmp_pat
                if t.system_attrs.get("failed_trial") == orphan.number]
     assert len(retried) == 1 and retried[0].state == TrialState.WAITING
     assert retried[0].params == orphan.params
+
+
+@pytest.mark.slow
+def test_sigterm_stops_every_worker_after_its_current_trial(tmp_path):
+    """This process is worker 1: on SIGTERM it ends its trial, asks the others
+    through the storage, and exits with 128 + 15 once they ended theirs."""
+    import signal
+    import time
+
+    from test_run import _Peek, _wait_for
+
+    storage_url = f"sqlite:///{tmp_path}/tiny.db"
+    study_file = write_study(tmp_path, storage_url, "tpe", n_trials=100_000,
+                             extra="early_stopping = false")
+    process = start(tmp_path, study_file, "--workers", "2")
+    peek = _Peek(storage_url)
+    log = tmp_path / "results" / "tiny" / "run.log"
+    # both workers have finished trials
+    _wait_for(lambda: log.exists() and "(worker 2/2): trial" in log.read_text()
+              and "(worker 1/2): trial" in log.read_text())
+    process.send_signal(signal.SIGTERM)
+    sent = time.monotonic()
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 128 + signal.SIGTERM, err
+    assert time.monotonic() - sent < 30   # a trial or two, not the search's end
+    assert "SIGTERM: stopping after the current trial" in out and "Traceback" not in err
+    states = peek.states()
+    assert states.get("RUNNING", 0) == 0 and states.get("FAIL", 0) == 0, states
+    assert states["COMPLETE"] >= 2

@@ -165,11 +165,13 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
             future.result()   # a worker's error is the run's
         watch.update(force=True)
     finally:
-        if not all(f.done() for f in futures):
-            watch.ask_to_stop()   # this process failed: the others end too
-        bar.close()
-        if executor is not None:
-            executor.close(now=not all(f.done() for f in futures))
+        try:
+            if not all(f.done() for f in futures):
+                watch.ask_to_stop()   # this process failed: the others end too
+        finally:   # even if the storage cannot take the request: no worker outlives the run
+            bar.close()
+            if executor is not None:
+                executor.close(now=not all(f.done() for f in futures))
     elapsed = time.monotonic() - started
     finished = watch.finished
     why = stopped_by(stopper.requested, remaining is not None and finished - initial >= remaining,
@@ -211,5 +213,6 @@ class _Watch:
     def ask_to_stop(self) -> None:
         """Every worker ends its current trial (a study attribute: it reaches a cluster)."""
         if not self.asked:
-            self.study.set_system_attr(self.stop_key, time.time())
+            # (Optuna 5 has no Study.set_system_attr: through the storage)
+            self.storage.set_study_system_attr(self.study._study_id, self.stop_key, time.time())
             self.asked = True
