@@ -15,11 +15,13 @@ from __future__ import annotations
 import datetime
 import json
 import os
+import random
 import sqlite3
 import tempfile
 import time
 import warnings
 from collections.abc import Sequence
+from contextlib import closing
 from pathlib import Path
 from typing import Any
 from urllib.parse import unquote
@@ -285,6 +287,35 @@ class TunerStorage(RDBStorage):
                     set_={"value_json": insert.excluded.value_json}))
 
 
+def _lost_creation_race(error: sqlalchemy.exc.DatabaseError) -> bool:
+    """Whether ``error`` is another process creating Optuna's tables at the same
+    moment: SQLite says "already exists" or "locked", PostgreSQL a unique
+    violation or a duplicate table."""
+    text = str(error.orig)
+    return (isinstance(error, sqlalchemy.exc.IntegrityError) or "already exists" in text
+            or "locked" in text)
+
+
+def _set_wal(database: Path) -> None:
+    """Put the SQLite file in WAL mode (once per file; it keeps it).
+
+    Changing the journal mode needs the file to itself, and SQLite refuses it
+    at once ("database is locked") instead of waiting while other runs open
+    the same new file: try again for up to the busy timeout.
+    """
+    deadline = time.monotonic() + _SQLITE_TIMEOUT_S
+    while True:
+        try:
+            with closing(sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S)) as connection:
+                if connection.execute("PRAGMA journal_mode").fetchone()[0] != "wal":
+                    connection.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+
+
 def open_storage(url: str, heartbeat_interval: int | None = None,
                  grace_period_s: int | None = None) -> TunerStorage:
     """The RDB storage at ``url``, creating Optuna's tables if missing and
@@ -297,12 +328,12 @@ def open_storage(url: str, heartbeat_interval: int | None = None,
         # WAL is a property of the file, kept across connections: readers
         # (the dashboard) no longer block the writer. The busy timeout makes
         # a writer wait for a lock instead of failing at once.
-        with sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S) as connection:
-            connection.execute("PRAGMA journal_mode=WAL")
+        _set_wal(database)
         engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}}
     # Heartbeats and the retry callback are flagged experimental; they are
     # Optuna's documented way to recover killed trials.
-    for attempt in range(3):
+    deadline = time.monotonic() + _SQLITE_TIMEOUT_S
+    while True:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -311,13 +342,13 @@ def open_storage(url: str, heartbeat_interval: int | None = None,
                     grace_period=grace_period_s,
                     heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
             break
-        except sqlalchemy.exc.DatabaseError:
+        except sqlalchemy.exc.DatabaseError as exc:
             # Another process (a second run, a dashboard) created the tables or
-            # their version row at the same moment: they exist now. (SQLite
-            # says "table already exists", PostgreSQL a unique violation.)
-            if attempt == 2:
+            # their version rows at the same moment: they exist now, try again.
+            # Anything else (a wrong password, a full disk) is the user's.
+            if not _lost_creation_race(exc) or time.monotonic() > deadline:
                 raise
-            time.sleep(0.2)
+            time.sleep(random.uniform(0.05, 0.3))
     if database is not None:
         # Optuna commits every attribute on its own; with WAL, synchronous=NORMAL
         # syncs at checkpoints instead of every commit: a killed process loses
