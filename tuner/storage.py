@@ -20,7 +20,7 @@ import sqlite3
 import tempfile
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import closing
 from pathlib import Path
 from typing import Any
@@ -287,33 +287,46 @@ class TunerStorage(RDBStorage):
                     set_={"value_json": insert.excluded.value_json}))
 
 
-def _lost_creation_race(error: sqlalchemy.exc.DatabaseError) -> bool:
-    """Whether ``error`` is another process creating Optuna's tables at the same
-    moment: SQLite says "already exists" or "locked", PostgreSQL a unique
+def _lost_creation_race(error: Exception) -> bool:
+    """Whether ``error`` is another process creating the same database at the
+    same moment: SQLite says "already exists" or "locked" (it refuses a
+    journal-mode change at once instead of waiting), PostgreSQL a unique
     violation or a duplicate table."""
-    text = str(error.orig)
-    return (isinstance(error, sqlalchemy.exc.IntegrityError) or "already exists" in text
-            or "locked" in text)
+    text = str(getattr(error, "orig", error))
+    return (isinstance(error, (sqlalchemy.exc.IntegrityError, sqlite3.IntegrityError))
+            or "already exists" in text or "locked" in text)
 
 
-def _set_wal(database: Path) -> None:
-    """Put the SQLite file in WAL mode (once per file; it keeps it).
-
-    Changing the journal mode needs the file to itself, and SQLite refuses it
-    at once ("database is locked") instead of waiting while other runs open
-    the same new file: try again for up to the busy timeout.
-    """
+def _retrying_lost_races(action: Callable[[], Any]) -> Any:
+    """``action()``, tried again while it loses a creation race to another
+    process, for up to the busy timeout; any other database error (a wrong
+    password, a full disk) is raised at once."""
     deadline = time.monotonic() + _SQLITE_TIMEOUT_S
     while True:
         try:
-            with closing(sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S)) as connection:
-                if connection.execute("PRAGMA journal_mode").fetchone()[0] != "wal":
-                    connection.execute("PRAGMA journal_mode=WAL")
-            return
-        except sqlite3.OperationalError as exc:
-            if "locked" not in str(exc) or time.monotonic() > deadline:
+            return action()
+        except (sqlite3.DatabaseError, sqlalchemy.exc.DatabaseError) as exc:
+            if not _lost_creation_race(exc) or time.monotonic() > deadline:
                 raise
-            time.sleep(0.05)
+            time.sleep(random.uniform(0.05, 0.3))
+
+
+def _set_wal(database: Path) -> None:
+    """Put the SQLite file in WAL mode (once per file; it keeps it)."""
+    with closing(sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S)) as connection:
+        if connection.execute("PRAGMA journal_mode").fetchone()[0] != "wal":
+            connection.execute("PRAGMA journal_mode=WAL")
+
+
+def _new_storage(url: str, engine_kwargs: dict[str, Any], heartbeat_interval: int | None,
+                 grace_period_s: int | None) -> TunerStorage:
+    # Heartbeats and the retry callback are flagged experimental; they are
+    # Optuna's documented way to recover killed trials.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        return TunerStorage(url, engine_kwargs=engine_kwargs, heartbeat_interval=heartbeat_interval,
+                            grace_period=grace_period_s,
+                            heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
 
 
 def open_storage(url: str, heartbeat_interval: int | None = None,
@@ -328,27 +341,12 @@ def open_storage(url: str, heartbeat_interval: int | None = None,
         # WAL is a property of the file, kept across connections: readers
         # (the dashboard) no longer block the writer. The busy timeout makes
         # a writer wait for a lock instead of failing at once.
-        _set_wal(database)
+        _retrying_lost_races(lambda: _set_wal(database))
         engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}}
-    # Heartbeats and the retry callback are flagged experimental; they are
-    # Optuna's documented way to recover killed trials.
-    deadline = time.monotonic() + _SQLITE_TIMEOUT_S
-    while True:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                storage = TunerStorage(
-                    url, engine_kwargs=engine_kwargs, heartbeat_interval=heartbeat_interval,
-                    grace_period=grace_period_s,
-                    heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
-            break
-        except sqlalchemy.exc.DatabaseError as exc:
-            # Another process (a second run, a dashboard) created the tables or
-            # their version rows at the same moment: they exist now, try again.
-            # Anything else (a wrong password, a full disk) is the user's.
-            if not _lost_creation_race(exc) or time.monotonic() > deadline:
-                raise
-            time.sleep(random.uniform(0.05, 0.3))
+    # Another process (a second run, a dashboard) may create the tables or
+    # their version rows at the same moment: then they exist, try again.
+    storage = _retrying_lost_races(
+        lambda: _new_storage(url, engine_kwargs, heartbeat_interval, grace_period_s))
     if database is not None:
         # Optuna commits every attribute on its own; with WAL, synchronous=NORMAL
         # syncs at checkpoints instead of every commit: a killed process loses

@@ -4,8 +4,9 @@ Each worker is a process that runs the study's search (:func:`tuner.search.searc
 against the shared storage, with its share of the threads and its own seed;
 the process that starts them sets the study up first (the enqueued
 controllers, once), then searches as the first worker (on this machine) and
-shows the study's progress from the storage until they all end. ``n_trials`` is the study's total: the storage refuses a trial
-beyond it (:class:`tuner.storage.TunerStorage`), so N workers stop at exactly
+shows the study's progress from the storage until they all end. ``n_trials``
+is the study's total: the storage refuses a trial beyond it
+(:class:`tuner.storage.TunerStorage`), so N workers stop at exactly
 ``n_trials`` trials.
 
 Workers run as tasks of an executor with ``submit``: loky's process pool
@@ -51,7 +52,7 @@ def work(loaded: Any, role: str, seed: int | None, index: int, workers: int) -> 
 
     from objectives.evaluate import Evaluator
     from tuner.search import _setup_log, _StopOnInterrupt, search_role, study_sampler
-    
+
     settings = loaded.study
     handler = _setup_log(settings.results_dir, label=f"worker {index + 1}/{workers}")
     try:
