@@ -72,3 +72,26 @@ def test_a_database_file_left_empty_is_created_in(tmp_path, left):
     ran = tuner(tmp_path, "run", study_file)
     assert ran.returncode == 0, ran.stderr
     assert len(load(tmp_path).get_trials(states=FINISHED)) == 3
+
+
+def test_an_error_raised_while_handling_a_storage_failure_is_that_failure():
+    """The disk filled during a trial's final write: Optuna then raised its own
+    AssertionError("Should not reach.") over the storage error (a traceback
+    instead of one line, seen under load)."""
+    import optuna
+    import sqlalchemy.exc
+
+    from tuner.errors import storage_failure
+
+    try:
+        try:
+            try:
+                raise sqlalchemy.exc.OperationalError("COMMIT", {}, Exception("database or disk is full"))
+            except sqlalchemy.exc.OperationalError as exc:
+                raise optuna.exceptions.StorageInternalError("commit failed") from exc
+        except optuna.exceptions.StorageInternalError:
+            raise AssertionError("Should not reach.")
+    except AssertionError as exc:
+        message = storage_failure(exc)
+    assert message is not None and "database or disk is full" in message
+    assert storage_failure(AssertionError("a bug of ours")) is None

@@ -17,9 +17,20 @@ def storage_failure(exc: BaseException) -> str | None:
     import optuna
     import sqlalchemy.exc
 
-    if not isinstance(exc, (optuna.exceptions.StorageInternalError, sqlalchemy.exc.SQLAlchemyError)):
+    # Optuna may raise something else while handling the database's error
+    # (its "Should not reach" assertion when a trial's final write fails):
+    # what failed is the first storage error in the chain.
+    failure: BaseException | None = exc
+    seen = set()
+    while failure is not None and not isinstance(
+            failure, (optuna.exceptions.StorageInternalError, sqlalchemy.exc.SQLAlchemyError)):
+        seen.add(id(failure))
+        failure = failure.__cause__ or failure.__context__
+        if failure is not None and id(failure) in seen:
+            failure = None
+    if failure is None:
         return None
-    cause = exc
+    cause = failure
     while cause.__cause__ is not None:
         cause = cause.__cause__
     reason = str(getattr(cause, "orig", None) or cause).strip().splitlines()
