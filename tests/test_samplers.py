@@ -74,3 +74,15 @@ def test_cmaes_restarts_at_the_incumbent_it_was_told(told):
         sampler.tell(sampler.ask(), 1.0, True)   # worse than 0.5, never better than the first
     distance = max(abs(sampler._cma.mean - sampler._to_unit(best)))
     assert (distance < 1e-12) if told else (distance > 0.3)
+
+
+def test_cmaes_takes_its_first_population_and_grows_it_at_each_restart():
+    sampler = WarmStartCmaEs(DISTRIBUTIONS, {"a": 2.0, "b": 0.0}, sigma0=0.05, seed=5,
+                             population=20, patience=2)
+    assert sampler._cma.population_size == 20
+    told = 0
+    while sampler.restarts == 0:
+        sampler.tell(sampler.ask(), 1.0, True)   # never better than the first: it stalls
+        told += 1
+    assert told % 20 == 0   # whole generations of the population given
+    assert sampler._cma.population_size == 40

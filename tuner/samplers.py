@@ -51,8 +51,9 @@ class SamplerKind:
         stopping is on by default only for these (TPE, measured, learns
         nothing from stopped trials and stalls).
     factory : callable
-        ``factory(distributions, seed, x0, sigma0) -> BaseSampler``;
-        ``x0`` is the warm start (parameter name -> value) or None.
+        ``factory(distributions, seed, x0, sigma0, population) -> BaseSampler``;
+        ``x0`` is the warm start (parameter name -> value) or None,
+        ``population`` CMA-ES's first population size or None.
     """
 
     name: str
@@ -60,7 +61,7 @@ class SamplerKind:
     penalized: bool
     multi_objective: bool
     learns_from_pruned: bool
-    factory: Callable[[dict, int | None, dict[str, Any] | None, float | None],
+    factory: Callable[[dict, int | None, dict[str, Any] | None, float | None, int | None],
                       optuna.samplers.BaseSampler]
     requires: str | None = None    # a module it needs beyond the core packages
 
@@ -96,15 +97,16 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
 
     def __init__(self, distributions: dict[str, optuna.distributions.BaseDistribution],
                  x0: dict[str, float] | None, sigma0: float, seed: int | None = None,
-                 patience: int = 15, population_growth: float = 2.0, max_population: int = 200):
+                 population: int | None = None, patience: int = 15,
+                 population_growth: float = 2.0, max_population: int = 200):
         self._names = [n for n, d in distributions.items()
                        if isinstance(d, optuna.distributions.FloatDistribution)]
         self._distributions = distributions
         self._sigma0 = sigma0
         self._patience = patience
         self._growth = population_growth
-        self._max_population = max_population
-        self._population: int | None = None  # cmaes' default, 4 + 3 ln(n), at first
+        self._max_population = max(max_population, population or 0)
+        self._population = population  # None: cmaes' default, 4 + 3 ln(n)
         self._rng = np.random.default_rng(seed)
         self._independent = optuna.samplers.RandomSampler(seed=seed)
         mean = (self._to_unit(x0) if x0 is not None and all(n in x0 for n in self._names)
@@ -206,11 +208,11 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         self.tell(trial.params, value, trial.user_attrs.get("feasible", state == TrialState.COMPLETE))
 
 
-def _cmaes(distributions, seed, x0, sigma0):
-    return WarmStartCmaEs(distributions, x0, sigma0, seed)
+def _cmaes(distributions, seed, x0, sigma0, population):
+    return WarmStartCmaEs(distributions, x0, sigma0, seed, population)
 
 
-def _gp(distributions, seed, x0, sigma0):
+def _gp(distributions, seed, x0, sigma0, population):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return optuna.samplers.GPSampler(seed=seed, warn_independent_sampling=False)
@@ -220,15 +222,15 @@ SAMPLERS: dict[str, SamplerKind] = {kind.name: kind for kind in (
     SamplerKind("cmaes", "CMA-ES, warm-started at the best stored or enqueued trial, "
                          "step sigma0 a fraction of each range, restarted at the best when it stalls", True, False, True, _cmaes),
     SamplerKind("tpe", "multivariate TPE with the constant liar", False, True, False,
-                lambda distributions, seed, x0, sigma0: optuna.samplers.TPESampler(
+                lambda distributions, seed, x0, sigma0, population: optuna.samplers.TPESampler(
                     seed=seed, multivariate=True, constant_liar=True)),
     SamplerKind("gp", "Gaussian-process Bayesian optimization, slow past ~1000 trials, "
                       "needs PyTorch (pip install '.[gp]')",
                 False, True, False, _gp, requires="torch"),
     SamplerKind("nsga2", "NSGA-II, for Pareto studies", False, True, False,
-                lambda distributions, seed, x0, sigma0: optuna.samplers.NSGAIISampler(seed=seed)),
+                lambda distributions, seed, x0, sigma0, population: optuna.samplers.NSGAIISampler(seed=seed)),
     SamplerKind("random", "uniform random search, a baseline", False, True, False,
-                lambda distributions, seed, x0, sigma0: optuna.samplers.RandomSampler(seed=seed)),
+                lambda distributions, seed, x0, sigma0, population: optuna.samplers.RandomSampler(seed=seed)),
 )}
 
 
@@ -239,7 +241,8 @@ def sampler_help() -> str:
 
 def make_sampler(name: str, distributions: dict[str, optuna.distributions.BaseDistribution],
                  seed: int | None = None, x0: dict[str, Any] | None = None,
-                 sigma0: float = 0.04) -> optuna.samplers.BaseSampler:
+                 sigma0: float = 0.04, population: int | None = None
+                 ) -> optuna.samplers.BaseSampler:
     """The sampler called ``name`` (see :data:`SAMPLERS`) for a search over
     ``distributions``, warm-started at ``x0`` where it takes a start."""
-    return SAMPLERS[name].factory(distributions, seed, x0, sigma0)
+    return SAMPLERS[name].factory(distributions, seed, x0, sigma0, population)

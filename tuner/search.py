@@ -328,7 +328,7 @@ def study_sampler(study: optuna.Study, loaded: LoadedStudy, seed: int | None = N
     settings = loaded.study
     sampler = make_sampler(settings.sampler_name, loaded.structure.distributions(loaded.space),
                            settings.seed if seed is None else seed, warm_start(study, loaded),
-                           settings.sigma0_value)
+                           settings.sigma0_value, settings.population)
     best = best_trial(study)
     if isinstance(sampler, WarmStartCmaEs) and best is not None and len(best.values) == 1:
         sampler.incumbent(best.params, best.values[0])

@@ -59,6 +59,8 @@ class Study(BaseModel):
     space: dict[str, Any] = Field(default_factory=dict)
     sampler: str | None = None                    # default: cmaes, or nsga2 for several objectives
     sigma0: float | None = Field(default=None, gt=0, le=1)   # cmaes step, fraction of each range
+    population: int | None = Field(default=None, ge=4, le=1000)   # cmaes' first population
+                                                  # (default: 4 + 3 ln(parameters))
     early_stopping: bool | None = None            # stop trials that cannot beat the incumbent
                                                   # (default: on for cmaes)
     seed: int | None = None
@@ -120,9 +122,10 @@ class Study(BaseModel):
             allowed = ", ".join(k.name for k in SAMPLERS.values() if k.multi_objective)
             raise ValueError(f"sampler {self.sampler_name} is single-objective; use one of "
                              f"{allowed} for several objectives")
-        if self.sigma0 is not None and self.sampler_name != "cmaes":
-            raise ValueError(f"'sigma0' is CMA-ES's step; sampler {self.sampler_name} takes none "
-                             "(remove it or set sampler = \"cmaes\")")
+        for key in ("sigma0", "population"):
+            if getattr(self, key) is not None and self.sampler_name != "cmaes":
+                raise ValueError(f"'{key}' is CMA-ES's; sampler {self.sampler_name} takes none "
+                                 "(remove it or set sampler = \"cmaes\")")
         return self
 
     # --- derived settings -------------------------------------------------------
