@@ -86,3 +86,27 @@ def test_cmaes_takes_its_first_population_and_grows_it_at_each_restart():
         told += 1
     assert told % 20 == 0   # whole generations of the population given
     assert sampler._cma.population_size == 40
+
+
+def test_cmaes_restart_from_the_start_is_a_new_run_that_stops_above_its_own_best():
+    start = {"a": 2.0, "b": 0.0}
+    sampler = WarmStartCmaEs(DISTRIBUTIONS, start, sigma0=0.05, seed=6, restart="start",
+                             patience=2)
+    assert sampler.threshold is None          # nothing told yet: the study's incumbent
+    sampler.tell(start, 3.0, True)            # the enqueued start
+    sampler.tell({"a": 50.0, "b": 0.9}, 0.5, True)   # a better design found in this run
+    assert sampler.threshold == 0.5
+    first_population = sampler._cma.population_size
+    while sampler.restarts == 0:
+        sampler.tell(sampler.ask(), 1.0 + 1e-3 * sampler._rng.random(), True)
+    # A new run from the start: its mean is x0 again and it stops above the start's
+    # value, not above the best of all, which the sampler still knows.
+    assert max(abs(sampler._cma.mean - sampler._to_unit(start))) < 1e-12
+    assert sampler.threshold == 3.0
+    assert sampler._best[0] == 0.5
+    assert sampler._cma.population_size == first_population   # no IPOP growth
+
+
+def test_an_unknown_restart_is_refused():
+    with pytest.raises(ValueError, match="unknown restart 'nowhere'"):
+        WarmStartCmaEs(DISTRIBUTIONS, None, sigma0=0.05, restart="nowhere")

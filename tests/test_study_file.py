@@ -38,6 +38,8 @@ BAD = {
     "sigma0_without_cmaes": ({"sigma0": "0.1"}, "'sigma0' is CMA-ES's"),
     "population_without_cmaes": ({"sampler": '"tpe"', "population": "48"}, "'population' is CMA-ES's"),
     "population_too_small": ({"sampler": '"cmaes"', "population": "2"}, "field 'population'"),
+    "restart_unknown": ({"sampler": '"cmaes"', "restart": '"middle"'}, "field 'restart'"),
+    "restart_without_cmaes": ({"sampler": '"tpe"', "restart": '"start"'}, "'restart' is CMA-ES's"),
     "sigma0_too_big": ({"sampler": '"cmaes"', "sigma0": "2.0"}, "field 'sigma0'"),
     "section_without_identity": ({"structure": '"pid+lowpass"', "space": "lowpass_ratio = [2.0, 9.0]"},
                                  "field 'space.lowpass_ratio': 'lowpass_ratio' must hold 1"),

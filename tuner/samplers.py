@@ -28,7 +28,7 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-__all__ = ["SamplerKind", "SAMPLERS", "make_sampler", "sampler_help"]
+__all__ = ["RESTARTS", "SamplerKind", "SAMPLERS", "make_sampler", "sampler_help"]
 
 
 @dataclass(frozen=True)
@@ -51,9 +51,9 @@ class SamplerKind:
         stopping is on by default only for these (TPE, measured, learns
         nothing from stopped trials and stalls).
     factory : callable
-        ``factory(distributions, seed, x0, sigma0, population) -> BaseSampler``;
-        ``x0`` is the warm start (parameter name -> value) or None,
-        ``population`` CMA-ES's first population size or None.
+        ``factory(distributions, seed, x0, sigma0, population, restart) -> BaseSampler``;
+        ``x0`` is the warm start (parameter name -> value) or None;
+        ``sigma0``, ``population`` and ``restart`` are CMA-ES's settings.
     """
 
     name: str
@@ -61,7 +61,7 @@ class SamplerKind:
     penalized: bool
     multi_objective: bool
     learns_from_pruned: bool
-    factory: Callable[[dict, int | None, dict[str, Any] | None, float | None, int | None],
+    factory: Callable[[dict, int | None, dict[str, Any] | None, float | None, int | None, str],
                       optuna.samplers.BaseSampler]
     requires: str | None = None    # a module it needs beyond the core packages
 
@@ -72,20 +72,33 @@ class SamplerKind:
         return self.requires
 
 
+#: Where a stalled CMA-ES restarts (:class:`WarmStartCmaEs`).
+RESTARTS = ("best", "start")
+
+
 class WarmStartCmaEs(optuna.samplers.BaseSampler):
-    """CMA-ES (the ``cmaes`` package) from a warm start, restarted at the best.
+    """CMA-ES (the ``cmaes`` package) from a warm start, with restarts.
 
     Each parameter is searched on [0, 1] over its range (log ranges on a log
     scale). The search starts at ``x0`` (the best stored trial or the
-    enqueued controller) with step ``sigma0``. A trial stopped early counts
+    enqueued controller) with step ``sigma0`` and ``population`` samples a
+    generation (default cmaes' 4 + 3 ln n). A trial stopped early counts
     with its lower bound (above the incumbent, so it ranks as it should).
     When a generation's spread has collapsed or ``patience`` generations
-    pass without a better value, CMA-ES restarts at the best point seen,
-    with ``sigma0`` again and its population times ``population_growth``
-    (IPOP): the best designs sit on the feasible set's boundary, where
-    CMA-ES converges to a point of it and stalls (measured on ``c2_best``:
-    converged after 3 of 10 minutes, the rest wasted; restarts with the same
-    population came back to the same point).
+    pass without a better value in the current run, CMA-ES restarts:
+
+    * ``restart="best"``: at the best point seen, with ``sigma0`` again and
+      its population times ``population_growth`` (IPOP). The best designs
+      sit on the feasible set's boundary, where CMA-ES converges to a point
+      and stalls; a wider population samples more around it (measured on
+      C1 from C2's best: 68.765 to 67.446 after three restarts).
+    * ``restart="start"``: a new, independent run from ``x0`` with a new
+      seed and the first population. Its trials are stopped early only
+      above the run's own best (:attr:`threshold`), so it ranks its trials
+      as the first run did; the study keeps the best of all runs. Measured
+      on ``c2_best`` (population 48): IPOP restarts at the best never
+      improved on a converged run, while runs from the start with other
+      seeds end in other basins (94.16, 94.18, 95.12).
 
     Why not Optuna's ``CmaEsSampler``: it re-reads, and with pruned trials
     deep-copies, every trial at every sample and stores its state in the
@@ -97,8 +110,11 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
 
     def __init__(self, distributions: dict[str, optuna.distributions.BaseDistribution],
                  x0: dict[str, float] | None, sigma0: float, seed: int | None = None,
-                 population: int | None = None, patience: int = 15,
+                 population: int | None = None, restart: str = "best", patience: int = 15,
                  population_growth: float = 2.0, max_population: int = 200):
+        if restart not in RESTARTS:
+            raise ValueError(f"unknown restart {restart!r} (use {', '.join(RESTARTS)})")
+        self._restart = restart
         self._names = [n for n, d in distributions.items()
                        if isinstance(d, optuna.distributions.FloatDistribution)]
         self._distributions = distributions
@@ -112,6 +128,9 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         mean = (self._to_unit(x0) if x0 is not None and all(n in x0 for n in self._names)
                 else np.full(len(self._names), 0.5))
         self._best: tuple[float, np.ndarray] = (math.inf, mean)
+        self._start_point = mean
+        self._start_value = math.inf     # the objective at x0, once told
+        self._run_best = math.inf        # the best feasible value of the current run
         self.restarts = 0
         self._start(mean)
 
@@ -145,15 +164,31 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         self._population = self._cma.population_size
         self._told: list[tuple[np.ndarray, float]] = []
         self._stalled = 0
-        self._generation_best = self._best[0]
+        self._generation_best = self._run_best
+
+    @property
+    def threshold(self) -> float | None:
+        """The value above which a trial of the current run may be stopped
+        early (its run's best), or None for the study's incumbent: a run
+        from the start ranks its trials by their values, not by bounds
+        above a better run's best."""
+        if self._restart == "start" and math.isfinite(self._run_best):
+            return self._run_best
+        return None
 
     def incumbent(self, params: dict[str, float], value: float) -> None:
         """Know ``params`` (a feasible stored trial of objective ``value``) as a
         point restarts may go to, without counting it in a generation: a
         sampler created at the best stored trial would otherwise restart at
         its own best sample, which may be worse."""
-        if all(n in params for n in self._names) and value < self._best[0]:
-            self._best = (value, self._to_unit(params))
+        if not all(n in params for n in self._names):
+            return
+        x = self._to_unit(params)
+        if np.array_equal(x, self._start_point):
+            self._start_value = min(self._start_value, value)
+        self._run_best = min(self._run_best, value)
+        if value < self._best[0]:
+            self._best = (value, x)
 
     # --- ask and tell, for a loop without Optuna trials ---
     def ask(self) -> dict[str, float]:
@@ -167,25 +202,38 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
             return
         # The point as it ran, so that enqueued trials count too.
         x = self._to_unit(params)
-        if value < self._best[0] and feasible:  # restarts go to the best feasible point
-            self._best = (value, x)
+        if feasible:
+            if value < self._best[0]:  # restarts go to the best feasible point
+                self._best = (value, x)
+            self._run_best = min(self._run_best, value)
+            if np.array_equal(x, self._start_point):
+                self._start_value = min(self._start_value, value)
         self._told.append((x, value))
         if len(self._told) < self._cma.population_size:
             return
         self._cma.tell(self._told)
         self._told = []
-        improved = self._best[0] < self._generation_best - 1e-9 * abs(self._generation_best)
+        improved = self._run_best < self._generation_best - 1e-9 * abs(self._generation_best)
         self._stalled = 0 if improved else self._stalled + 1
-        self._generation_best = self._best[0]
-        if self._cma.should_stop() or self._stalled >= self._patience:
-            # IPOP: each restart samples more widely around the best.
-            self.restarts += 1
-            self._population = min(int(self._population * self._growth), self._max_population)
-            logging.getLogger("tuner.run").info(
-                "cmaes: restart %d at the best point (value %.4f) after %d generations "
-                "without improvement, population %d", self.restarts, self._best[0],
-                self._stalled, self._population)
-            self._start(self._best[1])
+        self._generation_best = self._run_best
+        if not (self._cma.should_stop() or self._stalled >= self._patience):
+            return
+        self.restarts += 1
+        log = logging.getLogger("tuner.run")
+        if self._restart == "start":
+            log.info("cmaes: restart %d from the start, a new run (population %d), after %d "
+                     "generations without improvement; best of this run %.4f, of all %.4f",
+                     self.restarts, self._population, self._stalled, self._run_best, self._best[0])
+            self._run_best = self._start_value
+            self._start(self._start_point)
+            return
+        # IPOP: each restart samples more widely around the best.
+        self._population = min(int(self._population * self._growth), self._max_population)
+        log.info("cmaes: restart %d at the best point (value %.4f) after %d generations "
+                 "without improvement, population %d", self.restarts, self._best[0],
+                 self._stalled, self._population)
+        self._run_best = self._best[0]
+        self._start(self._best[1])
 
     # --- Optuna's sampler interface ---
     def infer_relative_search_space(self, study, trial):
@@ -208,11 +256,11 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         self.tell(trial.params, value, trial.user_attrs.get("feasible", state == TrialState.COMPLETE))
 
 
-def _cmaes(distributions, seed, x0, sigma0, population):
-    return WarmStartCmaEs(distributions, x0, sigma0, seed, population)
+def _cmaes(distributions, seed, x0, sigma0, population, restart):
+    return WarmStartCmaEs(distributions, x0, sigma0, seed, population, restart)
 
 
-def _gp(distributions, seed, x0, sigma0, population):
+def _gp(distributions, seed, x0, sigma0, population, restart):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return optuna.samplers.GPSampler(seed=seed, warn_independent_sampling=False)
@@ -222,15 +270,15 @@ SAMPLERS: dict[str, SamplerKind] = {kind.name: kind for kind in (
     SamplerKind("cmaes", "CMA-ES, warm-started at the best stored or enqueued trial, "
                          "step sigma0 a fraction of each range, restarted at the best when it stalls", True, False, True, _cmaes),
     SamplerKind("tpe", "multivariate TPE with the constant liar", False, True, False,
-                lambda distributions, seed, x0, sigma0, population: optuna.samplers.TPESampler(
+                lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.TPESampler(
                     seed=seed, multivariate=True, constant_liar=True)),
     SamplerKind("gp", "Gaussian-process Bayesian optimization, slow past ~1000 trials, "
                       "needs PyTorch (pip install '.[gp]')",
                 False, True, False, _gp, requires="torch"),
     SamplerKind("nsga2", "NSGA-II, for Pareto studies", False, True, False,
-                lambda distributions, seed, x0, sigma0, population: optuna.samplers.NSGAIISampler(seed=seed)),
+                lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.NSGAIISampler(seed=seed)),
     SamplerKind("random", "uniform random search, a baseline", False, True, False,
-                lambda distributions, seed, x0, sigma0, population: optuna.samplers.RandomSampler(seed=seed)),
+                lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.RandomSampler(seed=seed)),
 )}
 
 
@@ -241,8 +289,8 @@ def sampler_help() -> str:
 
 def make_sampler(name: str, distributions: dict[str, optuna.distributions.BaseDistribution],
                  seed: int | None = None, x0: dict[str, Any] | None = None,
-                 sigma0: float = 0.04, population: int | None = None
+                 sigma0: float = 0.04, population: int | None = None, restart: str = "best"
                  ) -> optuna.samplers.BaseSampler:
     """The sampler called ``name`` (see :data:`SAMPLERS`) for a search over
     ``distributions``, warm-started at ``x0`` where it takes a start."""
-    return SAMPLERS[name].factory(distributions, seed, x0, sigma0, population)
+    return SAMPLERS[name].factory(distributions, seed, x0, sigma0, population, restart)

@@ -151,6 +151,8 @@ class Objective:
         self.early_stopping = (loaded.study.early_stopping_on and len(self.names) == 1
                                and self.names[0] in OBJECTIVE_SETS)
         self.incumbent: float | None = None
+        #: A higher value to stop above instead (a CMA-ES run's own best), or None.
+        self.threshold: float | None = None
         self.first: tuple[str, ...] = ()  # the incumbent's worst models, run first
         if study is not None:
             best = best_trial(study)
@@ -188,8 +190,11 @@ class Objective:
             # the reference PID's 104.82 after 4 of 23 runs).
             first = self.first[:max(self.evaluator.n_jobs, 4)]
             cost = PENALTY if self.penalize else None
+            # Above the incumbent nothing can be the new best; above a higher
+            # threshold the same holds, and fewer trials stop.
+            limit = self.incumbent if self.threshold is None else max(self.incumbent, self.threshold)
             result = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
-                                                        self.incumbent, first, cost)
+                                                        limit, first, cost)
         else:
             result = self.evaluator.evaluate_role(controller, self.role)
         if isinstance(result, Stopped):
@@ -294,6 +299,7 @@ def optimize_in_memory(study: optuna.Study, objective: Objective, sampler: WarmS
             if deadline is not None and time.monotonic() >= deadline:
                 break
             params = sampler.ask()
+            objective.threshold = sampler.threshold
             stored = add_finished(study, objective.finished_trial(params), sampler, number)
             done += 1
             number += 1
@@ -328,7 +334,7 @@ def study_sampler(study: optuna.Study, loaded: LoadedStudy, seed: int | None = N
     settings = loaded.study
     sampler = make_sampler(settings.sampler_name, loaded.structure.distributions(loaded.space),
                            settings.seed if seed is None else seed, warm_start(study, loaded),
-                           settings.sigma0_value, settings.population)
+                           settings.sigma0_value, settings.population, settings.restart_value)
     best = best_trial(study)
     if isinstance(sampler, WarmStartCmaEs) and best is not None and len(best.values) == 1:
         sampler.incumbent(best.params, best.values[0])

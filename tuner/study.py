@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, V
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerFileError, load
 from tuner.errors import InputError
-from tuner.samplers import SAMPLERS, sampler_help
+from tuner.samplers import RESTARTS, SAMPLERS, sampler_help
 from tuner.spaces import SpaceError, Structure, get_structure
 from tuner.storage import TunerStorage, open_storage, resolve_sqlite_url, storage_problem
 
@@ -61,6 +61,8 @@ class Study(BaseModel):
     sigma0: float | None = Field(default=None, gt=0, le=1)   # cmaes step, fraction of each range
     population: int | None = Field(default=None, ge=4, le=1000)   # cmaes' first population
                                                   # (default: 4 + 3 ln(parameters))
+    restart: Literal[RESTARTS] | None = None      # where a stalled cmaes restarts
+                                                  # (default: best; see tuner.samplers)
     early_stopping: bool | None = None            # stop trials that cannot beat the incumbent
                                                   # (default: on for cmaes)
     seed: int | None = None
@@ -122,7 +124,7 @@ class Study(BaseModel):
             allowed = ", ".join(k.name for k in SAMPLERS.values() if k.multi_objective)
             raise ValueError(f"sampler {self.sampler_name} is single-objective; use one of "
                              f"{allowed} for several objectives")
-        for key in ("sigma0", "population"):
+        for key in ("sigma0", "population", "restart"):
             if getattr(self, key) is not None and self.sampler_name != "cmaes":
                 raise ValueError(f"'{key}' is CMA-ES's; sampler {self.sampler_name} takes none "
                                  "(remove it or set sampler = \"cmaes\")")
@@ -147,6 +149,10 @@ class Study(BaseModel):
     @property
     def sigma0_value(self) -> float:
         return DEFAULT_SIGMA0 if self.sigma0 is None else self.sigma0
+
+    @property
+    def restart_value(self) -> str:
+        return self.restart or "best"
 
     @property
     def roles(self) -> tuple[str, ...]:
