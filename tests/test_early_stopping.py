@@ -79,3 +79,21 @@ def test_lower_bound_grows_to_the_value(evaluator):
     assert bounds[0] == 0.0
     assert all(a <= b for a, b in zip(bounds, bounds[1:]))
     assert bounds[-1] == pytest.approx(full.V_C2, rel=1e-12)
+
+
+def test_a_threshold_above_the_incumbent_stops_fewer_trials_and_changes_no_value(evaluator):
+    # What a CMA-ES run from the start does: it stops trials only above its own best.
+    from tuner.search import Objective
+    from tuner.study import load_study_file
+
+    loaded = load_study_file(ROOT / "studies" / "c2_best.toml")
+    objective = Objective(loaded, "C2", evaluator)
+    start = loaded.structure.params_of(load(ROOT / "studies" / "reference_pid.json"), loaded.space)
+    full = objective.values(loaded.structure.controller(start, loaded.space))[0][0]
+    objective.incumbent = full - 3.0          # a better run's best: the start cannot beat it
+    assert objective.result(start)[2] is not None
+    objective.threshold = full + 1.0          # this run's best: the start can
+    values, attrs, stopped = objective.result(start)
+    assert stopped is None and values[0] == full
+    objective.threshold = full - 5.0          # never below the incumbent
+    assert objective.result(start)[2].lower_bound > full - 3.0

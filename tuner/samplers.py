@@ -8,7 +8,9 @@ file's allowed names, the CLI help and the error messages derive from
 Why these defaults (measured on the shipped studies, see README *Search
 progress*): CMA-ES started at the reference PID, embedded in the structure,
 with a small step and restarts at the best finds the designs next to it
-fastest; TPE is kept for structures that do not contain the PID, GP for
+fastest (on the PID); on the 15 parameters of ``c2_best`` a population four
+times cmaes' default and restarts from the start as new runs end lower
+(a study file sets ``sigma0``, ``population`` and ``restart``); TPE is kept for structures that do not contain the PID, GP for
 short studies (its cost per trial grows with the trials), NSGA-II for
 Pareto studies.
 """
@@ -96,9 +98,9 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
       seed and the first population. Its trials are stopped early only
       above the run's own best (:attr:`threshold`), so it ranks its trials
       as the first run did; the study keeps the best of all runs. Measured
-      on ``c2_best`` (population 48): IPOP restarts at the best never
-      improved on a converged run, while runs from the start with other
-      seeds end in other basins (94.16, 94.18, 95.12).
+      on ``c2_best`` (population 48): IPOP restarts at the best seldom
+      improved a converged run, while runs from the start with other seeds
+      end in other basins (94.15, 94.18, 95.12; README *Search progress*).
 
     Why not Optuna's ``CmaEsSampler``: it re-reads, and with pruned trials
     deep-copies, every trial at every sample and stores its state in the
@@ -268,7 +270,8 @@ def _gp(distributions, seed, x0, sigma0, population, restart):
 
 SAMPLERS: dict[str, SamplerKind] = {kind.name: kind for kind in (
     SamplerKind("cmaes", "CMA-ES, warm-started at the best stored or enqueued trial, "
-                         "step sigma0 a fraction of each range, restarted at the best when it stalls", True, False, True, _cmaes),
+                         "step sigma0 a fraction of each range, restarted when it stalls (restart: "
+                         "at the best or from the start)", True, False, True, _cmaes),
     SamplerKind("tpe", "multivariate TPE with the constant liar", False, True, False,
                 lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.TPESampler(
                     seed=seed, multivariate=True, constant_liar=True)),
