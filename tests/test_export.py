@@ -251,3 +251,31 @@ def test_summary_single(multi, storage):
     assert "V1 = 5.000" in text and "V_C2 = 11.000" in text
     assert re.search(r"pareto\s+4 feasible designs not dominated", text)
     assert "total V" not in text
+
+
+def test_counts_and_filtered_reads_in_the_database_equal_those_of_the_loaded_trials(storage_url):
+    from optuna.trial import TrialState, create_trial
+
+    from tuner.storage import open_storage, trial_counts, trials_in_states
+
+    study = optuna.create_study(study_name="counted", storage=open_storage(storage_url, 10, 20))
+    made = [create_trial(value=1.0 + i, params={"Kp": 10.0}, user_attrs={"feasible": True},
+                         distributions={"Kp": PID_DISTRIBUTIONS["Kp"]}) for i in range(3)]
+    made += [create_trial(state=TrialState.PRUNED, user_attrs={"stopped": reason})
+             for reason in ("diverged: M1[1] (after 4 of 23 runs)", "stopped after 4 of 23 runs",
+                            "diverged: Mnom", "stopped after 20 of 23 runs: diverged later")]
+    made += [create_trial(state=TrialState.FAIL)]
+    for trial in made:
+        study.add_trial(trial)
+    study.enqueue_trial({"Kp": 20.0})
+    other = optuna.create_study(study_name="other", storage=study._storage)
+    other.add_trial(create_trial(state=TrialState.PRUNED, user_attrs={"stopped": "diverged: M2"}))
+
+    loaded = study.get_trials(deepcopy=False)
+    counts, diverged = trial_counts(study)
+    assert counts == {state: sum(t.state == state for t in loaded) for state in TrialState}
+    assert counts[TrialState.PRUNED] == 4 and counts[TrialState.WAITING] == 1
+    assert diverged == 2   # by the reason's start, in this study only
+    complete = trials_in_states(study, (TrialState.COMPLETE,))
+    assert [t.values for t in complete] == [[1.0], [2.0], [3.0]]
+    assert [t.number for t in trials_in_states(study, (TrialState.PRUNED, TrialState.FAIL))] == [3, 4, 5, 6, 7]

@@ -30,7 +30,7 @@ import pandas as pd
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerError, from_dict, save
 from tuner.errors import InputError
-from tuner.storage import sqlite_path
+from tuner.storage import sqlite_path, trial_counts, trials_in_states
 from tuner.study import study_names
 
 ROLES = ("C1", "C2")
@@ -133,7 +133,7 @@ def study_role(study: optuna.Study) -> str | None:
 
 
 def _complete_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
-    return study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    return trials_in_states(study, (optuna.trial.TrialState.COMPLETE,))
 
 
 def _is_feasible(trial: optuna.trial.FrozenTrial) -> bool:
@@ -505,16 +505,15 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
     out = Path(results_dir) if results_dir is not None else None
     for role, study in studies.items():
         definition = _definition(study)
-        trials = study.get_trials(deepcopy=False)
-        count = {state: sum(t.state == state for t in trials) for _, state in _STATES}
+        # Counted in the database: a study of 60,000 trials took a minute to load.
+        count, diverged = trial_counts(study)
         complete = count[optuna.trial.TrialState.COMPLETE]
         n_feasible = sum(_is_feasible(t) for t in _complete_trials(study))
         parts = [f"{complete:,} evaluated in full ({n_feasible:,} feasible"
                  + (f", {100 * n_feasible / complete:.0f} %)" if complete else ")")]
-        pruned = [t for t in trials if t.state == optuna.trial.TrialState.PRUNED]
-        diverged = sum(map(is_diverged, pruned))
-        if len(pruned) - diverged:
-            parts.append(f"{len(pruned) - diverged:,} stopped early")
+        pruned = count[optuna.trial.TrialState.PRUNED]
+        if pruned - diverged:
+            parts.append(f"{pruned - diverged:,} stopped early")
         if diverged:
             parts.append(f"{diverged:,} diverged (no V)")
         for label, state in (("failed", optuna.trial.TrialState.FAIL),
@@ -526,7 +525,7 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         lines += ["", f"{role} study {study.study_name}: structure "
                   f"{definition.get('structure', '?')}, objective{'s' if len(objectives) > 1 else ''} "
                   f"{', '.join(objectives)}",
-                  f"  {'trials':<11}{plural(len(trials), 'trial')}: {', '.join(parts)}"]
+                  f"  {'trials':<11}{plural(sum(count.values()), 'trial')}: {', '.join(parts)}"]
         last = _last_run(study)
         if last:
             lines.append(f"  {'last run':<11}{last}")

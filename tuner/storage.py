@@ -35,7 +35,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 __all__ = ["TrialLimitReached", "TunerStorage", "fail_orphaned_trials", "has_optuna_tables",
            "open_storage", "read_definitions", "resolve_sqlite_url", "sqlite_path",
-           "storage_backend", "storage_problem"]
+           "storage_backend", "storage_problem", "trial_counts", "trials_in_states"]
 
 _SQLITE_TIMEOUT_S = 60
 
@@ -95,6 +95,40 @@ def _can_create(folder: Path) -> bool:
 def storage_backend(storage: optuna.storages.BaseStorage) -> RDBStorage:
     """The RDB storage under a study's or trial's storage (Optuna wraps it in a cache)."""
     return getattr(storage, "_backend", storage)
+
+
+def trials_in_states(study: optuna.Study, states: tuple[TrialState, ...]) -> list[FrozenTrial]:
+    """The study's trials in ``states``, filtered in the database: through
+    Optuna's cache a first read loads every trial (measured: 12 s for the
+    130 complete of 18,500 trials on SQLite, 0.2 s filtered)."""
+    backend = storage_backend(study._storage)
+    if isinstance(backend, RDBStorage):
+        return backend.get_all_trials(study._study_id, deepcopy=False, states=states)
+    return study.get_trials(deepcopy=False, states=states)
+
+
+def trial_counts(study: optuna.Study) -> tuple[dict[TrialState, int], int]:
+    """The number of trials in each state, and how many of the PRUNED ones
+    diverged (user attribute ``stopped`` = "diverged..."), counted in the
+    database without loading the trials."""
+    backend = storage_backend(study._storage)
+    if not isinstance(backend, RDBStorage):
+        trials = study.get_trials(deepcopy=False)
+        diverged = sum(str(t.user_attrs.get("stopped", "")).startswith("diverged")
+                       for t in trials if t.state == TrialState.PRUNED)
+        return {state: sum(t.state == state for t in trials) for state in TrialState}, diverged
+    from optuna.storages._rdb import models
+
+    trials, attrs = models.TrialModel, models.TrialUserAttributeModel
+    with sqlalchemy.orm.Session(backend.engine) as session:
+        rows = dict(session.query(trials.state, sqlalchemy.func.count())
+                    .filter(trials.study_id == study._study_id).group_by(trials.state))
+        diverged = (session.query(sqlalchemy.func.count()).select_from(attrs)
+                    .join(trials, trials.trial_id == attrs.trial_id)
+                    .filter(trials.study_id == study._study_id, trials.state == TrialState.PRUNED,
+                            attrs.key == "stopped", attrs.value_json.like('"diverged%'))
+                    .scalar())
+    return {state: rows.get(state, 0) for state in TrialState}, int(diverged)
 
 
 class TrialLimitReached(Exception):
@@ -420,7 +454,7 @@ def fail_orphaned_trials(study: optuna.Study, storage: RDBStorage, grace_period_
                        beats.trial_id.is_(None))}
     failed = []
     callback = storage.get_heartbeat_stale_trial_callback()
-    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+    for trial in trials_in_states(study, (TrialState.RUNNING,)):
         if trial._trial_id in ids and trial.datetime_start and trial.datetime_start < cutoff:
             if storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
                 failed.append(trial.number)
