@@ -97,3 +97,29 @@ def test_a_threshold_above_the_incumbent_stops_fewer_trials_and_changes_no_value
     assert stopped is None and values[0] == full
     objective.threshold = full - 5.0          # never below the incumbent
     assert objective.result(start)[2].lower_bound > full - 3.0
+
+
+def test_the_cmaes_loop_stops_a_run_from_the_start_above_that_run_s_best(evaluator, tmp_path):
+    import optuna
+
+    from tuner.samplers import WarmStartCmaEs
+    from tuner.search import Objective, add_finished, optimize_in_memory
+    from tuner.study import load_study_file
+
+    loaded = load_study_file(ROOT / "studies" / "c2_pid.toml")
+    distributions = loaded.structure.distributions(loaded.space)
+    start = loaded.structure.params_of(load(ROOT / "studies" / "reference_pid.json"), loaded.space)
+    study = optuna.create_study(storage=f"sqlite:///{tmp_path}/loop.db")
+    sampler = WarmStartCmaEs(distributions, start, 0.04, seed=2, population=4, restart="start",
+                             patience=1)
+    objective = Objective(loaded, "C2", evaluator)
+    add_finished(study, objective.finished_trial(start), sampler, 0)   # the enqueued start
+    seen = []
+    optimize_in_memory(study, objective, sampler, 40, None,
+                       callbacks=[lambda s, t: seen.append((objective.threshold, sampler.restarts))])
+    assert sampler.restarts >= 1
+    # Every trial ran with the threshold of its run, and after a restart that is
+    # not the study's best but the run's own (the start's value at first).
+    assert all(threshold is not None for threshold, _ in seen)
+    after = [threshold for threshold, restarts in seen if restarts >= 1]
+    assert after and max(after) > objective.incumbent
