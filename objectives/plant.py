@@ -84,6 +84,17 @@ def tool_position(x, p):
     return (P["l1"] * x[1] + P["l2"] * x[2] + P["l3"] * x[3]) / P["n"]
 
 
+def tool_acceleration(x, motor_torque, tool_torque, p, smooth_width: float | None = None):
+    """Tool acceleration a = (l1 ddqa1 + l2 ddqa2 + l3 ddqa3) / n [m/s^2] (BENCHMARK.md §9).
+
+    The tool position's linear map applied to the accelerations of
+    :func:`plant_rhs` at ``x`` with the inputs held: the right-hand
+    derivative of the tool velocity, known once the torque is.
+    """
+    accelerations = plant_rhs(x, motor_torque, tool_torque, p, smooth_width)[N_STATES // 2:]
+    return tool_position(accelerations, p)
+
+
 def rhs_function(smooth_width: float | None = None) -> ca.Function:
     """``f(x, motor_torque, tool_torque, p) -> dx/dt`` as a CasADi Function."""
     x = ca.SX.sym("x", N_STATES)
@@ -125,11 +136,19 @@ def _jacobians() -> ca.Function:
         p = ca.SX.sym("p", N_PARAMETERS)
         dx = plant_rhs(x, um, v, p)
         z = tool_position(x, p)
+        a = tool_acceleration(x, um, v, p)
         _JACOBIANS = ca.Function(
             "plant_jacobians", [x, p],
             [ca.jacobian(dx, x), ca.jacobian(dx, um), ca.jacobian(dx, v),
-             ca.jacobian(x[0], x), ca.jacobian(z, x)])
+             ca.jacobian(x[0], x), ca.jacobian(z, x),
+             ca.jacobian(a, x), ca.jacobian(a, um), ca.jacobian(a, v)])
     return _JACOBIANS
+
+
+def _linearization_point(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> np.ndarray:
+    x0 = np.zeros(N_STATES)
+    x0[0] = segment_deflection(params, k1)  # qm - qa1 inside the segment
+    return x0
 
 
 def linearize(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
@@ -142,10 +161,22 @@ def linearize(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
         B has both torque inputs as columns of J^-1; B and Bv are its first
         and last columns.
     """
-    x0 = np.zeros(N_STATES)
-    x0[0] = segment_deflection(params, k1)  # qm - qa1 inside the segment
-    A, B, Bv, C, E = (np.array(m, dtype=float) for m in _jacobians()(x0, params))
+    jacobians = _jacobians()(_linearization_point(params, k1), params)
+    A, B, Bv, C, E = (np.array(m, dtype=float) for m in jacobians[:5])
     return A, B, C, E, Bv
+
+
+def linearize_tool_acceleration(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
+    """The tool acceleration of the model linearized at ``k1`` (as :func:`linearize`).
+
+    Returns
+    -------
+    Ca, Da, Dav : numpy arrays
+        ``a = Ca x + Da (u + w) + Dav v``, from the same Jacobians.
+    """
+    jacobians = _jacobians()(_linearization_point(params, k1), params)
+    Ca, Da, Dav = (np.array(m, dtype=float) for m in jacobians[5:])
+    return Ca, Da, Dav
 
 
 def resonance_frequencies_hz(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> np.ndarray:

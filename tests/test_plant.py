@@ -8,7 +8,8 @@ import pytest
 
 from objectives import benchmark as bm
 from objectives.models import NOMINAL, all_models
-from objectives.plant import gear_torque, linearize, resonance_frequencies_hz
+from objectives.plant import (N_STATES, gear_torque, linearize, linearize_tool_acceleration,
+                              resonance_frequencies_hz, rhs_function, tool_acceleration)
 
 P = bm.NOMINAL_PARAMETERS
 KL, KH, KPOS = P["k1_low"], P["k1_high"], P["k1_pos"]
@@ -89,3 +90,45 @@ def test_linearization_matches_equation_13(model, slope):
 @pytest.mark.parametrize("slope, expected", [("high", [12.39, 19.10, 54.28]), ("low", [8.76, 14.41, 41.19])])
 def test_resonance_frequencies(slope, expected):
     assert resonance_frequencies_hz(NOMINAL.parameter_vector, slope) == pytest.approx(expected, abs=0.006)
+
+
+@pytest.mark.parametrize("model", [NOMINAL, all_models()[-1]], ids=lambda m: m.name)
+def test_tool_acceleration_is_the_derivative_of_the_tool_velocity(model):
+    """a (BENCHMARK.md §9) against a central difference of the tool velocity
+    (l1 dqa1 + l2 dqa2 + l3 dqa3)/n along an adaptive solution, inputs held."""
+    import scipy.integrate
+
+    p = model.parameter_vector
+    f = rhs_function()
+    x_sym = ca.SX.sym("x", N_STATES)
+    um, v = 3.0, -1.5
+    a_of = ca.Function("a", [x_sym], [tool_acceleration(x_sym, um, v, p)])
+    rng = np.random.default_rng(9)
+    x0 = 1e-3 * rng.standard_normal(N_STATES)
+    x0[0] = x0[1] + 1.5 * p[bm.PARAMETER_NAMES.index("k1_pos")]   # the gear's outer segment
+    solution = scipy.integrate.solve_ivp(lambda t, x: np.asarray(f(x, um, v, p)).ravel(),
+                                         (0.0, bm.SAMPLE_TIME), x0, method="DOP853",
+                                         rtol=1e-12, atol=1e-14, dense_output=True)
+    P_ = dict(zip(bm.PARAMETER_NAMES, p))
+
+    def tool_velocity(t):
+        x = solution.sol(t)
+        return (P_["l1"] * x[5] + P_["l2"] * x[6] + P_["l3"] * x[7]) / P_["n"]
+
+    for t in (0.1 * bm.SAMPLE_TIME, 0.5 * bm.SAMPLE_TIME):
+        h = 1e-7
+        difference = (tool_velocity(t + h) - tool_velocity(t - h)) / (2 * h)
+        assert float(a_of(solution.sol(t))) == pytest.approx(difference, rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.parametrize("slope", ["low", "mid", "high"])
+def test_linearized_tool_acceleration_is_built_from_the_linearized_plant(slope):
+    # a = E_v dx/dt, with E_v the tool position's map on the accelerations.
+    p = NOMINAL.parameter_vector
+    A, B, _, E, Bv = linearize(p, slope)
+    Ca, Da, Dav = linearize_tool_acceleration(p, slope)
+    on_accelerations = np.concatenate([np.zeros(4), E[0, :4]])   # l_i/n on ddqa_i
+    assert np.allclose(Ca, on_accelerations @ A, rtol=1e-12, atol=1e-12)
+    assert np.allclose(Da, on_accelerations @ B, rtol=1e-12, atol=1e-15)
+    assert np.allclose(Dav, on_accelerations @ Bv, rtol=1e-12, atol=1e-15)
+    assert abs(Dav.item()) > 0 and abs(Da.item()) == 0   # the tool torque acts on the arm at once
