@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import importlib.resources
 import logging
 import os
 import shutil
@@ -318,85 +319,10 @@ def exact_step_function(order: int) -> ca.Function:
 
 # --- Compiled rollout ----------------------------------------------------------
 
-_WORK = r"""
-static int {prefix}_alloc(const double*** arg, double*** res, casadi_int** iw, double** w) {
-  casadi_int sz_arg = 4, sz_res = 2, sz_iw = 1, sz_w = 1, a, r, i, x;
-  int (*work[])(casadi_int*, casadi_int*, casadi_int*, casadi_int*) = {{works}};
-  for (unsigned j = 0; j < sizeof work / sizeof work[0]; ++j) {
-    work[j](&a, &r, &i, &x);
-    if (a > sz_arg) sz_arg = a;
-    if (r > sz_res) sz_res = r;
-    if (i > sz_iw) sz_iw = i;
-    if (x > sz_w) sz_w = x;
-  }
-  *arg = malloc(sizeof(double*) * sz_arg);
-  *res = malloc(sizeof(double*) * sz_res);
-  *iw = malloc(sizeof(casadi_int) * sz_iw);
-  *w = malloc(sizeof(double) * sz_w);
-  return !(*arg && *res && *iw && *w);
-}
-"""
-
-_DRIVER_RK4 = r"""
-/* Rollout over n samples: inputs is n x 3 (w, v, noise), row-major. */
-int {step}_rollout(const double* params, const double* table, const double* inputs, long n,
-                   double* z, double* u, long* n_fallback) {
-  const double** arg; double** res; casadi_int* iw; double* w;
-  double state[{nstate}], next[{nstate}], out[2];
-  int status = {step}_alloc(&arg, &res, &iw, &w);
-  (void)table;
-  memset(state, 0, sizeof state);
-  for (long k = 0; k < n && !status; ++k) {
-    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
-    res[0] = next; res[1] = out;
-    if ({step}(arg, res, iw, w, 0)) { status = 1; break; }
-    memcpy(state, next, sizeof state);
-    z[k] = out[0]; u[k] = out[1];
-  }
-  *n_fallback = 0;
-  free(arg); free(res); free(iw); free(w);
-  return status;
-}
-"""
-
-# Follows exact_step_function: zoh with the start segment's block; if the end
-# segment differs, redo the sample with the RK4 step. No plant equations here.
-_DRIVER_EXACT = r"""
-int {exact}_rollout(const double* params, const double* table, const double* inputs, long n,
-                    double* z, double* u, long* n_fallback) {
-  const double** arg; double** res; casadi_int* iw; double* w;
-  double state[{nstate}], next[{nstate}], out[3], segment = 0;
-  long fallbacks = 0;
-  int status = {exact}_alloc(&arg, &res, &iw, &w);
-  memset(state, 0, sizeof state);
-  if (!status) {
-    arg[0] = state; arg[1] = params; res[0] = &segment;
-    status = {segment}(arg, res, iw, w, 0);
-  }
-  for (long k = 0; k < n && !status; ++k) {
-    if (!(segment >= 0 && segment < {nsegments})) { status = 2; break; }
-    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
-    arg[3] = table + {blocksize} * (long)segment;
-    res[0] = next; res[1] = out;
-    if ({zoh}(arg, res, iw, w, 0)) { status = 1; break; }
-    if (out[2] == segment) {
-      memcpy(state, next, sizeof state);
-    } else {  /* a kink was crossed: redo the sample by RK4 */
-      ++fallbacks;
-      arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
-      res[0] = next; res[1] = out;
-      if ({step}(arg, res, iw, w, 0)) { status = 1; break; }
-      memcpy(state, next, sizeof state);
-      arg[0] = state; arg[1] = params; res[0] = &segment;
-      if ({segment}(arg, res, iw, w, 0)) { status = 1; break; }
-    }
-    z[k] = out[0]; u[k] = out[1];
-  }
-  *n_fallback = fallbacks;
-  free(arg); free(res); free(iw); free(w);
-  return status;
-}
-"""
+def driver_source(name: str) -> str:
+    """The C template ``objectives/drivers/<name>``; its ``{key}`` placeholders
+    are filled by :func:`fill_template`."""
+    return importlib.resources.files("objectives").joinpath("drivers").joinpath(name).read_text()
 
 
 def cache_dir() -> Path:
@@ -435,7 +361,7 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
         works = ", ".join(f"{f.name()}_work" for f in functions)
         source = ("#include <stdlib.h>\n#include <string.h>\n"
                   + Path(tmp, f"{name}.c").read_text()
-                  + fill_template(_WORK, prefix=name, works=works) + driver)
+                  + fill_template(driver_source("alloc.c"), prefix=name, works=works) + driver)
         digest = hashlib.sha256((source + compiler + " ".join(_COMPILE_FLAGS)).encode()).hexdigest()
         target = cache_dir() / f"{name}_{digest[:16]}.so"
         checksum = target.with_suffix(".sha256")
@@ -510,13 +436,14 @@ def _compile_rollout(order: int, method: str) -> tuple[Path, str] | None:
     nstate = step.size1_in(0)
     if method == "rk4":
         name = step.name()
-        library = compile_library(name, [step], fill_template(_DRIVER_RK4, step=name, nstate=nstate))
+        driver = fill_template(driver_source("rollout_rk4.c"), step=name, nstate=nstate)
+        library = compile_library(name, [step], driver)
     else:
         zoh, segment = zoh_function(order), segment_function(order)
         name = f"tuner_loop_exact_n{order}"
-        driver = fill_template(_DRIVER_EXACT, exact=name, zoh=zoh.name(), step=step.name(),
-                       segment=segment.name(), nstate=nstate, nsegments=N_SEGMENTS,
-                       blocksize=_SEGMENT_SIZE)
+        driver = fill_template(driver_source("rollout_exact.c"), exact=name, zoh=zoh.name(),
+                               step=step.name(), segment=segment.name(), nstate=nstate,
+                               nsegments=N_SEGMENTS, blocksize=_SEGMENT_SIZE)
         library = compile_library(name, [zoh, step, segment], driver)
     return None if library is None else (library, f"{name}_rollout")
 
