@@ -81,14 +81,30 @@ class Response:
     torque: np.ndarray          # u_k after saturation [Nm]
 
 
-def controller_part(order: int):
-    """Symbols and expressions of one sample, all but the plant update.
+@dataclass(frozen=True)
+class LoopSymbols:
+    """Symbols and expressions of one sample of the loop, all but the plant update.
 
-    Returns the step's inputs ``state, inputs, params`` (with the layout of
-    :func:`loop_parameters`), the plant state ``x``, the held motor-side
-    torque ``u + w``, the tool torque ``v``, the plant parameters ``p``, the
-    rest of the next state ``[xc_next, line_next]`` and the outputs ``[z, u]``.
+    ``state``, ``inputs`` and ``params`` are a step Function's inputs (the
+    layout of :func:`loop_parameters`); ``x`` the plant state, ``motor_torque``
+    the held ``u + w`` and ``tool_torque`` ``v`` it is advanced with, ``p`` the
+    plant parameters; ``rest_next`` the rest of the next state
+    ``[xc_next, line_next]`` and ``outputs`` ``[z, u]``.
     """
+
+    state: ca.SX
+    inputs: ca.SX
+    params: ca.SX
+    x: ca.SX
+    motor_torque: ca.SX
+    tool_torque: ca.SX
+    p: ca.SX
+    rest_next: ca.SX
+    outputs: ca.SX
+
+
+def loop_symbols(order: int) -> LoopSymbols:
+    """The :class:`LoopSymbols` of the loop with a controller of ``order``."""
     x = ca.SX.sym("x", N_STATES)
     xc = ca.SX.sym("xc", order)
     line = ca.SX.sym("delay_line", DELAY_LINE)
@@ -110,8 +126,8 @@ def controller_part(order: int):
     state = ca.vertcat(x, xc, line)
     inputs = ca.vertcat(w, v, noise)
     params = ca.vertcat(p, ca.vec(Ac), Bc, ca.vec(Cc), Dc, tap, gain)
-    return (state, inputs, params, x, u + w, v, p, ca.vertcat(xc_next, line_next),
-            ca.vertcat(tool_position(x, p), u))
+    return LoopSymbols(state, inputs, params, x, u + w, v, p, ca.vertcat(xc_next, line_next),
+                       ca.vertcat(tool_position(x, p), u))
 
 
 def step_function(order: int, smooth_width: float | None = None) -> ca.Function:
@@ -121,13 +137,13 @@ def step_function(order: int, smooth_width: float | None = None) -> ca.Function:
     ``inputs = [w_k, v_k, n_k]`` and ``params`` = plant parameters, then
     ``vec(Ac), Bc, Cc, Dc``, the delay-tap selector (4) and the loop gain.
     """
-    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = controller_part(order)
-    f = rhs_function(smooth_width)
-    x_next = rk4_step(f, x, motor_torque, v, p, bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)
+    s = loop_symbols(order)
+    x_next = rk4_step(rhs_function(smooth_width), s.x, s.motor_torque, s.tool_torque, s.p,
+                      bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)
     return ca.Function(
         f"tuner_loop_step_n{order}",
-        [state, inputs, params],
-        [ca.vertcat(x_next, rest_next), outputs],
+        [s.state, s.inputs, s.params],
+        [ca.vertcat(x_next, s.rest_next), s.outputs],
         ["state", "inputs", "params"], ["next_state", "outputs"])
 
 
@@ -252,9 +268,10 @@ def discretization(model_parameters: np.ndarray) -> np.ndarray:
 
 def segment_function(order: int) -> ca.Function:
     """``segment(state, params) -> s``: the gear segment of the loop state."""
-    state, _, params, x, _, _, p, _, _ = controller_part(order)
-    return ca.Function(f"tuner_loop_segment_n{order}", [state, params],
-                       [gear_segment(x[0] - x[1], p[_K1_POS])], ["state", "params"], ["segment"])
+    s = loop_symbols(order)
+    return ca.Function(f"tuner_loop_segment_n{order}", [s.state, s.params],
+                       [gear_segment(s.x[0] - s.x[1], s.p[_K1_POS])], ["state", "params"],
+                       ["segment"])
 
 
 def zoh_function(order: int) -> ca.Function:
@@ -265,14 +282,14 @@ def zoh_function(order: int) -> ca.Function:
     the start of the sample, ``s_end`` the segment at its end. Exact when
     ``s_end`` is that segment (the deflection is smooth within a sample).
     """
-    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = controller_part(order)
+    s = loop_symbols(order)
     block = ca.SX.sym("block", _SEGMENT_SIZE)
     x_next = ca.mtimes(ca.reshape(block, N_STATES, _SEGMENT_COLUMNS),
-                       ca.vertcat(x, motor_torque, v, 1))
+                       ca.vertcat(s.x, s.motor_torque, s.tool_torque, 1))
     return ca.Function(
-        f"tuner_loop_zoh_n{order}", [state, inputs, params, block],
-        [ca.vertcat(x_next, rest_next),
-         ca.vertcat(outputs, gear_segment(x_next[0] - x_next[1], p[_K1_POS]))],
+        f"tuner_loop_zoh_n{order}", [s.state, s.inputs, s.params, block],
+        [ca.vertcat(x_next, s.rest_next),
+         ca.vertcat(s.outputs, gear_segment(x_next[0] - x_next[1], s.p[_K1_POS]))],
         ["state", "inputs", "params", "block"], ["next_state", "outputs"])
 
 
@@ -584,7 +601,7 @@ def simulate(model_parameters: np.ndarray, controller: Controller, gain: float =
     return Response(z, u)
 
 
-__all__ = ["DISCRETIZATION_SIZE", "METHODS", "N_SEGMENTS", "Response", "Rollout",
+__all__ = ["DISCRETIZATION_SIZE", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout",
            "benchmark_inputs", "cache_dir", "discretization", "exact_step_function",
-           "gear_segment", "loop_parameters", "plant_rhs", "rollout", "segment_function",
-           "simulate", "step_function", "zoh_function"]
+           "gear_segment", "loop_parameters", "loop_symbols", "plant_rhs", "rollout",
+           "segment_function", "simulate", "step_function", "zoh_function"]

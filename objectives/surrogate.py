@@ -272,12 +272,13 @@ def step_function(order: int) -> ca.Function:
     ``state, inputs, params`` as in :func:`objectives.loop.step_function`
     (built from the same pieces), which for a fixed ``gear_width`` it equals.
     """
-    state, inputs, params, x, motor_torque, v, p, rest_next, outputs = loop.controller_part(order)
+    s = loop.loop_symbols(order)
     width = ca.SX.sym("gear_width")
     rhs = lambda x_, um, v_, p_: plant_rhs(x_, um, v_, p_, width)  # noqa: E731
-    x_next = rk4_step(rhs, x, motor_torque, v, p, bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)
-    return ca.Function(f"tuner_surrogate_step_n{order}", [state, inputs, params, width],
-                       [ca.vertcat(x_next, rest_next), outputs],
+    x_next = rk4_step(rhs, s.x, s.motor_torque, s.tool_torque, s.p, bm.SAMPLE_TIME,
+                      bm.RK4_SUBSTEPS)
+    return ca.Function(f"tuner_surrogate_step_n{order}", [s.state, s.inputs, s.params, width],
+                       [ca.vertcat(x_next, s.rest_next), s.outputs],
                        ["state", "inputs", "params", "gear_width"], ["next_state", "outputs"])
 
 
