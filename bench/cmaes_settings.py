@@ -25,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+import optuna
 from optuna.trial import TrialState
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from objectives.evaluate import Evaluator  # noqa: E402
 from tuner.samplers import WarmStartCmaEs  # noqa: E402
-from tuner.search import DIVERGED_VALUE, Objective  # noqa: E402
+from tuner.search import Objective, add_finished  # noqa: E402
 from tuner.study import load_study_file  # noqa: E402
 
 
@@ -44,20 +45,15 @@ def one_run(loaded, evaluator: Evaluator, sigma0: float, population: int, seed: 
     x0 = loaded.structure.params_of(loaded.enqueued[0][1], loaded.space)
     objective = Objective(loaded, role, evaluator)
     sampler = WarmStartCmaEs(distributions, x0, sigma0, seed, population)
+    study = optuna.create_study()   # in memory: the run's trials, told as the tuner tells them
     started = time.monotonic()
     best, best_trial, restarts_then = math.inf, 0, 0
     for number in range(trials + 1):
         params = x0 if number == 0 else sampler.ask()
-        trial = objective.finished_trial(params)
-        if trial.state == TrialState.COMPLETE:
-            feasible = bool(trial.user_attrs.get("feasible"))
-            sampler.tell(trial.params, trial.values[0], feasible)
-            if feasible and trial.values[0] < best:
-                best, best_trial, restarts_then = trial.values[0], number, sampler.restarts
-        else:
-            bound = (trial.intermediate_values[max(trial.intermediate_values)]
-                     if trial.intermediate_values else DIVERGED_VALUE)
-            sampler.tell(trial.params, bound, False)
+        trial = add_finished(study, objective.finished_trial(params), sampler, number)
+        if (trial.state == TrialState.COMPLETE and trial.user_attrs.get("feasible")
+                and trial.values[0] < best):
+            best, best_trial, restarts_then = trial.values[0], number, sampler.restarts
     return {"best": best, "at_trial": best_trial, "restarts": sampler.restarts,
             "restarts_before_best": restarts_then, "seconds": time.monotonic() - started}
 
@@ -70,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--settings", nargs="+", default=["0.04:12", "0.04:48", "0.06:48"],
                         help="sigma0:population pairs")
     args = parser.parse_args(argv)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
     loaded = load_study_file(args.study)
     if not loaded.enqueued:
         parser.error(f"{args.study} enqueues no controller to start from")

@@ -336,12 +336,6 @@ def exact_step_function(order: int) -> ca.Function:
 
 # --- Compiled rollout ----------------------------------------------------------
 
-def driver_source(name: str) -> str:
-    """The C template ``objectives/drivers/<name>``; its ``{key}`` placeholders
-    are filled by :func:`fill_template`."""
-    return importlib.resources.files("objectives").joinpath("drivers").joinpath(name).read_text()
-
-
 def cache_dir() -> Path:
     """Where compiled rollouts live: ``$TUNER_CACHE_DIR`` or ``~/.cache/tuner``."""
     root = os.environ.get("TUNER_CACHE_DIR") or os.path.join(
@@ -349,7 +343,11 @@ def cache_dir() -> Path:
     return Path(root)
 
 
-def fill_template(template: str, **values) -> str:
+def fill_template(file: str, /, **values) -> str:
+    """The C template ``objectives/drivers/<file>`` (package data) with each
+    ``{key}`` placeholder replaced by ``values[key]`` (positional-only: a
+    template may have a placeholder called ``name``)."""
+    template = importlib.resources.files("objectives").joinpath("drivers").joinpath(file).read_text()
     for key, value in values.items():
         template = template.replace("{" + key + "}", str(value))
     return template
@@ -378,7 +376,7 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
         works = ", ".join(f"{f.name()}_work" for f in functions)
         source = ("#include <stdlib.h>\n#include <string.h>\n"
                   + Path(tmp, f"{name}.c").read_text()
-                  + fill_template(driver_source("alloc.c"), prefix=name, works=works) + driver)
+                  + fill_template("alloc.c", prefix=name, works=works) + driver)
         digest = hashlib.sha256((source + compiler + " ".join(_COMPILE_FLAGS)).encode()).hexdigest()
         target = cache_dir() / f"{name}_{digest[:16]}.so"
         checksum = target.with_suffix(".sha256")
@@ -453,12 +451,12 @@ def _compile_rollout(order: int, method: str) -> tuple[Path, str] | None:
     nstate = step.size1_in(0)
     if method == "rk4":
         name = step.name()
-        driver = fill_template(driver_source("rollout_rk4.c"), step=name, nstate=nstate)
+        driver = fill_template("rollout_rk4.c", step=name, nstate=nstate)
         library = compile_library(name, [step], driver)
     else:
         zoh, segment = zoh_function(order), segment_function(order)
         name = f"tuner_loop_exact_n{order}"
-        driver = fill_template(driver_source("rollout_exact.c"), exact=name, zoh=zoh.name(),
+        driver = fill_template("rollout_exact.c", exact=name, zoh=zoh.name(),
                                step=step.name(), segment=segment.name(), nstate=nstate,
                                nsegments=N_SEGMENTS, blocksize=_SEGMENT_SIZE)
         library = compile_library(name, [zoh, step, segment], driver)

@@ -326,7 +326,7 @@ class Engine:
         self.name = f"tuner_surrogate_n{order}"
         library = None
         if compiled:
-            driver = loop.fill_template(loop.driver_source("surrogate.c"), name=self.name,
+            driver = loop.fill_template("surrogate.c", name=self.name,
                                         step=self.step.name(), adjoint=self.adjoint_step.name(),
                                         ns=self.n_state, nr=self.n_real,
                                         zbound=repr(float(bm.Z_BOUND)))

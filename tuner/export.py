@@ -40,12 +40,6 @@ V_COLUMNS = ("V_nom", "V1", "V2", "V", "V_C2")
 #: Pareto criteria of a single-objective study, per role (all minimized).
 SINGLE_OBJECTIVE_CRITERIA = {"C2": ("V_nom", "V1", "V2")}
 
-_STATES = (("complete", optuna.trial.TrialState.COMPLETE),
-           ("failed", optuna.trial.TrialState.FAIL),
-           ("running", optuna.trial.TrialState.RUNNING),
-           ("pruned", optuna.trial.TrialState.PRUNED),
-           ("waiting", optuna.trial.TrialState.WAITING))
-
 
 class ExportError(InputError):
     """A study that cannot be read or exported; the message is one line."""

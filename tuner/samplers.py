@@ -9,10 +9,10 @@ Why these defaults (measured on the shipped studies, see README *Search
 progress*): CMA-ES started at the reference PID, embedded in the structure,
 with a small step and restarts at the best finds the designs next to it
 fastest (on the PID); on the 15 parameters of ``c2_best`` a population four
-times cmaes' default and restarts from the start as new runs end lower
-(a study file sets ``sigma0``, ``population`` and ``restart``); TPE is kept for structures that do not contain the PID, GP for
-short studies (its cost per trial grows with the trials), NSGA-II for
-Pareto studies.
+times cmaes' default and restarts from the start as new runs end lower (a
+study file sets ``sigma0``, ``population`` and ``restart``); TPE is kept for
+structures that do not contain the PID, GP for short studies (its cost per
+trial grows with the trials), NSGA-II for Pareto studies.
 """
 
 from __future__ import annotations
@@ -183,14 +183,17 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         point restarts may go to, without counting it in a generation: a
         sampler created at the best stored trial would otherwise restart at
         its own best sample, which may be worse."""
-        if not all(n in params for n in self._names):
-            return
-        x = self._to_unit(params)
-        if np.array_equal(x, self._start_point):
-            self._start_value = min(self._start_value, value)
-        self._run_best = min(self._run_best, value)
+        if all(n in params for n in self._names):
+            self._feasible(self._to_unit(params), value)
+
+    def _feasible(self, x: np.ndarray, value: float) -> None:
+        """Count a feasible point: the best (restarts at the best go there), the
+        run's best, and the start's value (a run from the start begins there)."""
         if value < self._best[0]:
             self._best = (value, x)
+        self._run_best = min(self._run_best, value)
+        if np.array_equal(x, self._start_point):
+            self._start_value = min(self._start_value, value)
 
     # --- ask and tell, for a loop without Optuna trials ---
     def ask(self) -> dict[str, float]:
@@ -205,11 +208,7 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         # The point as it ran, so that enqueued trials count too.
         x = self._to_unit(params)
         if feasible:
-            if value < self._best[0]:  # restarts go to the best feasible point
-                self._best = (value, x)
-            self._run_best = min(self._run_best, value)
-            if np.array_equal(x, self._start_point):
-                self._start_value = min(self._start_value, value)
+            self._feasible(x, value)
         self._told.append((x, value))
         if len(self._told) < self._cma.population_size:
             return

@@ -108,15 +108,10 @@ def trials_in_states(study: optuna.Study, states: tuple[TrialState, ...]) -> lis
 
 
 def trial_counts(study: optuna.Study) -> tuple[dict[TrialState, int], int]:
-    """The number of trials in each state, and how many of the PRUNED ones
-    diverged (user attribute ``stopped`` = "diverged..."), counted in the
-    database without loading the trials."""
+    """The number of trials in each state of a study on an RDB storage, and
+    how many of the PRUNED ones diverged (user attribute ``stopped`` =
+    "diverged..."), counted in the database without loading the trials."""
     backend = storage_backend(study._storage)
-    if not isinstance(backend, RDBStorage):
-        trials = study.get_trials(deepcopy=False)
-        diverged = sum(str(t.user_attrs.get("stopped", "")).startswith("diverged")
-                       for t in trials if t.state == TrialState.PRUNED)
-        return {state: sum(t.state == state for t in trials) for state in TrialState}, diverged
     from optuna.storages._rdb import models
 
     trials, attrs = models.TrialModel, models.TrialUserAttributeModel
