@@ -14,33 +14,36 @@ import numpy as np
 import scipy.integrate
 
 from objectives import benchmark as bm
-from objectives.controller import Controller
+from objectives.controller import Controller, MultiSensorController
 from objectives.loop import Response
-from objectives.plant import N_STATES, rhs_function, tool_position
+from objectives.plant import N_STATES, OUTPUTS, rhs_function, tool_position
+from objectives.sensors import loop_of
 
 
-
-
-def simulate_adaptive(model_parameters: np.ndarray, controller: Controller, inputs: np.ndarray,
-                      delay_samples: int = bm.DELAY_SAMPLES, gain: float = 1.0,
+def simulate_adaptive(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
+                      inputs: np.ndarray, delay_samples: int = bm.DELAY_SAMPLES, gain: float = 1.0,
                       method: str = "RK45", rtol: float = 1e-3, atol: float = 1e-6) -> Response:
-    """Simulate ``inputs`` (``n x 3``: w, v, noise) with one ``solve_ivp`` per sample."""
+    """Simulate ``inputs`` (``n x (2 + sensors)``: w, v, each sensor's noise,
+    :func:`objectives.loop.benchmark_inputs`) with one ``solve_ivp`` per sample."""
     f = rhs_function()
     p = np.asarray(model_parameters, dtype=float)
-    x_sym = ca.SX.sym("x", N_STATES)
+    sensors = loop_of(controller.sensors)
+    x_sym, um, v_sym = ca.SX.sym("x", N_STATES), ca.SX.sym("um"), ca.SX.sym("v")
     z_of = ca.Function("z", [x_sym], [tool_position(x_sym, p)])
+    y_of = ca.Function("y", [x_sym, um, v_sym],
+                       [ca.vertcat(*(OUTPUTS[s.output](x_sym, um, v_sym, p) for s in sensors))])
+    A, B, C, D = controller.realization()
     x = np.zeros(N_STATES)
-    xc = np.zeros(controller.order)
-    past_qm = [0.0] * delay_samples          # qm at k-1 .. k-d
+    xc = np.zeros(A.shape[0])
+    past = np.zeros((delay_samples, len(sensors)))   # each sensor's output at k-1 .. k-d
     z = np.empty(len(inputs))
     u_out = np.empty(len(inputs))
-    for k, (w, v, noise) in enumerate(inputs):
-        error = -(past_qm[-1] + noise)
-        u = float(np.clip(gain * (controller.C @ xc + controller.D * error),
-                          -bm.TORQUE_LIMIT, bm.TORQUE_LIMIT))
-        xc = controller.A @ xc + controller.B * error
+    for k, (w, v, *noise) in enumerate(inputs):
+        error = -(past[-1] + np.asarray(noise))
+        u = float(np.clip(gain * (C @ xc + D @ error), -bm.TORQUE_LIMIT, bm.TORQUE_LIMIT))
+        xc = A @ xc + B @ error
         z[k], u_out[k] = float(z_of(x)), u
-        past_qm = [x[0]] + past_qm[:-1]
+        past = np.vstack([np.array(y_of(x, u + w, v)).ravel(), past[:-1]])
         solution = scipy.integrate.solve_ivp(
             lambda t, state: np.asarray(f(state, u + w, v, p)).ravel(),
             (0.0, bm.SAMPLE_TIME), x, method=method, rtol=rtol, atol=atol)

@@ -71,6 +71,9 @@ MOTOR_CHIRP_START = 44500     # 22.25 s
 
 NOISE_STD = 3e-4              # measurement noise [rad]
 NOISE_SEED = 2008
+#: The tool-acceleration sensor of the variant (BENCHMARK.md §9).
+TOOL_ACCELERATION_NOISE_STD = 0.05   # [m/s^2]
+TOOL_ACCELERATION_NOISE_SEED = 2009
 
 # --- Measures (BENCHMARK.md §4) -----------------------------------------------
 

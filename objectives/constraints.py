@@ -2,7 +2,7 @@
 
 The linear stability check closes the loop around the plant linearized at
 each gear slope (k1_low, the mid slope, k1_high), discretized exactly with a
-zero-order hold, with the measurement delay as a shift register.
+zero-order hold, with the measurement delay as a shift register per sensor.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import numpy as np
 import scipy.linalg
 
 from objectives import benchmark as bm
-from objectives.controller import Controller
-from objectives.plant import linearize
+from objectives.controller import Controller, MultiSensorController
+from objectives.plant import linearize, linearize_output
+from objectives.sensors import loop_of
 
 GEAR_SLOPES = ("low", "mid", "high")
 
@@ -63,24 +64,48 @@ def discrete_plant(parameters: tuple[float, ...], slope: str) -> tuple[np.ndarra
     return exponential[:n, :n], exponential[:n, n]
 
 
-def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller, slope: str,
-                       gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES) -> np.ndarray:
-    """Linear discrete closed loop, states ``[x (8), delay line (d), xc]``."""
+def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
+                       slope: str, gain: float = 1.0,
+                       delay_samples: int = bm.DELAY_SAMPLES) -> np.ndarray:
+    """Linear discrete closed loop, states ``[x (8), one delay line (d) per sensor, xc]``.
+
+    Each sensor's line takes its plant output linearized at the slope,
+    ``y = Cy x + Dy u`` (:func:`objectives.plant.linearize_output`).
+    """
     phi, gamma = discrete_plant(parameters, slope)
-    nx, d, nc = phi.shape[0], delay_samples, controller.order
-    size = nx + d + nc
+    A, B, C, D = controller.realization()
+    sensors = loop_of(controller.sensors)
+    nx, d, nc, k = phi.shape[0], delay_samples, A.shape[0], len(sensors)
+    size = nx + k * d + nc
     M = np.zeros((size, size))
-    xc = slice(nx + d, size)
-    measured = nx + d - 1                                # y_k = qm(k - d)
-    # u = gain (Cc xc - Dc y)
+    xc = slice(nx + k * d, size)
+    measured = [nx + j * d + d - 1 for j in range(k)]   # y_j,k = y_j(k - d)
+    # u = gain (Cc xc - sum_j Dc_j y_j)
     M[:nx, :nx] = phi
-    M[:nx, xc] = gain * np.outer(gamma, controller.C)
-    M[:nx, measured] = -gain * controller.D * gamma
-    M[nx, 0] = 1.0                                       # line[0] <- qm
-    M[nx + 1:nx + d, nx:nx + d - 1] = np.eye(d - 1)      # shift
-    M[xc, xc] = controller.A
-    M[xc, measured] = -controller.B
+    M[:nx, xc] = gain * np.outer(gamma, C)
+    u_row = np.zeros(size)
+    u_row[xc] = gain * C
+    for j in range(k):
+        M[:nx, measured[j]] = -gain * D[j] * gamma
+        u_row[measured[j]] = -gain * D[j]
+    for j, sensor in enumerate(sensors):
+        first = nx + j * d
+        Cy, Dy = _linear_output(parameters, sensor.output, slope)
+        M[first, :nx] = Cy                                # line_j[0] <- y_j
+        if Dy:
+            M[first] += Dy * u_row
+        M[first + 1:first + d, first:first + d - 1] = np.eye(d - 1)   # shift
+    M[xc, xc] = A
+    for j in range(k):
+        M[xc, measured[j]] = -B[:, j]
     return M
+
+
+@lru_cache(maxsize=256)
+def _linear_output(parameters: tuple[float, ...], output: str, slope: str) -> tuple[np.ndarray, float]:
+    """``(Cy, Dy)`` of a plant output at a gear slope (the motor angle: ``e_0``, 0)."""
+    Cy, Dy, _ = linearize_output(np.array(parameters), output, slope)
+    return Cy.ravel(), float(Dy.item())
 
 
 def spectral_radius_name(slope: str) -> str:
@@ -88,8 +113,9 @@ def spectral_radius_name(slope: str) -> str:
     return f"spectral radius < {bm.SPECTRAL_RADIUS_LIMIT:g} (k1_{slope})"
 
 
-def spectral_radius(parameters: tuple[float, ...], controller: Controller, slope: str,
-                    gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES) -> float:
+def spectral_radius(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
+                    slope: str, gain: float = 1.0,
+                    delay_samples: int = bm.DELAY_SAMPLES) -> float:
     """max |eig| of :func:`closed_loop_matrix` (inf if it has non-finite entries)."""
     M = closed_loop_matrix(parameters, controller, slope, gain, delay_samples)
     if not np.all(np.isfinite(M)):

@@ -3,7 +3,10 @@
 Every structure (``pid``, ``tf``, ``ss``) is a way to parametrize one discrete
 LTI system with zero initial state; :class:`Controller` keeps the file form
 and its state-space realization ``xc+ = A xc + B e``, ``u = C xc + D e``.
-This module is the only reader and writer of controller files.
+A ``two_sensor`` file (BENCHMARK.md §9) holds one such controller per sensor
+of the tool-acceleration loop, ``u = Cm(e_m) + Ca(e_a)``:
+:class:`MultiSensorController`. This module is the only reader and writer of
+controller files.
 """
 
 from __future__ import annotations
@@ -17,11 +20,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 import scipy.signal
 
 from objectives import benchmark as bm
 
 STRUCTURES = ("pid", "tf", "ss")
+#: Multi-sensor file types: the sensors (:mod:`objectives.sensors`) whose
+#: parts they hold, in the order of the controller's inputs.
+MULTI_SENSOR_TYPES: dict[str, tuple[str, ...]] = {"two_sensor": ("motor", "tool_acceleration")}
 #: The highest controller order accepted. The compiled loop's size and build
 #: time grow with it (order 60 takes 20 s to build, order 500 over 400 s and
 #: 3 GB); the benchmark's own designs are of order 3 to 13.
@@ -60,6 +67,9 @@ class Controller:
     C: np.ndarray = field(repr=False)
     D: float = field(repr=False)
 
+    #: The sensors it reads (:mod:`objectives.sensors`), in input order.
+    sensors = ("motor",)
+
     @property
     def order(self) -> int:
         return self.A.shape[0]
@@ -67,6 +77,11 @@ class Controller:
     @property
     def structure(self) -> str:
         return self.spec["type"]
+
+    def realization(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, C, D)`` with one column of ``B`` (order x 1) and entry of ``D``
+        per sensor: the form the loop is built from."""
+        return self.A, self.B[:, None], self.C, np.array([self.D])
 
     def to_dict(self) -> dict[str, Any]:
         """The controller-file form, with ``Ts``."""
@@ -86,6 +101,52 @@ class Controller:
     def key(self) -> tuple:
         """Identity of the realized system (for de-duplicating runs)."""
         return (self.A.tobytes(), self.B.tobytes(), self.C.tobytes(), float(self.D))
+
+
+@dataclass(frozen=True, eq=False)
+class MultiSensorController:
+    """One controller part per sensor, their outputs summed: ``u = sum_j C_j(e_j)``.
+
+    ``parts`` maps each sensor's name (:attr:`sensors`, in input order) to a
+    :class:`Controller`; the realization stacks their states in that order.
+    """
+
+    spec: dict[str, Any]
+    parts: dict[str, Controller]
+
+    @property
+    def sensors(self) -> tuple[str, ...]:
+        return tuple(self.parts)
+
+    @property
+    def order(self) -> int:
+        return sum(part.order for part in self.parts.values())
+
+    @property
+    def structure(self) -> str:
+        return self.spec["type"]
+
+    def realization(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, C, D)``: the parts' block-diagonal realization, ``B`` order x
+        sensors, ``D`` one entry per sensor."""
+        parts = list(self.parts.values())
+        A = scipy.linalg.block_diag(*(p.A for p in parts)) if self.order else np.zeros((0, 0))
+        B = np.zeros((self.order, len(parts)))
+        first = 0
+        for j, part in enumerate(parts):
+            B[first:first + part.order, j] = part.B
+            first += part.order
+        C = np.concatenate([p.C for p in parts])
+        return np.ascontiguousarray(A, dtype=float), B, C, np.array([p.D for p in parts])
+
+    def to_dict(self) -> dict[str, Any]:
+        """The controller-file form, each part with ``Ts``."""
+        extra = {k: self.spec[k] for k in ("name", "description") if k in self.spec}
+        return {"type": self.structure, **{name: part.to_dict() for name, part in self.parts.items()},
+                **extra}
+
+    def key(self) -> tuple:
+        return (self.structure,) + tuple(part.key() for part in self.parts.values())
 
 
 def _shown(value: Any, limit: int = 60) -> str:
@@ -163,15 +224,66 @@ def tf_state_space(num: np.ndarray, den: np.ndarray):
     return A, B[:, 0], C[0, :], float(D[0, 0])
 
 
-def from_dict(spec: Any) -> Controller:
+def from_dict(spec: Any) -> Controller | MultiSensorController:
     """Validate a controller description (the file's JSON object)."""
+    if isinstance(spec, dict) and spec.get("type") in MULTI_SENSOR_TYPES:
+        return _multi_sensor_from_dict(spec)
+    return _single_from_dict(spec)
+
+
+def _multi_sensor_from_dict(spec: dict) -> MultiSensorController:
+    kind = spec["type"]
+    names = MULTI_SENSOR_TYPES[kind]
+    missing = [k for k in names if k not in spec]
+    if missing:
+        raise ControllerError(
+            f"missing key{'s' if len(missing) > 1 else ''} {', '.join(repr(k) for k in missing)} "
+            f"for type '{kind}' (one controller per sensor: {', '.join(names)})")
+    allowed = ("type", *names, "Ts", "name", "description")
+    unknown = [k for k in spec if k not in allowed]
+    if unknown:
+        raise ControllerError(f"unknown key{'s' if len(unknown) > 1 else ''} "
+                              f"{', '.join(repr(k) for k in unknown)} for type '{kind}' "
+                              f"(allowed: {', '.join(allowed)})")
+    if "Ts" in spec:
+        _check_sample_time(spec)
+    parts = {}
+    for name in names:
+        part = spec[name]
+        if not isinstance(part, dict):
+            raise ControllerError(f"'{name}' must be a controller object like "
+                                  f"{{\"type\": \"pid\", ...}}, got {_shown(part)}")
+        try:
+            parts[name] = _single_from_dict(part)
+        except ControllerError as exc:
+            raise ControllerError(f"'{name}': {exc}") from None
+    _check_order(sum(p.order for p in parts.values()))
+    clean = {"type": kind, **{name: part.spec for name, part in parts.items()}}
+    for key in ("name", "description"):
+        if key in spec:
+            clean[key] = spec[key]
+    return MultiSensorController(clean, parts)
+
+
+def _check_sample_time(spec: dict) -> None:
+    ts = _number(spec, "Ts")
+    if not math.isclose(ts, bm.SAMPLE_TIME, rel_tol=1e-9):
+        raise ControllerError(f"'Ts' is {ts} s but the benchmark samples at {bm.SAMPLE_TIME} s "
+                              "(remove 'Ts' or set it to 0.0005)")
+
+
+def _single_from_dict(spec: Any) -> Controller:
+    types = ", ".join(STRUCTURES + tuple(MULTI_SENSOR_TYPES))
     if not isinstance(spec, dict):
         raise ControllerError("a controller must be a JSON object like {\"type\": \"pid\", ...}")
     kind = spec.get("type")
     if kind is None:
-        raise ControllerError(f"missing key 'type' (one of {', '.join(STRUCTURES)})")
+        raise ControllerError(f"missing key 'type' (one of {types})")
+    if kind in MULTI_SENSOR_TYPES:
+        raise ControllerError(f"type '{kind}' cannot be a part of another controller "
+                              f"(use one of {', '.join(STRUCTURES)})")
     if kind not in STRUCTURES:
-        raise ControllerError(f"unknown type {json.dumps(kind)} (use one of {', '.join(STRUCTURES)})")
+        raise ControllerError(f"unknown type {json.dumps(kind)} (use one of {types})")
     missing = [k for k in _REQUIRED[kind] if k not in spec]
     if missing:
         raise ControllerError(f"missing key{'s' if len(missing) > 1 else ''} "
@@ -182,10 +294,7 @@ def from_dict(spec: Any) -> Controller:
                               f"{', '.join(repr(k) for k in unknown)} for type '{kind}' "
                               f"(allowed: {', '.join(_REQUIRED[kind] + _OPTIONAL)})")
     if "Ts" in spec:
-        ts = _number(spec, "Ts")
-        if not math.isclose(ts, bm.SAMPLE_TIME, rel_tol=1e-9):
-            raise ControllerError(f"'Ts' is {ts} s but the benchmark samples at {bm.SAMPLE_TIME} s "
-                                  "(remove 'Ts' or set it to 0.0005)")
+        _check_sample_time(spec)
 
     if kind == "pid":
         Kp, Ki, Kd, Tf = (_number(spec, k) for k in _REQUIRED["pid"])
@@ -231,7 +340,7 @@ def from_dict(spec: Any) -> Controller:
                       np.asarray(C, dtype=float), float(D))
 
 
-def load(path: str | Path) -> Controller:
+def load(path: str | Path) -> Controller | MultiSensorController:
     """Read a controller file; raises :class:`ControllerFileError` naming the file."""
     try:
         # Devices and FIFOs are never opened (/dev/zero never ends, a FIFO
@@ -262,6 +371,6 @@ def load(path: str | Path) -> Controller:
         raise ControllerFileError(path, str(exc)) from None
 
 
-def save(controller: Controller, path: str | Path) -> None:
+def save(controller: Controller | MultiSensorController, path: str | Path) -> None:
     """Write ``controller`` in the controller-file format."""
     Path(path).write_text(json.dumps(controller.to_dict(), indent=1) + "\n")

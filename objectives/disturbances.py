@@ -1,4 +1,5 @@
-"""Load disturbances w, v and measurement noise (BENCHMARK.md §3), per sample."""
+"""Load disturbances w and v (BENCHMARK.md §3), per sample; each sensor's noise is
+:meth:`objectives.sensors.Sensor.noise`."""
 
 from __future__ import annotations
 
@@ -32,18 +33,16 @@ class Disturbances:
 
     motor_torque: np.ndarray     # w [Nm]
     tool_torque: np.ndarray      # v [Nm]
-    noise: np.ndarray            # n [rad], added to the measured motor angle
     static_torque: np.ndarray    # u_static [Nm], the torque holding the static loads
 
 
 @lru_cache(maxsize=1)
 def disturbances() -> Disturbances:
-    """The benchmark sequence; the noise is the same for every model and candidate."""
+    """The benchmark sequence, the same for every model and candidate."""
     n = bm.N_SAMPLES
     motor = _boxes(bm.MOTOR_BOXES, n) + _chirp(bm.MOTOR_CHIRP_START, n)
     tool = _boxes(bm.TOOL_BOXES, n) + _chirp(bm.TOOL_CHIRP_START, n)
-    noise = bm.NOISE_STD * np.random.default_rng(bm.NOISE_SEED).standard_normal(n)
     static = -_boxes((bm.STATIC_TOOL_BOX, bm.STATIC_MOTOR_BOX), n)
-    for array in (motor, tool, noise, static):
+    for array in (motor, tool, static):
         array.flags.writeable = False
-    return Disturbances(motor, tool, noise, static)
+    return Disturbances(motor, tool, static)

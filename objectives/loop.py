@@ -26,9 +26,12 @@ method into a shared library cached on disk, and ctypes calls it (releasing
 the GIL, so threads run rollouts in parallel). Without a working compiler the
 same Function runs in CasADi's virtual machine, slower, with the same results.
 
-Loop state ``[x (8), xc (order), delay line (4)]``; the delay line holds
-``qm`` at the previous four samples, so ``y_k = qm(t_k - d Ts) + n_k`` selects
-tap ``d - 1`` (d = 1 or 4). Before t = 0 everything is at rest at zero.
+Loop state ``[x (8), xc (order), delay line (4) per sensor]``; the motor's
+delay line holds ``qm`` at the previous four samples, so ``y_k = qm(t_k - d Ts)
++ n_k`` selects tap ``d - 1`` (d = 1 or 4). Before t = 0 everything is at rest
+at zero. The sensors are data (:mod:`objectives.sensors`): the benchmark's
+loop has the motor angle alone, the variant of BENCHMARK.md §9 adds the tool
+acceleration; every function here takes the loop's sensors.
 """
 
 from __future__ import annotations
@@ -52,10 +55,11 @@ import numpy as np
 import scipy.linalg
 
 from objectives import benchmark as bm
-from objectives.controller import Controller
+from objectives.controller import Controller, MultiSensorController
 from objectives.disturbances import disturbances
-from objectives.plant import (N_PARAMETERS, N_STATES, gear_segment, plant_rhs, rhs_function,
-                              rk4_step, segment_deflection, tool_position)
+from objectives.plant import (N_PARAMETERS, N_STATES, OUTPUTS, gear_segment, plant_rhs,
+                              rhs_function, rk4_step, segment_deflection, tool_position)
+from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +93,7 @@ class LoopSymbols:
     layout of :func:`loop_parameters`); ``x`` the plant state, ``motor_torque``
     the held ``u + w`` and ``tool_torque`` ``v`` it is advanced with, ``p`` the
     plant parameters; ``rest_next`` the rest of the next state
-    ``[xc_next, line_next]`` and ``outputs`` ``[z, u]``.
+    ``[xc_next, lines_next]`` and ``outputs`` ``[z, u]``.
     """
 
     state: ca.SX
@@ -103,59 +107,74 @@ class LoopSymbols:
     outputs: ca.SX
 
 
-def loop_symbols(order: int) -> LoopSymbols:
-    """The :class:`LoopSymbols` of the loop with a controller of ``order``."""
+def loop_symbols(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY,
+                 smooth_width: float | ca.SX | None = None) -> LoopSymbols:
+    """The :class:`LoopSymbols` of the loop with ``sensors`` and a controller of ``order``.
+
+    Each sensor's delay line takes its plant output at t_k (with u_k held,
+    ``smooth_width`` for the gear as in :func:`objectives.plant.plant_rhs`);
+    the controller reads tap ``d - 1`` of each line plus that sensor's noise.
+    """
+    k = len(sensors)
     x = ca.SX.sym("x", N_STATES)
     xc = ca.SX.sym("xc", order)
-    line = ca.SX.sym("delay_line", DELAY_LINE)
-    w, v, noise = ca.SX.sym("w"), ca.SX.sym("v"), ca.SX.sym("n")
+    line = ca.SX.sym("delay_line", DELAY_LINE * k)
+    w, v, noise = ca.SX.sym("w"), ca.SX.sym("v"), ca.SX.sym("n", k)
     p = ca.SX.sym("p", N_PARAMETERS)
     Ac = ca.SX.sym("Ac", order, order)
-    Bc = ca.SX.sym("Bc", order)
+    Bc = ca.SX.sym("Bc", order, k)
     Cc = ca.SX.sym("Cc", 1, order)
-    Dc = ca.SX.sym("Dc")
+    Dc = ca.SX.sym("Dc", k)
     tap = ca.SX.sym("tap", DELAY_LINE)
     gain = ca.SX.sym("gain")
 
-    error = -(ca.dot(tap, line) + noise)
-    controller_output = (ca.mtimes(Cc, xc) if order else 0) + Dc * error
+    lines = [line[j * DELAY_LINE:(j + 1) * DELAY_LINE] for j in range(k)]
+    errors = [-(ca.dot(tap, lines[j]) + noise[j]) for j in range(k)]
+    controller_output = (ca.mtimes(Cc, xc) if order else 0) + Dc[0] * errors[0]
+    xc_next = ca.mtimes(Ac, xc) + Bc[:, 0] * errors[0]
+    for j in range(1, k):
+        controller_output += Dc[j] * errors[j]
+        xc_next += Bc[:, j] * errors[j]
     u = ca.fmin(ca.fmax(gain * controller_output, -bm.TORQUE_LIMIT), bm.TORQUE_LIMIT)
-    xc_next = ca.mtimes(Ac, xc) + Bc * error
-    line_next = ca.vertcat(x[0], line[:DELAY_LINE - 1])
+    measured = [OUTPUTS[s.output](x, u + w, v, p, smooth_width) for s in sensors]
+    lines_next = [ca.vertcat(measured[j], lines[j][:DELAY_LINE - 1]) for j in range(k)]
 
     state = ca.vertcat(x, xc, line)
     inputs = ca.vertcat(w, v, noise)
-    params = ca.vertcat(p, ca.vec(Ac), Bc, ca.vec(Cc), Dc, tap, gain)
-    return LoopSymbols(state, inputs, params, x, u + w, v, p, ca.vertcat(xc_next, line_next),
+    params = ca.vertcat(p, ca.vec(Ac), ca.vec(Bc), ca.vec(Cc), Dc, tap, gain)
+    return LoopSymbols(state, inputs, params, x, u + w, v, p, ca.vertcat(xc_next, *lines_next),
                        ca.vertcat(tool_position(x, p), u))
 
 
-def step_function(order: int, smooth_width: float | None = None) -> ca.Function:
+def step_function(order: int, smooth_width: float | None = None,
+                  sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> ca.Function:
     """One sample of the closed loop, the plant by RK4 (two substeps).
 
     ``step(state, inputs, params) -> (next_state, [z_k, u_k])`` with
-    ``inputs = [w_k, v_k, n_k]`` and ``params`` = plant parameters, then
-    ``vec(Ac), Bc, Cc, Dc``, the delay-tap selector (4) and the loop gain.
+    ``inputs = [w_k, v_k, one noise per sensor]`` and ``params`` = plant
+    parameters, then ``vec(Ac), vec(Bc), Cc, Dc``, the delay-tap selector (4)
+    and the loop gain.
     """
-    s = loop_symbols(order)
+    s = loop_symbols(order, sensors, smooth_width)
     x_next = rk4_step(rhs_function(smooth_width), s.x, s.motor_torque, s.tool_torque, s.p,
                       bm.SAMPLE_TIME, bm.RK4_SUBSTEPS)
     return ca.Function(
-        f"tuner_loop_step_n{order}",
+        f"tuner_loop_step_n{order}{loop_tag(sensors)}",
         [s.state, s.inputs, s.params],
         [ca.vertcat(x_next, s.rest_next), s.outputs],
         ["state", "inputs", "params"], ["next_state", "outputs"])
 
 
-def loop_parameters(model_parameters: np.ndarray, controller: Controller,
+def loop_parameters(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
                     gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES) -> np.ndarray:
     """The ``params`` vector of :func:`step_function`."""
     if not 1 <= delay_samples <= DELAY_LINE:
         raise ValueError(f"delay_samples must be 1..{DELAY_LINE}, got {delay_samples}")
     tap = np.zeros(DELAY_LINE)
     tap[delay_samples - 1] = 1.0
-    return np.concatenate([model_parameters, controller.A.ravel(order="F"), controller.B,
-                           controller.C, [controller.D], tap, [gain]])
+    A, B, C, D = controller.realization()
+    return np.concatenate([model_parameters, A.ravel(order="F"), B.ravel(order="F"), C, D,
+                           tap, [gain]])
 
 
 # --- Exact discretization per gear segment ------------------------------------
@@ -266,15 +285,15 @@ def discretization(model_parameters: np.ndarray) -> np.ndarray:
     return result
 
 
-def segment_function(order: int) -> ca.Function:
+def segment_function(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> ca.Function:
     """``segment(state, params) -> s``: the gear segment of the loop state."""
-    s = loop_symbols(order)
-    return ca.Function(f"tuner_loop_segment_n{order}", [s.state, s.params],
+    s = loop_symbols(order, sensors)
+    return ca.Function(f"tuner_loop_segment_n{order}{loop_tag(sensors)}", [s.state, s.params],
                        [gear_segment(s.x[0] - s.x[1], s.p[_K1_POS])], ["state", "params"],
                        ["segment"])
 
 
-def zoh_function(order: int) -> ca.Function:
+def zoh_function(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> ca.Function:
     """One sample by the exact discretization of one gear segment.
 
     ``zoh(state, inputs, params, block) -> (next_state, [z_k, u_k, s_end])``,
@@ -282,18 +301,18 @@ def zoh_function(order: int) -> ca.Function:
     the start of the sample, ``s_end`` the segment at its end. Exact when
     ``s_end`` is that segment (the deflection is smooth within a sample).
     """
-    s = loop_symbols(order)
+    s = loop_symbols(order, sensors)
     block = ca.SX.sym("block", _SEGMENT_SIZE)
     x_next = ca.mtimes(ca.reshape(block, N_STATES, _SEGMENT_COLUMNS),
                        ca.vertcat(s.x, s.motor_torque, s.tool_torque, 1))
     return ca.Function(
-        f"tuner_loop_zoh_n{order}", [s.state, s.inputs, s.params, block],
+        f"tuner_loop_zoh_n{order}{loop_tag(sensors)}", [s.state, s.inputs, s.params, block],
         [ca.vertcat(x_next, s.rest_next),
          ca.vertcat(s.outputs, gear_segment(x_next[0] - x_next[1], s.p[_K1_POS]))],
         ["state", "inputs", "params", "block"], ["next_state", "outputs"])
 
 
-def exact_step_function(order: int) -> ca.Function:
+def exact_step_function(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> ca.Function:
     """One sample of the closed loop, the plant by exact per-segment ZOH.
 
     ``step(state, inputs, params, discretization) -> (next_state, [z_k, u_k,
@@ -305,7 +324,9 @@ def exact_step_function(order: int) -> ca.Function:
     chosen branches are evaluated. This is the definition the compiled
     rollout driver follows (it calls the same three Functions).
     """
-    segment, zoh, rk4 = segment_function(order), zoh_function(order), step_function(order)
+    segment, zoh = segment_function(order, sensors), zoh_function(order, sensors)
+    rk4 = step_function(order, sensors=sensors)
+    tag = f"n{order}{loop_tag(sensors)}"
     S = ca.MX.sym("state", rk4.size1_in(0))
     I = ca.MX.sym("inputs", rk4.size1_in(1))
     P = ca.MX.sym("params", rk4.size1_in(2))
@@ -313,22 +334,22 @@ def exact_step_function(order: int) -> ca.Function:
 
     # One branch per segment, each passing its block of the table to zoh.
     S_, I_, P_, T_ = (ca.MX.sym(e.name(), e.sparsity()) for e in (S, I, P, T))
-    branches = [ca.Function(f"tuner_loop_zoh{s}_n{order}", [S_, I_, P_, T_],
+    branches = [ca.Function(f"tuner_loop_zoh{s}_{tag}", [S_, I_, P_, T_],
                             zoh(S_, I_, P_, T_[s * _SEGMENT_SIZE:(s + 1) * _SEGMENT_SIZE]))
                 for s in range(N_SEGMENTS)]
-    by_segment = ca.Function.conditional(f"tuner_loop_zoh_by_segment_n{order}",
+    by_segment = ca.Function.conditional(f"tuner_loop_zoh_by_segment_{tag}",
                                          branches[:-1], branches[-1])
     X_ = ca.MX.sym("next_state", S.sparsity())
     O_ = ca.MX.sym("outputs", 3)
-    keep = ca.Function(f"tuner_loop_keep_n{order}", [S_, I_, P_, X_, O_], [X_, O_[:2]])
-    redo = ca.Function(f"tuner_loop_redo_n{order}", [S_, I_, P_, X_, O_], rk4(S_, I_, P_))
-    keep_or_redo = ca.Function.conditional(f"tuner_loop_keep_or_redo_n{order}", [keep], redo)
+    keep = ca.Function(f"tuner_loop_keep_{tag}", [S_, I_, P_, X_, O_], [X_, O_[:2]])
+    redo = ca.Function(f"tuner_loop_redo_{tag}", [S_, I_, P_, X_, O_], rk4(S_, I_, P_))
+    keep_or_redo = ca.Function.conditional(f"tuner_loop_keep_or_redo_{tag}", [keep], redo)
 
     start = segment(S, P)
     X, O = by_segment(start, S, I, P, T)
     fallback = O[2] != start
     X, O = keep_or_redo(fallback, S, I, P, X, O)
-    return ca.Function(f"tuner_loop_exact_n{order}", [S, I, P, T],
+    return ca.Function(f"tuner_loop_exact_{tag}", [S, I, P, T],
                        [X, ca.vertcat(O, fallback)],
                        ["state", "inputs", "params", "discretization"],
                        ["next_state", "outputs"])
@@ -445,26 +466,27 @@ def _remove_stale_parts(folder: Path) -> None:
             pass   # another process removed or is writing it
 
 
-def _compile_rollout(order: int, method: str) -> tuple[Path, str] | None:
-    """The cached library and exported symbol of one order's rollout."""
-    step = step_function(order)
-    nstate = step.size1_in(0)
+def _compile_rollout(order: int, method: str,
+                     sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> tuple[Path, str] | None:
+    """The cached library and exported symbol of one loop's rollout."""
+    step = step_function(order, sensors=sensors)
+    nstate, ninputs = step.size1_in(0), step.size1_in(1)
     if method == "rk4":
         name = step.name()
-        driver = fill_template("rollout_rk4.c", step=name, nstate=nstate)
+        driver = fill_template("rollout_rk4.c", step=name, nstate=nstate, ninputs=ninputs)
         library = compile_library(name, [step], driver)
     else:
-        zoh, segment = zoh_function(order), segment_function(order)
-        name = f"tuner_loop_exact_n{order}"
+        zoh, segment = zoh_function(order, sensors), segment_function(order, sensors)
+        name = f"tuner_loop_exact_n{order}{loop_tag(sensors)}"
         driver = fill_template("rollout_exact.c", exact=name, zoh=zoh.name(),
                                step=step.name(), segment=segment.name(), nstate=nstate,
-                               nsegments=N_SEGMENTS, blocksize=_SEGMENT_SIZE)
+                               ninputs=ninputs, nsegments=N_SEGMENTS, blocksize=_SEGMENT_SIZE)
         library = compile_library(name, [zoh, step, segment], driver)
     return None if library is None else (library, f"{name}_rollout")
 
 
 class Rollout:
-    """Closed-loop simulation for controllers of one order.
+    """Closed-loop simulation for controllers of one order, with one loop's sensors.
 
     ``method="exact"`` (default) advances the plant by the exact per-segment
     discretization with the RK4 fallback at kinks (:func:`exact_step_function`);
@@ -474,15 +496,18 @@ class Rollout:
 
     _VM_CHUNK = 2000  # samples per call of the VM rollout
 
-    def __init__(self, order: int, compiled: bool = True, method: str = "exact"):
+    def __init__(self, order: int, compiled: bool = True, method: str = "exact",
+                 sensors: tuple[Sensor, ...] = MOTOR_ONLY):
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         self.order = order
         self.method = method
-        self.step = step_function(order)
-        self.exact_step = exact_step_function(order) if method == "exact" else None
+        self.sensors = sensors
+        self.step = step_function(order, sensors=sensors)
+        self.exact_step = exact_step_function(order, sensors) if method == "exact" else None
         self._sample = self.exact_step if method == "exact" else self.step
-        built = _compile_rollout(order, method) if compiled else None
+        self.n_inputs = self.step.size1_in(1)
+        built = _compile_rollout(order, method, sensors) if compiled else None
         function = None
         if built is not None:
             try:
@@ -499,7 +524,7 @@ class Rollout:
         self._vm: dict[int, ca.Function] = {}
 
     def _vm_rollout(self, n: int) -> ca.Function:
-        """``(state, inputs (3 x n), params[, discretization]) -> (state_n, outputs)``.
+        """``(state, inputs (n_inputs x n), params[, discretization]) -> (state_n, outputs)``.
 
         ``mapaccum`` over ``n`` samples with the per-run constants repeated
         inside the graph (cheap) rather than passed in as ``n`` columns.
@@ -535,7 +560,8 @@ class Rollout:
         return z, u, fallbacks
 
     def run(self, params: np.ndarray, inputs: np.ndarray, count_fallbacks: bool = False):
-        """Simulate; ``inputs`` is ``n x 3`` (w, v, noise). Returns z [m], u [Nm].
+        """Simulate; ``inputs`` is ``n x n_inputs`` (w, v, one noise per sensor,
+        :func:`benchmark_inputs`). Returns z [m], u [Nm].
 
         ``params`` is :func:`loop_parameters`' vector (the exact method adds
         the model's :func:`discretization`, cached per model). With
@@ -544,8 +570,8 @@ class Rollout:
         """
         params = np.ascontiguousarray(params, dtype=float)
         inputs = np.ascontiguousarray(inputs, dtype=float)
-        if inputs.ndim != 2 or inputs.shape[1] != 3:
-            raise ValueError(f"inputs must be n x 3, got shape {inputs.shape}")
+        if inputs.ndim != 2 or inputs.shape[1] != self.n_inputs:
+            raise ValueError(f"inputs must be n x {self.n_inputs}, got shape {inputs.shape}")
         table = discretization(params[:N_PARAMETERS]) if self.method == "exact" else None
         n = inputs.shape[0]
         if not self.compiled:
@@ -565,37 +591,42 @@ class Rollout:
         return (z, u, fallbacks) if count_fallbacks else (z, u)
 
 
-_ROLLOUTS: dict[tuple[int, bool, str], Rollout] = {}
+_ROLLOUTS: dict[tuple[int, bool, str, tuple[Sensor, ...]], Rollout] = {}
 _ROLLOUTS_LOCK = threading.Lock()
 
 
-def rollout(order: int, compiled: bool = True, method: str = "exact") -> Rollout:
-    """The (cached) :class:`Rollout` for a controller order."""
+def rollout(order: int, compiled: bool = True, method: str = "exact",
+            sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> Rollout:
+    """The (cached) :class:`Rollout` for a controller order and a loop's sensors."""
     with _ROLLOUTS_LOCK:
-        key = (order, compiled, method)
+        key = (order, compiled, method, sensors)
         if key not in _ROLLOUTS:
-            _ROLLOUTS[key] = Rollout(order, compiled, method)
+            _ROLLOUTS[key] = Rollout(order, compiled, method, sensors)
         return _ROLLOUTS[key]
 
 
-def benchmark_inputs(n_samples: int = bm.N_SAMPLES) -> np.ndarray:
-    """The benchmark's ``n x 3`` input sequence (w, v, noise)."""
+def benchmark_inputs(n_samples: int = bm.N_SAMPLES,
+                     sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> np.ndarray:
+    """The benchmark's ``n x (2 + sensors)`` input sequence (w, v, each sensor's noise)."""
     d = disturbances()
-    return np.column_stack([d.motor_torque, d.tool_torque, d.noise])[:n_samples]
+    return np.column_stack([d.motor_torque, d.tool_torque,
+                            *(s.noise() for s in sensors)])[:n_samples]
 
 
-_INPUTS: np.ndarray | None = None
+_INPUTS: dict[tuple[Sensor, ...], np.ndarray] = {}
 
 
-def simulate(model_parameters: np.ndarray, controller: Controller, gain: float = 1.0,
-             delay_samples: int = bm.DELAY_SAMPLES, n_samples: int = bm.N_SAMPLES,
-             compiled: bool = True, method: str = "exact") -> Response:
+def simulate(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
+             gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES,
+             n_samples: int = bm.N_SAMPLES, compiled: bool = True,
+             method: str = "exact") -> Response:
     """Run the benchmark sequence through the closed loop of one model."""
-    global _INPUTS
-    if _INPUTS is None:
-        _INPUTS = np.ascontiguousarray(benchmark_inputs())
+    sensors = loop_of(controller.sensors)
+    if sensors not in _INPUTS:
+        _INPUTS[sensors] = np.ascontiguousarray(benchmark_inputs(sensors=sensors))
     params = loop_parameters(model_parameters, controller, gain, delay_samples)
-    z, u = rollout(controller.order, compiled, method).run(params, _INPUTS[:n_samples])
+    z, u = rollout(controller.order, compiled, method, sensors).run(
+        params, _INPUTS[sensors][:n_samples])
     return Response(z, u)
 
 

@@ -95,6 +95,18 @@ def tool_acceleration(x, motor_torque, tool_torque, p, smooth_width: float | Non
     return tool_position(accelerations, p)
 
 
+def motor_angle(x, motor_torque, tool_torque, p, smooth_width: float | None = None):
+    """Motor angle qm [rad], the benchmark's measured output."""
+    return x[0]
+
+
+#: The plant's outputs a sensor can measure, by name: ``f(x, motor_torque,
+#: tool_torque, p, smooth_width)`` at a sample instant with the inputs held
+#: over the sample. A new sensor's quantity is added here (and its sensor in
+#: :mod:`objectives.sensors`); everything else is derived from it.
+OUTPUTS = {"motor_angle": motor_angle, "tool_acceleration": tool_acceleration}
+
+
 def rhs_function(smooth_width: float | None = None) -> ca.Function:
     """``f(x, motor_torque, tool_torque, p) -> dx/dt`` as a CasADi Function."""
     x = ca.SX.sym("x", N_STATES)
@@ -128,6 +140,7 @@ _JACOBIANS: ca.Function | None = None
 
 
 def _jacobians() -> ca.Function:
+    """``(x, p) -> (A, B, Bv, C, E, then C_o, D_o, Dv_o for each of OUTPUTS)``."""
     global _JACOBIANS
     if _JACOBIANS is None:
         x = ca.SX.sym("x", N_STATES)
@@ -136,12 +149,14 @@ def _jacobians() -> ca.Function:
         p = ca.SX.sym("p", N_PARAMETERS)
         dx = plant_rhs(x, um, v, p)
         z = tool_position(x, p)
-        a = tool_acceleration(x, um, v, p)
+        outputs = []
+        for output in OUTPUTS.values():
+            y = output(x, um, v, p)
+            outputs += [ca.jacobian(y, x), ca.jacobian(y, um), ca.jacobian(y, v)]
         _JACOBIANS = ca.Function(
             "plant_jacobians", [x, p],
             [ca.jacobian(dx, x), ca.jacobian(dx, um), ca.jacobian(dx, v),
-             ca.jacobian(x[0], x), ca.jacobian(z, x),
-             ca.jacobian(a, x), ca.jacobian(a, um), ca.jacobian(a, v)])
+             ca.jacobian(x[0], x), ca.jacobian(z, x), *outputs])
     return _JACOBIANS
 
 
@@ -166,17 +181,21 @@ def linearize(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
     return A, B, C, E, Bv
 
 
-def linearize_tool_acceleration(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
-    """The tool acceleration of the model linearized at ``k1`` (as :func:`linearize`).
+def linearize_output(params: np.ndarray, output: str,
+                     k1: Literal["low", "mid", "high"] = "high"):
+    """One of :data:`OUTPUTS` of the model linearized at ``k1`` (as :func:`linearize`).
 
     Returns
     -------
-    Ca, Da, Dav : numpy arrays
-        ``a = Ca x + Da (u + w) + Dav v``, from the same Jacobians.
+    Cy, Dy, Dyv : numpy arrays
+        ``y = Cy x + Dy (u + w) + Dyv v``, from the same Jacobians.
     """
+    if output not in OUTPUTS:
+        raise ValueError(f"unknown plant output {output!r} (one of {', '.join(OUTPUTS)})")
+    first = 5 + 3 * list(OUTPUTS).index(output)
     jacobians = _jacobians()(_linearization_point(params, k1), params)
-    Ca, Da, Dav = (np.array(m, dtype=float) for m in jacobians[5:])
-    return Ca, Da, Dav
+    Cy, Dy, Dyv = (np.array(m, dtype=float) for m in jacobians[first:first + 3])
+    return Cy, Dy, Dyv
 
 
 def resonance_frequencies_hz(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> np.ndarray:

@@ -10,9 +10,9 @@ import scipy.signal
 
 from conftest import ROOT
 from objectives.controller import from_dict, load, save
-from objectives.disturbances import disturbances
 from objectives.loop import simulate
 from objectives.models import NOMINAL
+from objectives.sensors import MOTOR
 from tuner.cli import main
 
 PID = {"type": "pid", "Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042}
@@ -158,7 +158,7 @@ def test_pure_gain_has_order_zero():
     c = from_dict({"type": "tf", "num": [3.0], "den": [1.0]})
     assert c.order == 0 and c.D == 3.0
     run = simulate(NOMINAL.parameter_vector, c, n_samples=3000)
-    noise = disturbances().noise
+    noise = MOTOR.noise()
     # u_k = -3 (qm(t_k - Ts) + n_k); the plant is at rest at zero up to t_1
     assert run.torque[0] == pytest.approx(-3.0 * noise[0], rel=1e-12)
     assert run.torque[1] == pytest.approx(-3.0 * noise[1], rel=1e-12)

@@ -6,10 +6,10 @@ import pytest
 
 from objectives import benchmark as bm
 from objectives.adaptive import simulate_adaptive
-from objectives.disturbances import disturbances
 from objectives.loop import benchmark_inputs, loop_parameters, rollout
 from objectives.models import NOMINAL, model_sets
 from objectives.plant import gear_segment, gear_torque
+from objectives.sensors import MOTOR
 
 STEP_AT = 100
 N = 700
@@ -19,7 +19,7 @@ def step_inputs():
     """A 10 Nm tool step at sample 100, with the benchmark's noise."""
     inputs = np.zeros((N, 3))
     inputs[STEP_AT:, 1] = 10.0
-    inputs[:, 2] = disturbances().noise[:N]
+    inputs[:, 2] = MOTOR.noise(N)
     return inputs
 
 

@@ -14,6 +14,7 @@ from objectives.disturbances import disturbances
 from objectives.loop import Response, benchmark_inputs, loop_parameters, rollout
 from objectives.measures import measures, settling_time
 from objectives.models import NOMINAL, all_models, model_sets
+from objectives.sensors import MOTOR, TOOL_ACCELERATION
 
 
 def test_disturbance_sequence_in_sample_indices():
@@ -28,7 +29,9 @@ def test_disturbance_sequence_in_sample_indices():
     assert v[43500] == 0 and w[44499] == 0 and w[49500] == 0
     tau = 0.001
     assert v[38502] == pytest.approx(2 * np.sin(2 * np.pi * (tau + 29 * tau**2 / 5)))
-    assert np.array_equal(d.noise, 3e-4 * np.random.default_rng(2008).standard_normal(54000))
+    assert np.array_equal(MOTOR.noise(), 3e-4 * np.random.default_rng(2008).standard_normal(54000))
+    assert np.array_equal(TOOL_ACCELERATION.noise(),
+                          0.05 * np.random.default_rng(2009).standard_normal(54000))
     assert d.static_torque[2000] == -10 and d.static_torque[8000] == -3 and d.static_torque[26000] == 7
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from objectives import benchmark as bm
 from objectives.models import NOMINAL, all_models
-from objectives.plant import (N_STATES, gear_torque, linearize, linearize_tool_acceleration,
+from objectives.plant import (N_STATES, gear_torque, linearize, linearize_output,
                               resonance_frequencies_hz, rhs_function, tool_acceleration)
 
 P = bm.NOMINAL_PARAMETERS
@@ -126,7 +126,7 @@ def test_linearized_tool_acceleration_is_built_from_the_linearized_plant(slope):
     # a = E_v dx/dt, with E_v the tool position's map on the accelerations.
     p = NOMINAL.parameter_vector
     A, B, _, E, Bv = linearize(p, slope)
-    Ca, Da, Dav = linearize_tool_acceleration(p, slope)
+    Ca, Da, Dav = linearize_output(p, "tool_acceleration", slope)
     on_accelerations = np.concatenate([np.zeros(4), E[0, :4]])   # l_i/n on ddqa_i
     assert np.allclose(Ca, on_accelerations @ A, rtol=1e-12, atol=1e-12)
     assert np.allclose(Da, on_accelerations @ B, rtol=1e-12, atol=1e-15)

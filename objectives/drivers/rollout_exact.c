@@ -1,6 +1,7 @@
 /* A template for objectives.loop.fill_template (placeholders in braces). Follows
    exact_step_function: zoh with the start segment's block; if the end segment differs,
-   redo the sample with the RK4 step. No plant equations here. */
+   redo the sample with the RK4 step. No plant equations here; nstate and ninputs are
+   the step's sizes. */
 int {exact}_rollout(const double* params, const double* table, const double* inputs, long n,
                     double* z, double* u, long* n_fallback) {
   const double** arg; double** res; casadi_int* iw; double* w;
@@ -14,7 +15,7 @@ int {exact}_rollout(const double* params, const double* table, const double* inp
   }
   for (long k = 0; k < n && !status; ++k) {
     if (!(segment >= 0 && segment < {nsegments})) { status = 2; break; }
-    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
+    arg[0] = state; arg[1] = inputs + {ninputs} * k; arg[2] = params;
     arg[3] = table + {blocksize} * (long)segment;
     res[0] = next; res[1] = out;
     if ({zoh}(arg, res, iw, w, 0)) { status = 1; break; }
@@ -22,7 +23,7 @@ int {exact}_rollout(const double* params, const double* table, const double* inp
       memcpy(state, next, sizeof state);
     } else {  /* a kink was crossed: redo the sample by RK4 */
       ++fallbacks;
-      arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params;
+      arg[0] = state; arg[1] = inputs + {ninputs} * k; arg[2] = params;
       res[0] = next; res[1] = out;
       if ({step}(arg, res, iw, w, 0)) { status = 1; break; }
       memcpy(state, next, sizeof state);
