@@ -48,11 +48,13 @@ from typing import Any
 import optuna
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, from_dict
+import numpy as np
+
+from objectives.controller import Controller, MultiSensorController, from_dict
 from objectives.design import DISCRETIZATIONS, Prototype, realize, series
 
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
-           "PIDSectionsStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
+           "PIDSectionsStructure", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
            "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure", "suggest"]
 
 MAX_ORDER = 13
@@ -601,6 +603,123 @@ class OrderStructure(_TransferFunctionStructure):
         return self._realize(prototype, space, form)
 
 
+class ToolAccelerationStructure(Structure):
+    """A motor structure plus a tool-acceleration part (BENCHMARK.md §9).
+
+    ``<motor>+acc[+<section>..]``, e.g. ``pid+acc`` or
+    ``pid+notch+lead+acc+lowpass``: the motor part is the structure before
+    ``+acc`` with its parameters and space keys; the acceleration part is
+    ``Ka/(s + w0) prod S_j(s)`` by Tustin, parameters ``acc_gain`` (Ka
+    [Nm/(m/s)], linear, the range must hold 0),
+    ``acc_hz`` (w0 / 2 pi, log) and the sections after ``+acc`` (as in
+    ``pid+...``, prefixed ``acc_``: ``acc_lowpass1_hz``, space key
+    ``acc_lowpass_hz``). Controllers are ``two_sensor``; ``acc_gain = 0``
+    gives exactly the motor part's loop, so every controller of the motor
+    structure is a point of this one (:meth:`params_of`).
+    """
+
+    SUFFIX = "acc"
+
+    def __init__(self, motor: Structure, kinds: tuple[str, ...] = ()):
+        unknown = [k for k in kinds if k not in SECTION_KINDS]
+        if unknown:
+            raise ValueError(f"unknown section kind(s) {unknown} (use {', '.join(SECTION_KINDS)})")
+        self.motor = motor
+        self.acceleration = PIDSectionsStructure(kinds) if kinds else None
+        self.kinds = tuple(kinds)
+        self.name = f"{motor.name}+{self.SUFFIX}" + "".join(f"+{k}" for k in kinds)
+        self.acceleration_order = 1 + sum(SECTION_KINDS[k].order for k in kinds)
+        self.order = motor.order + self.acceleration_order
+
+    def _split(self, space: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        motor = {k: v for k, v in space.items() if not k.startswith("acc_")}
+        return motor, {k[4:]: v for k, v in space.items() if k.startswith("acc_")}
+
+    def default_space(self):
+        space = self.motor.default_space()
+        space.update({"acc_gain": [-50.0, 150.0], "acc_hz": [0.3, 100.0]})
+        for name in dict.fromkeys(self.kinds):
+            space.update({f"acc_{key}": list(value)
+                          for key, value in SECTION_KINDS[name].default_space.items()})
+        return space
+
+    def validate_space(self, space=None):
+        merged = super().validate_space(space)
+        motor, _ = self._split(merged)
+        return {**self.motor.validate_space(motor),
+                **{k: v for k, v in merged.items() if k.startswith("acc_")}}
+
+    def _check_value(self, key, value):
+        if key == "acc_gain":
+            bounds = _check_range(key, value, positive=False)
+            if not bounds[0] <= 0.0 <= bounds[1]:
+                raise SpaceError(key, f"'acc_gain' must hold 0 (no acceleration feedback), got "
+                                      f"[{bounds[0]:g}, {bounds[1]:g}] (e.g. acc_gain = [-50.0, 150.0])")
+            return bounds
+        if key == "acc_hz":
+            return _check_range(key, value, positive=True, high_below=NYQUIST_HZ, unit=" Hz")
+        if key.startswith("acc_"):
+            return PIDSectionsStructure(self.kinds)._check_value(key[4:], value)
+        return value   # the motor structure's, checked by its validate_space
+
+    def distributions(self, space=None):
+        space = self.validate_space(space)
+        motor, _ = self._split(space)
+        result = dict(self.motor.distributions(motor))
+        result["acc_gain"] = optuna.distributions.FloatDistribution(*space["acc_gain"])
+        result["acc_hz"] = _log_float(space["acc_hz"])
+        for prefix, kind, _, _ in self._sections():
+            for suffix, range_key in kind.parameters:
+                result[f"acc_{prefix}_{suffix}"] = _log_float(space[f"acc_{kind.name}_{range_key}"])
+        return result
+
+    def _sections(self):
+        return self.acceleration.sections() if self.acceleration else []
+
+    def acceleration_part(self, params: dict[str, float]) -> Controller:
+        """The tool-acceleration part of one sample, a cascade ``ss`` of order
+        :attr:`acceleration_order`."""
+        gain = _parameter(params, "acc_gain", self.name)
+        w0_hz = _parameter(params, "acc_hz", self.name)
+        base = Prototype(gain / (2 * math.pi * w0_hz), integrator=False)
+        base.add_real(w0_hz, zero=False)   # Ka / (s + w0)
+        parts = [realize(base, "tustin", "", form="ss")]
+        for prefix, kind, _, _ in self._sections():
+            values = {suffix: _parameter(params, f"acc_{prefix}_{suffix}", self.name)
+                      for suffix, _ in kind.parameters}
+            parts.append(realize(kind.prototype(values), "tustin", "", form="ss"))
+        sections = "".join(f" times {prefix}" for prefix, _, _, _ in self._sections())
+        return series(*parts, description=f"Ka/(s + w0){sections}, Tustin")
+
+    def controller(self, params, space=None, form=None):
+        space = self.validate_space(space)
+        motor_space, _ = self._split(space)
+        motor = self.motor.controller(params, motor_space, form)
+        acceleration = self.acceleration_part(params)
+        return from_dict({"type": "two_sensor", "motor": motor.spec,
+                          "tool_acceleration": acceleration.spec,
+                          "description": f"{self.name} structure: motor part {self.motor.name}, "
+                                         "tool-acceleration part " + acceleration.spec["description"]})
+
+    def params_of(self, controller, space=None):
+        if isinstance(controller, MultiSensorController):
+            part = controller.parts.get("tool_acceleration")
+            if part is None or part.D != 0 or np.any(part.C != 0):
+                return None   # only a zero acceleration part has known parameters
+            controller = controller.parts["motor"]
+        space = self.validate_space(space)
+        motor_space, _ = self._split(space)
+        params = self.motor.params_of(controller, motor_space)
+        if params is None:
+            return None
+        params.update({"acc_gain": 0.0, "acc_hz": _middle(space["acc_hz"])})
+        for prefix, kind, i, k in self._sections():
+            identity = kind.identity({key[4:]: v for key, v in space.items()
+                                      if key.startswith("acc_")}, i, k)
+            params.update({f"acc_{prefix}_{suffix}": value for suffix, value in identity.items()})
+        return params
+
+
 # --- Lookup and sampling ------------------------------------------------------
 
 #: Structure families: (name pattern, label, what it is, factory from the regex
@@ -612,6 +731,11 @@ STRUCTURES: tuple[tuple[str, str, str, Callable[[re.Match], Structure]], ...] = 
      "the PID times sections " + ", ".join(SECTION_KINDS)
      + ", e.g. pid+notch+notch+lowpass; holds every PID",
      lambda m: PIDSectionsStructure(tuple(m.group(1).split("+")[1:]))),
+    (r"(.+?)\+acc((?:\+(?:" + "|".join(SECTION_KINDS) + r"))*)", "<motor>+acc+..",
+     "a motor structure plus tool-acceleration feedback Ka/(s + w0) times sections, "
+     "e.g. pid+acc, pid+notch+acc+lowpass (two_sensor controllers)",
+     lambda m: ToolAccelerationStructure(get_structure(m.group(1)),
+                                         tuple(m.group(2).split("+")[1:]))),
     (r"leadlag", "leadlag", "a PI times one lead or lag", lambda m: LeadLagStructure()),
     (r"order([1-9]\d*)", f"order1..order{MAX_ORDER}", "n poles and n zeros in time-constant form",
      lambda m: OrderStructure(int(m.group(1)))),
