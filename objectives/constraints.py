@@ -116,12 +116,33 @@ def spectral_radius_name(slope: str) -> str:
 def spectral_radius(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
                     slope: str, gain: float = 1.0,
                     delay_samples: int = bm.DELAY_SAMPLES) -> float:
-    """max |eig| of :func:`closed_loop_matrix` (inf if it has non-finite entries)."""
-    M = closed_loop_matrix(parameters, controller, slope, gain, delay_samples)
+    """max |eig| of :func:`closed_loop_matrix` (inf if it has non-finite entries).
+
+    A part of a multi-sensor controller whose output is identically zero
+    (``C = 0``, ``D = 0``) is driven by the loop but never acts on it: the
+    matrix is block triangular, its eigenvalues those of the loop without
+    that part, the part's own and the delay line's zeros. They are computed
+    so, which makes a zero tool-acceleration part give the motor-only radius
+    exactly.
+    """
+    radius = 0.0
+    if isinstance(controller, MultiSensorController):
+        acting = {name: part for name, part in controller.parts.items()
+                  if part.D != 0 or np.any(part.C != 0)}
+        if tuple(acting) == ("motor",):
+            for part in controller.parts.values():
+                if part is not acting["motor"] and part.order:
+                    radius = max(radius, _radius(part.A))
+            controller = acting["motor"]
+    return max(radius, _radius(closed_loop_matrix(parameters, controller, slope, gain,
+                                                  delay_samples)))
+
+
+def _radius(M: np.ndarray) -> float:
     if not np.all(np.isfinite(M)):
         return math.inf
     try:
-        radius = float(np.max(np.abs(np.linalg.eigvals(M))))
+        radius = float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
     except np.linalg.LinAlgError:  # e.g. overflow inside LAPACK for absurd gains
         return math.inf
     return radius if math.isfinite(radius) else math.inf
