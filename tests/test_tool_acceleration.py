@@ -169,3 +169,42 @@ def test_motor_only_loop_keeps_its_layout():
     two = rollout(3, sensors=WITH_TOOL_ACCELERATION).step
     assert two.size1_in(1) == 4 and two.size1_in(0) == 8 + 3 + 8
     assert MOTOR_ONLY[0].name == "motor"
+
+
+# --- Structures ---------------------------------------------------------------
+
+def test_pid_acc_at_the_check_point_is_the_section_9_controller(reference_controller):
+    structure = get_structure("pid+acc")
+    params = structure.params_of(reference_controller)
+    params.update(acc_gain=40.0, acc_hz=W0 / (2 * np.pi))
+    part = structure.controller(params).parts["tool_acceleration"]
+    num, den = part.transfer_function()
+    expected = acceleration_part(40.0)
+    assert np.allclose(num, expected["num"], rtol=1e-12) and np.allclose(den, expected["den"], rtol=1e-12)
+
+
+def test_acc_sections_belong_to_the_acceleration_part(reference_controller):
+    structure = get_structure("pid+notch+acc+lowpass")
+    assert structure.order == 2 + 2 + 1 + 2
+    names = list(structure.distributions())
+    assert names[:7] == ["Kp", "Ki", "Kd", "Tf", "notch1_hz", "notch1_zeta_zero", "notch1_zeta_pole"]
+    assert names[7:] == ["acc_gain", "acc_hz", "acc_lowpass1_hz", "acc_lowpass1_ratio",
+                         "acc_lowpass1_zeta"]
+    controller = structure.controller(structure.params_of(reference_controller))
+    assert controller.parts["motor"].order == 4 and controller.parts["tool_acceleration"].order == 3
+    silent = controller.parts["tool_acceleration"]
+    assert silent.D == 0 and not np.any(silent.C)       # acc_gain = 0: no acceleration feedback
+
+
+@pytest.mark.parametrize("space, message", [
+    ({"acc_gain": [1.0, 100.0]}, "'acc_gain' must hold 0"),
+    ({"acc_hz": [1.0, 1500.0]}, "'acc_hz' high bound 1500 Hz is not below the Nyquist"),
+    ({"acc_hz": [0.0, 10.0]}, "'acc_hz' is searched on a log scale"),
+    ({"acc_lowpass_hz": [20.0, 900.0]}, "unknown key 'acc_lowpass_hz'"),
+    ({"Kq": [1.0, 2.0]}, "unknown key 'Kq'"),
+])
+def test_bad_acceleration_space_is_named(space, message):
+    from tuner.spaces import SpaceError
+
+    with pytest.raises(SpaceError, match=message):
+        get_structure("pid+acc").validate_space(space)
