@@ -155,7 +155,7 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
                 value = math.exp(math.log(d.low) + u * (math.log(d.high) - math.log(d.low)))
             else:
                 value = d.low + u * (d.high - d.low)
-            params[name] = min(max(value, d.low), d.high)
+            params[name] = float(min(max(value, d.low), d.high))
         return params
 
     def _start(self, mean: np.ndarray) -> None:
