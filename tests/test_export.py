@@ -279,3 +279,36 @@ def test_counts_and_filtered_reads_in_the_database_equal_those_of_the_loaded_tri
     complete = trials_in_states(study, (TrialState.COMPLETE,))
     assert [t.values for t in complete] == [[1.0], [2.0], [3.0]]
     assert [t.number for t in trials_in_states(study, (TrialState.PRUNED, TrialState.FAIL))] == [3, 4, 5, 6, 7]
+
+
+def test_export_of_a_two_sensor_best_trial(storage, tmp_path):
+    """A two_sensor best trial (BENCHMARK.md §9) exports as a two_sensor file that reads back as
+    the same controller, and coefficients.txt holds one transfer function per part."""
+    acc = {"type": "two_sensor", "motor": pid(),
+           "tool_acceleration": {"type": "tf", "num": [0.0099, 0.0099], "den": [1.0, -0.985]}}
+    study = make_study(storage, "acc", "C2", ["V"], "c2")
+    add(study, ["V"], 78.0, 80.0, 80.0, controller=pid())
+    add(study, ["V"], 73.4, 76.45, 75.97, controller=acc)
+    out = tmp_path / "acc"
+    paths = export(storage, "acc", "c2", out)
+    assert [p.name for p in paths] == ["best_controller.json", "pareto.csv", "trials.csv",
+                                       "coefficients.txt"]
+    stored = from_dict(acc)
+    loaded = load(out / "best_controller.json")
+    assert loaded.structure == "two_sensor" and loaded.key() == stored.key()
+    assert loaded.spec["name"] == "acc trial 1" and "trial 1 (" in loaded.spec["description"]
+    assert json.loads((out / "best_controller.json").read_text())["tool_acceleration"]["num"] == [0.0099, 0.0099]
+
+    text = (out / "coefficients.txt").read_text()
+    assert "structure: two_sensor (order 3)" in text and "trial: 1" in text
+    assert re.search(r"^num = ", text, re.M) is None   # no single e -> u transfer function
+    for suffix, part in (("m", stored.parts["motor"]), ("a", stored.parts["tool_acceleration"])):
+        num, den = part.transfer_function()
+        assert ast.literal_eval(re.search(rf"^num_{suffix} = (\[.*\])$", text, re.M).group(1)) == num.tolist()
+        assert ast.literal_eval(re.search(rf"^den_{suffix} = (\[.*\])$", text, re.M).group(1)) == den.tolist()
+    assert "# motor part: pid (order 2), e_m = -(motor angle qm delayed) [rad] -> u [Nm]" in text
+    assert "# tool_acceleration part: tf (order 1), e_a = " in text
+    # The trials table keeps each trial's controller file; the summary names the structure.
+    trials = pd.read_csv(out / "trials.csv")
+    assert from_dict(json.loads(trials.loc[1, "controller"])).key() == stored.key()
+    assert re.search(r"controller\s+two_sensor of order 3", summary(storage, "acc", "c2"))

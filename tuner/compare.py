@@ -5,7 +5,9 @@ Markdown format as ``report``, default folder ``results/compare``) has Table
 II and Table I of every design side by side, their loop margins, and
 overlaid figures: the tool position and torque on Mnom and on each design's
 worst model of M1 and M2, the controllers' Bode plots, and the loop gains
-with the sensitivity.
+with the sensitivity. A two-sensor design (BENCHMARK.md §9) shows its parts
+in the Bode plot per sensor input, its total loop gain ``L = L_m + L_a`` with
+each channel beside it, and its parts in the tables.
 """
 
 from __future__ import annotations
@@ -18,21 +20,24 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, ControllerFileError, load
+from objectives.controller import ControllerFileError, load
 from objectives.evaluate import Evaluation, Evaluator
 from objectives.models import NOMINAL
 from tuner.errors import InputError
-from tuner.report import (K1_VALUES, LOOP_SLOPES, SET_TITLES, Block, FigureRef, Heading,
-                          LoopAnalysis, Paragraph, Report, Table, TimeRun, _fmt, _prepare,
-                          analyze_loop, controller_bode_figure, controller_name,
-                          controllers_blocks, margins_table, save, simulate_runs, write_pages)
+from tuner.report import (K1_VALUES, LOOP_SLOPES, SET_TITLES, AnyController, Block, FigureRef,
+                          Heading, LoopAnalysis, Paragraph, Report, Table, TimeRun, _fmt, _prepare,
+                          analyze_loop, channel_figure, controller_bode_figure, controller_name,
+                          controllers_blocks, is_multi_sensor, margins_table, save, simulate_runs,
+                          structure_text, write_pages)
 
 __all__ = ["Design", "compare_files", "COMPARE_FIGURES"]
 
 #: Figure files of a comparison.
 COMPARE_FIGURES = {"time_nom": "compare_time_nom.png", "time_M1": "compare_time_M1.png",
                    "time_M2": "compare_time_M2.png", "controller_bode": "compare_controller_bode.png",
-                   "loop_gain": "compare_loop_gain.png"}
+                   "loop_gain": "compare_loop_gain.png",
+                   # Written only when a design is two-sensor: its loop gain per channel.
+                   "loop_channels": "compare_loop_channels.png"}
 
 
 @dataclass
@@ -40,13 +45,13 @@ class Design:
     """One compared design: its label, controller (C1 = C2) and evaluation."""
 
     label: str
-    controller: Controller
+    controller: AnyController
     evaluation: Evaluation
     runs: list[TimeRun]
     loops: list[LoopAnalysis]
 
 
-def _labels(paths: Sequence[Path], controllers: Sequence[Controller]) -> list[str]:
+def _labels(paths: Sequence[Path], controllers: Sequence[AnyController]) -> list[str]:
     labels = [controller_name(c, p.stem) for p, c in zip(paths, controllers)]
     # Same names (e.g. two best_controller.json): tell them apart by their folder.
     return [label if labels.count(label) == 1 else f"{label} ({p.parent.name or p.stem})"
@@ -80,7 +85,11 @@ def time_overlay_figure(designs: Sequence[Design], key: str, path: Path) -> Path
 
 
 def loop_overlay_figure(designs: Sequence[Design], path: Path) -> Path:
-    """|L|, arg L and |S| of every design, both gear slopes (stiff solid, soft dashed)."""
+    """|L|, arg L and |S| of every design, both gear slopes (stiff solid, soft dashed).
+
+    A two-sensor design's L is the total ``L_m + L_a`` (its channels are in
+    :data:`COMPARE_FIGURES` ``"loop_channels"``).
+    """
     fig = Figure(figsize=(11, 10.5), layout="constrained")
     ax_m, ax_p, ax_s = fig.subplots(3, 1, sharex=True, height_ratios=(1.2, 1.2, 1.0))
     for i, d in enumerate(designs):
@@ -95,7 +104,10 @@ def loop_overlay_figure(designs: Sequence[Design], path: Path) -> Path:
             ax_p.semilogx(f, a.loop.phase_deg, label=label, **style)
             ax_s.semilogx(f, a.sensitivity.magnitude_db,
                           label=f"{label}: Ms {_fmt(a.margins.ms, 2)}", **style)
-    fig.suptitle("Loop gain L = P(z)·z⁻¹·C(z) of Mnom and sensitivity S = 1/(1+L)", fontsize=13)
+    title = "Loop gain L = P(z)·z⁻¹·C(z) of Mnom and sensitivity S = 1/(1+L)"
+    if any(is_multi_sensor(d.controller) for d in designs):
+        title += "\n(two-sensor designs: L = L_m + L_a, L_m = C_m·z⁻¹·G_qm, L_a = C_a·z⁻¹·G_a)"
+    fig.suptitle(title, fontsize=13)
     ax_m.axhline(0.0, color="0.4", linewidth=0.8)
     ax_p.axhline(-180.0, color="0.4", linewidth=0.8)
     ax_m.set_ylabel("|L| [dB]")
@@ -112,7 +124,7 @@ def cost_comparison_table(designs: Sequence[Design]) -> Table:
     rows = []
     for d in designs:
         e = d.evaluation
-        rows.append([d.label, d.controller.structure, str(d.controller.order), _fmt(e.V_nom, 2),
+        rows.append([d.label, structure_text(d.controller), str(d.controller.order), _fmt(e.V_nom, 2),
                      _fmt(e.V1, 2), _fmt(e.V2, 2), _fmt(e.V, 2), _fmt(e.V_C2, 2),
                      "yes" if e.feasible else f"no ({len(e.violations)} violations)"])
     return Table(["design", "structure", "order", "V_nom", "V1", "V2",
@@ -171,15 +183,28 @@ def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None
                                       + "."))
     name = COMPARE_FIGURES["controller_bode"]
     files.append(controller_bode_figure([(d.label, d.controller) for d in designs], out / name))
+    multi = any(is_multi_sensor(d.controller) for d in designs)
+    inputs = ("per sensor input: motor part C_m, e_m → u; tool-acceleration part C_a, e_a → u"
+              if multi else "e → u")
     blocks += [Heading("Controller frequency responses (paper Fig. 15, 16)"),
-               FigureRef(name, "Magnitude and phase of the controllers (e → u).")]
+               FigureRef(name, f"Magnitude and phase of the controllers ({inputs}).")]
     name = COMPARE_FIGURES["loop_gain"]
     files.append(loop_overlay_figure(designs, out / name))
     loops = {d.label: d.loops for d in designs}
+    channels = " A two-sensor design's L is the sum L_m + L_a of its channels." if multi else ""
     blocks += [Heading("Loop gain, margins and sensitivity (Mnom, linearized)"),
                FigureRef(name, f"Loop gains at k1_high = {K1_VALUES['high']:g} (solid) and "
-                               f"k1_low = {K1_VALUES['low']:g} Nm/rad (dashed)."),
-               margins_table(loops, {label: label for label in loops})]
+                               f"k1_low = {K1_VALUES['low']:g} Nm/rad (dashed).{channels}")]
+    if multi:
+        name = COMPARE_FIGURES["loop_channels"]
+        files.append(channel_figure(
+            "Loop gain per sensor channel of Mnom, two-sensor designs: L = L_m + L_a\n"
+            "L_m = C_m(z)·z⁻¹·G_qm(z) (motor angle), L_a = C_a(z)·z⁻¹·G_a(z) (tool acceleration)",
+            [(d.label, d.loops) for d in designs], K1_VALUES, out / name))
+        blocks.append(FigureRef(name, "The loop gain of each sensor channel alone, L_m through "
+                                      "the motor angle and L_a through the tool acceleration, "
+                                      "beside their sum L, for each two-sensor design."))
+    blocks.append(margins_table(loops, {label: label for label in loops}))
     blocks.append(Heading("Controllers"))
     blocks += controllers_blocks([(d.label, d.controller) for d in designs])
     write_pages(report, "Benchmark comparison: " + " vs ".join(d.label for d in designs), blocks)

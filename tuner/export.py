@@ -28,7 +28,7 @@ import optuna
 import pandas as pd
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, ControllerError, from_dict, save
+from objectives.controller import Controller, ControllerError, MultiSensorController, from_dict, save
 from tuner.errors import InputError
 from tuner.storage import sqlite_path, trial_counts, trials_in_states
 from tuner.study import study_names
@@ -296,7 +296,8 @@ def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
 # --- Export --------------------------------------------------------------------
 
 
-def _best_controller(study: optuna.Study, storage: str) -> tuple[optuna.trial.FrozenTrial, Controller]:
+def _best_controller(study: optuna.Study,
+                     storage: str) -> tuple[optuna.trial.FrozenTrial, Controller | MultiSensorController]:
     trial = best_trial(study)
     if trial is None:
         n = len(_complete_trials(study))
@@ -320,10 +321,27 @@ def _repr_list(values: np.ndarray) -> str:
     return "[" + ", ".join(repr(float(v)) for v in values) + "]"
 
 
+#: How a multi-sensor controller's parts are named in ``coefficients.txt``: the suffix
+#: of their num/den lines and what they map to u [Nm].
+PART_NAMES = {"motor": ("m", "e_m = -(motor angle qm delayed) [rad]"),
+              "tool_acceleration": ("a", "e_a = -(tool acceleration a delayed) [m/s^2]")}
+
+
+def _tf_lines(controller: Controller, suffix: str = "") -> list[str]:
+    num, den = controller.transfer_function()
+    return [f"num{suffix} = {_repr_list(num)}", f"den{suffix} = {_repr_list(den)}"]
+
+
 def coefficients_text(name: str, target: str, storage: str,
-                      exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial, Controller]]
-                      ) -> str:
-    """The text of ``coefficients.txt`` for the exported controllers (by role)."""
+                      exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial,
+                                                Controller | MultiSensorController]]) -> str:
+    """The text of ``coefficients.txt`` for the exported controllers (by role).
+
+    A motor-only controller is one ``num``/``den`` pair. A multi-sensor one
+    (``two_sensor``, BENCHMARK.md §9) has a pair per part, ``num_m``/``den_m``
+    (motor angle, e_m -> u) and ``num_a``/``den_a`` (tool acceleration, e_a -> u),
+    with ``u = C_m(e_m) + C_a(e_a)``.
+    """
     lines = [f"# tuner export of {name!r} (target {target}) from {storage}",
              "# Each controller as a discrete transfer function in powers of z^-1,",
              "# C(z) = (num[0] + num[1] z^-1 + ...) / (1 + den[1] z^-1 + ...), e -> u,",
@@ -331,7 +349,6 @@ def coefficients_text(name: str, target: str, storage: str,
              "# with the sample time Ts; Matlab: tf(num, den, Ts, 'Variable', 'z^-1')).",
              "# The num/den/Ts lines are valid Python and Matlab; numbers at full precision."]
     for role, (study, trial, controller) in exported.items():
-        num, den = controller.transfer_function()
         lines += ["", f"[{role}]",
                   f"role: {role}",
                   f"structure: {controller.structure} (order {controller.order})",
@@ -340,9 +357,15 @@ def coefficients_text(name: str, target: str, storage: str,
                   f"source: {trial.user_attrs.get('source')}"]
         lines += [f"{key}: {_float(trial.user_attrs.get(key))!r}" for key in V_COLUMNS]
         lines += [f"controller: {json.dumps(controller.to_dict())}",
-                  f"Ts = {bm.SAMPLE_TIME!r}",
-                  f"num = {_repr_list(num)}",
-                  f"den = {_repr_list(den)}"]
+                  f"Ts = {bm.SAMPLE_TIME!r}"]
+        if not isinstance(controller, MultiSensorController):
+            lines += _tf_lines(controller)
+            continue
+        lines.append("# u = C_m(e_m) + C_a(e_a): one transfer function per part, summed")
+        for part_name, part in controller.parts.items():
+            suffix, what = PART_NAMES[part_name]
+            lines += [f"# {part_name} part: {part.structure} (order {part.order}), {what} -> u [Nm]"]
+            lines += _tf_lines(part, f"_{suffix}")
     if set(exported) == set(ROLES):
         c1, c2 = exported["C1"][1], exported["C2"][1]
         lines += ["", f"# total V = {bm.BETA_NOM} * V_nom(C1 trial {c1.number}) "
@@ -350,8 +373,9 @@ def coefficients_text(name: str, target: str, storage: str,
     return "\n".join(lines) + "\n"
 
 
-def described(exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial, Controller]],
-              role: str, storage: str, when: str) -> Controller:
+def described(exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial,
+                                         Controller | MultiSensorController]],
+              role: str, storage: str, when: str) -> Controller | MultiSensorController:
     """The exported controller of ``role`` with a ``description``: the study,
     trial and V's it came from, when, and for a C1/C2 pair how to score both."""
     study, trial, controller = exported[role]

@@ -19,6 +19,12 @@ Every frequency response and margin is computed by python-control:
   frequency response of ``L`` (the polynomial method is ill-conditioned for the
   poles clustered near z = 1 at 0.5 ms sampling), and ``S = 1/(1 + L)`` by
   :func:`control.feedback`;
+* for a ``two_sensor`` controller (BENCHMARK.md §9, ``u = C_m(e_m) + C_a(e_a)``)
+  the loop broken at the plant input is the sum of one loop gain per sensor
+  channel, ``L = L_m + L_a`` with ``L_m = C_m(z) z^-1 G_qm(z)`` and ``L_a =
+  C_a(z) z^-1 G_a(z)``, ``G_a`` the linearized plant with the tool-acceleration
+  output (:func:`objectives.plant.linearize_output`); the margins and ``S`` are
+  those of the total ``L``, the channels are shown beside it;
 * the torque-to-motor-acceleration response ``(A, B, A[4, :], B[4, :])``
   (paper Fig. 11-13).
 
@@ -48,13 +54,15 @@ from matplotlib.ticker import MaxNLocator
 
 from objectives import benchmark as bm
 from objectives import constraints
-from objectives.controller import Controller, ControllerError, ControllerFileError, from_dict, load
+from objectives.controller import (Controller, ControllerError, ControllerFileError,
+                                   MultiSensorController, from_dict, load)
 from objectives.cost import weighted_sum
 from objectives.disturbances import disturbances
 from objectives.evaluate import Evaluation, Evaluator, RunResult
 from objectives.loop import Response, simulate
 from objectives.models import NOMINAL, Model, model_sets
-from objectives.plant import linearize
+from objectives.plant import linearize, linearize_output
+from objectives.sensors import loop_of
 from tuner.errors import InputError
 from tuner.export import (V_COLUMNS, best_trial, load_studies, objective_names, pareto_criteria,
                           pareto_frame, trials_frame)
@@ -62,8 +70,8 @@ from tuner.search import DIVERGED_VALUE
 from tuner.study import load_study_file
 
 __all__ = ["FIGURE_FILES", "INDEX", "STUDY_FIGURES", "TABLES", "Margins", "Report", "analyze_loop",
-           "controller_system", "frequency_response", "loop_gain", "margins",
-           "report_controller_files", "report_study_file", "sensitivity"]
+           "channel_loop_gains", "controller_parts", "controller_system", "frequency_response",
+           "loop_gain", "margins", "report_controller_files", "report_study_file", "sensitivity"]
 
 
 # =============================================================================
@@ -93,17 +101,66 @@ def frequency_grid_hz(f_min: float = 0.1, f_max: float | None = None,
     return np.logspace(math.log10(f_min), math.log10(f_max), points)
 
 
-def controller_system(controller: Controller) -> control.StateSpace:
-    """The controller ``e -> u`` as a discrete python-control state space (dt = Ts)."""
-    n = controller.order
-    return control.ss(controller.A.reshape(n, n), controller.B.reshape(n, 1),
-                      controller.C.reshape(1, n), [[controller.D]], TS)
+AnyController = Controller | MultiSensorController
+
+#: How each sensor channel is shown: subscript of its part and loop gain (C_m, L_m),
+#: the plant output it measures, and the unit of its part's gain (e -> u).
+CHANNELS = {"motor": ("m", "motor angle qm", "Nm/rad"),
+            "tool_acceleration": ("a", "tool acceleration a", "Nm/(m/s²)")}
+#: Where each channel's loop-gain phase starts (see :func:`frequency_response`): the
+#: motor channel holds the integrators of the total L (-360, as L); the acceleration
+#: does not see the rigid-body double integrator, so L_a starts near 0 deg.
+CHANNEL_PHASE_FROM = {"motor": -360.0, "tool_acceleration": -180.0}
 
 
-def plant_system(parameters: np.ndarray, k1: str) -> control.StateSpace:
-    """Continuous linearized plant at gear slope ``k1``: motor torque to motor angle qm."""
-    A, B, C, _, _ = linearize(np.asarray(parameters, dtype=float), k1)
-    return control.ss(A, B, C, np.zeros((1, 1)))
+def controller_parts(controller: AnyController) -> dict[str, Controller]:
+    """The SISO parts of a controller by sensor name: ``{"motor": controller}`` for a
+    motor-only controller, ``controller.parts`` for a multi-sensor one."""
+    if isinstance(controller, MultiSensorController):
+        return dict(controller.parts)
+    return {"motor": controller}
+
+
+def is_multi_sensor(controller: AnyController) -> bool:
+    """Whether ``controller`` reads more than the motor angle (a ``two_sensor`` file)."""
+    return len(controller.sensors) > 1
+
+
+def controller_system(controller: AnyController) -> control.StateSpace:
+    """The controller as a discrete python-control state space (dt = Ts).
+
+    One output ``u`` and one input per sensor (:attr:`sensors`, in order): ``e ->
+    u`` for a motor-only controller, ``(e_m, e_a) -> u`` for a ``two_sensor`` one
+    (its block-diagonal realization; :func:`controller_parts` gives the SISO parts).
+    """
+    A, B, C, D = controller.realization()
+    n, k = controller.order, len(controller.sensors)
+    return control.ss(A.reshape(n, n), B.reshape(n, k), C.reshape(1, n), D.reshape(1, k), TS)
+
+
+def plant_system(parameters: np.ndarray, k1: str, output: str = "motor_angle") -> control.StateSpace:
+    """Continuous linearized plant at gear slope ``k1``: motor torque u [Nm] to a plant output.
+
+    Parameters
+    ----------
+    parameters : numpy.ndarray
+        The model's parameter vector.
+    k1 : str
+        Gear slope, ``"low"``, ``"mid"`` or ``"high"``.
+    output : str
+        One of :data:`objectives.plant.OUTPUTS`: ``"motor_angle"`` (qm [rad], the
+        default) or ``"tool_acceleration"`` (a [m/s^2], with its feedthrough).
+
+    Returns
+    -------
+    control.StateSpace
+        ``(A, B, Cy, Dy)`` of :func:`objectives.plant.linearize` and
+        :func:`objectives.plant.linearize_output`.
+    """
+    parameters = np.asarray(parameters, dtype=float)
+    A, B, _, _, _ = linearize(parameters, k1)
+    Cy, Dy, _ = linearize_output(parameters, output, k1)
+    return control.ss(A, B, Cy, Dy)
 
 
 def acceleration_system(parameters: np.ndarray, k1: str) -> control.StateSpace:
@@ -112,9 +169,10 @@ def acceleration_system(parameters: np.ndarray, k1: str) -> control.StateSpace:
     return control.ss(A, B, A[4:5, :], B[4:5, :])
 
 
-def discrete_plant(parameters: np.ndarray, k1: str) -> control.StateSpace:
-    """:func:`plant_system` with a zero-order hold over Ts."""
-    return control.c2d(plant_system(parameters, k1), TS, "zoh")
+def discrete_plant(parameters: np.ndarray, k1: str, output: str = "motor_angle") -> control.StateSpace:
+    """:func:`plant_system` with a zero-order hold over Ts (a feedthrough stays: the
+    acceleration at t_k with u_k held, BENCHMARK.md §9)."""
+    return control.c2d(plant_system(parameters, k1, output), TS, "zoh")
 
 
 def one_sample_delay() -> control.TransferFunction:
@@ -122,9 +180,32 @@ def one_sample_delay() -> control.TransferFunction:
     return control.tf([1.0], [1.0, 0.0], TS)
 
 
-def loop_gain(parameters: np.ndarray, controller: Controller, k1: str) -> control.StateSpace:
-    """Loop gain ``L(z) = P(z) z^-1 C(z)`` of the linearized plant at ``k1`` (negative feedback)."""
-    return discrete_plant(parameters, k1) * one_sample_delay() * controller_system(controller)
+def channel_loop_gains(parameters: np.ndarray, controller: AnyController,
+                       k1: str) -> dict[str, control.StateSpace]:
+    """The loop gain of each sensor channel, by sensor name (negative feedback).
+
+    ``L_j(z) = G_j(z) z^-1 C_j(z)``: the part ``C_j`` of the controller behind
+    the one-sample measurement delay and the plant from torque to the sensor's
+    output, :func:`discrete_plant`. Motor-only: ``{"motor": P(z) z^-1 C(z)}``;
+    ``two_sensor``: ``{"motor": L_m, "tool_acceleration": L_a}``.
+    """
+    parts = controller_parts(controller)
+    return {sensor.name: discrete_plant(parameters, k1, sensor.output) * one_sample_delay()
+            * controller_system(parts[sensor.name]) for sensor in loop_of(controller.sensors)}
+
+
+def loop_gain(parameters: np.ndarray, controller: AnyController, k1: str) -> control.StateSpace:
+    """Loop gain of the linearized plant at ``k1``, broken at the plant input (negative feedback).
+
+    ``L(z) = P(z) z^-1 C(z)`` for a motor-only controller; the sum of the
+    channels of :func:`channel_loop_gains`, ``L = L_m + L_a``, for a
+    ``two_sensor`` one (``u = C_m(e_m) + C_a(e_a)``).
+    """
+    channels = list(channel_loop_gains(parameters, controller, k1).values())
+    total = channels[0]
+    for channel in channels[1:]:
+        total = total + channel
+    return total
 
 
 def sensitivity(loop: control.LTI) -> control.LTI:
@@ -240,27 +321,46 @@ def margins(loop: control.LTI, f_min_hz: float = MARGIN_F_MIN_HZ,
 
 @dataclass(frozen=True)
 class LoopAnalysis:
-    """The loop of one controller with the linearized Mnom at one gear slope."""
+    """The loop of one controller with the linearized Mnom at one gear slope.
+
+    ``loop``, ``sensitivity`` and ``margins`` are those of the total loop gain.
+    For a multi-sensor controller ``channels`` and ``channel_margins`` hold each
+    channel's loop gain ``L_j`` alone, by sensor name (empty for a motor-only one).
+    """
 
     slope: str
     loop: FrequencyResponse
     sensitivity: FrequencyResponse
     margins: Margins
     spectral_radius: float          # of the linear closed loop (objectives.constraints)
+    channels: dict[str, FrequencyResponse] = field(default_factory=dict)
+    channel_margins: dict[str, Margins] = field(default_factory=dict)
 
     @property
     def stable(self) -> bool:
         return self.spectral_radius < 1.0
 
 
-def analyze_loop(model: Model, controller: Controller, slope: str,
+def analyze_loop(model: Model, controller: AnyController, slope: str,
                  f_hz: np.ndarray | None = None) -> LoopAnalysis:
-    """Loop gain, sensitivity and margins of ``controller`` on ``model`` at ``slope``."""
+    """Loop gain, sensitivity and margins of ``controller`` on ``model`` at ``slope``.
+
+    For a multi-sensor controller also the loop gain and margins of each channel
+    (:func:`channel_loop_gains`); the margins, ``S`` and stability are those of
+    their sum.
+    """
     f_hz = frequency_grid_hz(LOOP_F_MIN_HZ, LOOP_F_MAX_HZ) if f_hz is None else f_hz
     L = loop_gain(model.parameter_vector, controller, slope)
+    channels, channel_margins = {}, {}
+    if is_multi_sensor(controller):
+        for name, L_j in channel_loop_gains(model.parameter_vector, controller, slope).items():
+            channels[name] = frequency_response(L_j, f_hz,
+                                                phase_from=CHANNEL_PHASE_FROM.get(name, -360.0))
+            channel_margins[name] = margins(L_j)
     return LoopAnalysis(slope, frequency_response(L, f_hz, phase_from=-360.0),
                         frequency_response(sensitivity(L), f_hz),
-                        margins(L), constraints.spectral_radius(model.parameters, controller, slope))
+                        margins(L), constraints.spectral_radius(model.parameters, controller, slope),
+                        channels, channel_margins)
 
 
 # --- Runs ------------------------------------------------------------------------
@@ -304,7 +404,7 @@ class TimeRun:
         return self.run.spec.model
 
 
-def simulate_runs(evaluation: Evaluation, controllers: dict[str, Controller],
+def simulate_runs(evaluation: Evaluation, controllers: dict[str, AnyController],
                   labels: dict[str, str]) -> list[TimeRun]:
     """Re-run the shown runs (the evaluation keeps measures, not signals)."""
     result = []
@@ -458,28 +558,76 @@ def time_response_figure(time_run: TimeRun, path: Path) -> Path:
 # --- 2. Controller frequency responses (paper Fig. 15, 16) ------------------------
 
 
-def controller_bode_figure(controllers: Sequence[tuple[str, Controller]], path: Path) -> Path:
-    """Magnitude and phase of one or more controllers, overlaid."""
+def _is_zero(controller: Controller) -> bool:
+    """A part that is identically zero (e.g. the tool-acceleration part of a motor-only
+    design written as two_sensor): it has no frequency response to draw."""
+    num, _ = controller.transfer_function()
+    return not np.any(num)
+
+
+#: The magnitude range [dB] of a two-sensor controller's Bode panels.
+BODE_RANGE_DB = 100.0
+
+
+def controller_bode_figure(controllers: Sequence[tuple[str, AnyController]], path: Path) -> Path:
+    """Magnitude and phase of one or more controllers, overlaid.
+
+    Motor-only controllers give one column, ``e -> u``. If any controller is
+    multi-sensor, there is one column per sensor input: the motor part ``C_m``,
+    ``e_m -> u`` [Nm/rad] (a motor-only controller is drawn there), and the
+    tool-acceleration part ``C_a``, ``e_a -> u`` [Nm/(m/s²)]; each controller
+    keeps its colour across the columns, and a part that is identically zero is
+    only named in the legend.
+    """
     f = frequency_grid_hz(0.1, points=1200)
-    fig = Figure(figsize=(10, 7.5), layout="constrained")
-    ax_m, ax_p = fig.subplots(2, 1, sharex=True)
+    inputs = list(dict.fromkeys(name for _, c in controllers for name in c.sensors))
+    single = inputs == ["motor"]
+    fig = Figure(figsize=(10, 7.5) if single else (8 * len(inputs), 7.5), layout="constrained")
+    axes = fig.subplots(2, len(inputs), sharex=True, squeeze=False)
     styles = ("-", "--", "-.", ":")
     for i, (label, controller) in enumerate(controllers):
-        r = frequency_response(controller_system(controller), f)
         style = dict(color=f"C{i % 10}", linestyle=styles[(i // 10 + i) % 4 if i else 0],
                      linewidth=2.0 if i == 0 else 1.5)
-        ax_m.semilogx(f, r.magnitude_db, label=label, **style)
-        ax_p.semilogx(f, r.phase_deg, label=label, **style)
-    fig.suptitle("Controller frequency response C(e^jωTs), e → u"
-                 if len(controllers) == 1 else "Controller frequency responses, e → u", fontsize=13)
-    ax_m.set_ylabel("magnitude |C| [dB re 1 Nm/rad]")
-    ax_p.set_ylabel("phase arg C [deg]")
-    ax_p.set_xlabel(f"frequency [Hz] (Nyquist {0.5 / bm.SAMPLE_TIME:g} Hz)")
-    ax_p.set_xlim(f[0], f[-1])
-    ax_p.yaxis.set_major_locator(_degree_locator())
-    for ax in (ax_m, ax_p):
-        ax.grid(True, which="both", alpha=0.35)
-        ax.legend(fontsize=9, loc="best")
+        parts = controller_parts(controller)
+        for name in inputs:
+            if name not in parts:   # a motor-only controller beside a two-sensor one
+                axes[0, inputs.index(name)].plot([], [], label=f"{label}: no C_{CHANNELS[name][0]}",
+                                                 **style)
+        for name, part in parts.items():
+            ax_m, ax_p = axes[:, inputs.index(name)]
+            if _is_zero(part) and not single:
+                ax_m.plot([], [], label=f"{label}: C_{CHANNELS[name][0]} = 0", **style)
+                continue
+            r = frequency_response(controller_system(part), f)
+            ax_m.semilogx(f, r.magnitude_db, label=label, **style)
+            ax_p.semilogx(f, r.phase_deg, label=label, **style)
+    if single:
+        fig.suptitle("Controller frequency response C(e^jωTs), e → u"
+                     if len(controllers) == 1 else "Controller frequency responses, e → u",
+                     fontsize=13)
+        axes[0, 0].set_ylabel("magnitude |C| [dB re 1 Nm/rad]")
+        axes[1, 0].set_ylabel("phase arg C [deg]")
+    else:
+        fig.suptitle("Controller frequency response per sensor input, u = C_m(e_m) + C_a(e_a)"
+                     if len(controllers) == 1 else
+                     "Controller frequency responses per sensor input, u = C_m(e_m) + C_a(e_a)",
+                     fontsize=13)
+        for column, name in enumerate(inputs):
+            sub, what, unit = CHANNELS[name]
+            axes[0, column].set_title(f"{what}: C_{sub}(e^jωTs), e_{sub} → u", fontsize=11)
+            axes[0, column].set_ylabel(f"magnitude |C_{sub}| [dB re 1 {unit}]")
+            axes[1, column].set_ylabel(f"phase arg C_{sub} [deg]")
+            # At most BODE_RANGE_DB shown: a Tustin zero at z = -1 dives to -160 dB.
+            low, high = axes[0, column].get_ylim()
+            axes[0, column].set_ylim(max(low, high - BODE_RANGE_DB), high)
+    for ax_m, ax_p in axes.T:
+        ax_p.set_xlabel(f"frequency [Hz] (Nyquist {0.5 / bm.SAMPLE_TIME:g} Hz)")
+        ax_p.set_xlim(f[0], f[-1])
+        ax_p.yaxis.set_major_locator(_degree_locator())
+        for ax in (ax_m, ax_p):
+            ax.grid(True, which="both", alpha=0.35)
+            if ax.get_legend_handles_labels()[0]:   # an all-zero part draws no phase
+                ax.legend(fontsize=9, loc="best")
     return save(fig, path)
 
 
@@ -571,6 +719,99 @@ def loop_figure(title: str, analyses: Sequence[LoopAnalysis], k1_values: dict[st
     ax_s.set_xlim(analyses[0].loop.f_hz[0], analyses[0].loop.f_hz[-1])
     for ax in (ax_m, ax_p, ax_s):
         ax.grid(True, which="both", alpha=0.35)
+    return save(fig, path)
+
+
+def channel_names(analysis: LoopAnalysis) -> str:
+    """``"L = L_m + L_a"`` for a multi-sensor loop, ``""`` for a motor-only one."""
+    if not analysis.channels:
+        return ""
+    return "L = " + " + ".join(f"L_{CHANNELS[n][0]}" for n in analysis.channels)
+
+
+#: Colour of each loop gain in a one-design channel figure (the total: ``"total"``).
+CHANNEL_COLOR = {"total": "0.15", "motor": "C0", "tool_acceleration": "C3"}
+#: Line style of each loop gain in a several-design channel figure.
+CHANNEL_STYLE = {"total": "-", "motor": ":", "tool_acceleration": "-."}
+
+
+def channel_figure(title: str, designs: Sequence[tuple[str, Sequence[LoopAnalysis]]],
+                   k1_values: dict[str, float], path: Path) -> Path:
+    """|L_j| and arg L_j of each sensor channel beside the total L, one column per gear slope.
+
+    Parameters
+    ----------
+    title : str
+        The figure's title.
+    designs : sequence of (str, sequence of LoopAnalysis)
+        Each design's label and its analyses, one per gear slope; designs whose
+        analyses have no :attr:`LoopAnalysis.channels` (motor-only) are skipped
+        but keep their colour index.
+    k1_values : dict[str, float]
+        The gear slope values [Nm/rad] by slope name, for the column titles.
+    path : pathlib.Path
+        The PNG to write.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``. One design: a colour per loop gain (L black, L_m blue, L_a
+        red). Several (``compare``): the colour of the design (its index) and
+        a line style per loop gain (L solid, L_m dotted, L_a dash-dotted).
+    """
+    one = len(designs) == 1
+    slopes = list(dict.fromkeys(a.slope for _, analyses in designs for a in analyses))
+    fig = Figure(figsize=(14, 8), layout="constrained")
+    axes = fig.subplots(2, len(slopes), sharex=True, sharey="row", squeeze=False)
+    fig.suptitle(title, fontsize=13)
+    kinds: dict[str, str] = {}
+    f_hz = None
+    for i, (label, analyses) in enumerate(designs):
+        if not any(a.channels for a in analyses):
+            continue
+        if not one:
+            axes[0, -1].plot([], [], color=f"C{i % 10}", linewidth=2.0, label=label)
+        for a in analyses:
+            ax_m, ax_p = axes[:, slopes.index(a.slope)]
+            curves = [("total", channel_names(a), a.loop)] + [
+                (name, f"L_{CHANNELS[name][0]}: {CHANNELS[name][1]} channel alone", response)
+                for name, response in a.channels.items()]
+            for name, what, response in curves:
+                kinds.setdefault(name, what)
+                if one:
+                    style = dict(color=CHANNEL_COLOR.get(name, "C2"), linestyle="-")
+                else:
+                    style = dict(color=f"C{i % 10}", linestyle=CHANNEL_STYLE.get(name, "--"))
+                style["linewidth"] = (2.4 if one else 1.8) if name == "total" else 1.2
+                shown = dict(label=what) if one and a is analyses[-1] else {}
+                if not np.any(response.magnitude):   # a zero part: no response to draw
+                    if shown:
+                        axes[0, -1].plot([], [], label=f"{what} (zero)", **style)
+                    continue
+                ax_m.semilogx(response.f_hz, response.magnitude_db, **shown, **style)
+                ax_p.semilogx(response.f_hz, response.phase_deg, **style)
+                f_hz = response.f_hz
+    if not one:
+        for name, what in kinds.items():
+            axes[0, -1].plot([], [], color="0.3", linestyle=CHANNEL_STYLE.get(name, "--"),
+                             linewidth=1.2, label=what)
+    for column, slope in enumerate(slopes):
+        ax_m, ax_p = axes[:, column]
+        ax_m.set_title(f"k1_{slope} = {k1_values[slope]:g} Nm/rad", fontsize=11)
+        ax_m.axhline(0.0, color="0.2", linewidth=0.9)
+        low, high = ax_p.get_ylim()
+        for k in range(math.ceil((low + 180) / 360), math.floor((high + 180) / 360) + 1):
+            ax_p.axhline(-180 + 360 * k, color="0.2", linewidth=0.9, linestyle=":")
+        ax_p.set_xlabel(f"frequency [Hz] (Nyquist {0.5 / bm.SAMPLE_TIME:g} Hz)")
+        if f_hz is not None:
+            ax_p.set_xlim(f_hz[0], f_hz[-1])
+        ax_p.yaxis.set_major_locator(_degree_locator())
+        for ax in (ax_m, ax_p):
+            ax.grid(True, which="both", alpha=0.35)
+    axes[0, 0].set_ylim(-60, None)
+    axes[0, 0].set_ylabel("|L| [dB]")
+    axes[1, 0].set_ylabel("arg L [deg]")
+    axes[0, -1].legend(fontsize=8.5, loc="upper right", framealpha=0.95)
     return save(fig, path)
 
 
@@ -981,6 +1222,9 @@ FIGURE_FILES = {
     "controller_bode": "controller_bode.png",
     "loop_gain": "loop_gain.png", "loop_gain_C1": "loop_gain_c1.png",
     "loop_gain_C2": "loop_gain_c2.png",
+    # Two-sensor controllers only: the loop gain of each sensor channel.
+    "loop_channels": "loop_channels.png", "loop_channels_C1": "loop_channels_c1.png",
+    "loop_channels_C2": "loop_channels_c2.png",
     "plant": "plant.png",
 }
 SET_COLUMNS = {"nom": "Mnom", "M1": "worst of M1", "M2": "worst of M2"}
@@ -1017,7 +1261,7 @@ def _fmt(value, digits: int = 3) -> str:
     return f"{value:.{digits}f}"
 
 
-def controller_name(controller: Controller, fallback: str) -> str:
+def controller_name(controller: AnyController, fallback: str) -> str:
     name = controller.spec.get("name")
     return str(name) if isinstance(name, str) and name.strip() else fallback
 
@@ -1083,44 +1327,98 @@ def _crossings(values, freqs, fmt: str) -> str:
     return ", ".join(fmt.format(v, f) for v, f in zip(values, freqs)) or "none"
 
 
+def _margin_cells(m: Margins) -> list[str]:
+    return [_fmt(m.gain, 3), _fmt(m.gain_db, 1), _fmt(m.gain_hz, 1),
+            _fmt(m.phase_deg, 1), _fmt(m.phase_hz, 1),
+            _fmt(m.delay_s * 1e3, 3), _fmt(m.delay_samples, 2),
+            _fmt(m.ms, 2), _fmt(m.ms_db, 1), _fmt(m.ms_hz, 1)]
+
+
+def _crossing_cells(m: Margins) -> list[str]:
+    return [_crossings(m.all_gains, m.all_gain_hz, "{:.3g} at {:.3g} Hz"),
+            _crossings(m.all_phases_deg, m.all_phase_hz, "{:.1f}° at {:.3g} Hz")]
+
+
 def margins_table(loops: dict[str, list[LoopAnalysis]], labels: dict[str, str]) -> Table:
+    """The margins of every loop analysed, one row per controller and gear slope.
+
+    A multi-sensor controller's row holds the margins of its total loop gain
+    ``L = L_m + L_a`` (the closed loop's); a row per channel follows with the
+    margins of that channel's loop gain alone (the other part removed), whose
+    closed-loop column is ``-``.
+    """
     rows = []
     for role, analyses in loops.items():
         for a in analyses:
             m = a.margins
-            rows.append([labels[role], f"k1_{a.slope} = {K1_VALUES[a.slope]:g}",
-                         _fmt(m.gain, 3), _fmt(m.gain_db, 1), _fmt(m.gain_hz, 1),
-                         _fmt(m.phase_deg, 1), _fmt(m.phase_hz, 1),
-                         _fmt(m.delay_s * 1e3, 3), _fmt(m.delay_samples, 2),
-                         _fmt(m.ms, 2), _fmt(m.ms_db, 1), _fmt(m.ms_hz, 1),
-                         f"{'stable' if a.stable else 'UNSTABLE'} ({a.spectral_radius:.5f})",
-                         _crossings(m.all_gains, m.all_gain_hz, "{:.3g} at {:.3g} Hz"),
-                         _crossings(m.all_phases_deg, m.all_phase_hz, "{:.1f}° at {:.3g} Hz")])
+            slope = f"k1_{a.slope} = {K1_VALUES[a.slope]:g}"
+            label = f"{labels[role]}: {channel_names(a)}" if a.channels else labels[role]
+            rows.append([label, slope] + _margin_cells(m)
+                        + [f"{'stable' if a.stable else 'UNSTABLE'} ({a.spectral_radius:.5f})"]
+                        + _crossing_cells(m))
+            for name, channel in a.channel_margins.items():
+                sub, what, _ = CHANNELS[name]
+                rows.append([f"{labels[role]}: L_{sub} alone ({what})", slope]
+                            + _margin_cells(channel) + ["-"] + _crossing_cells(channel))
     header = ["controller", "gear slope [Nm/rad]", "GM [-]", "GM [dB]", "at [Hz]", "PM [deg]",
               "at [Hz]", "delay margin [ms]", "[samples]", "Ms [-]", "Ms [dB]", "at [Hz]",
               "closed loop (spectral radius)", "all gain crossings of -180°", "all phase margins"]
-    return Table(header, rows, "Loop margins: Mnom linearized, L = P(z) z^-1 C(z)",
-                 "ll" + "r" * 10 + "lll")
+    caption = "Loop margins: Mnom linearized, L = P(z) z^-1 C(z)"
+    if any(a.channels for analyses in loops.values() for a in analyses):
+        caption += ("; two-sensor: L = L_m + L_a, L_m = C_m(z) z^-1 G_qm(z), "
+                    "L_a = C_a(z) z^-1 G_a(z), each channel also alone")
+    return Table(header, rows, caption, "ll" + "r" * 10 + "lll")
 
 
-def controllers_blocks(controllers: list[tuple[str, Controller]]) -> list[Block]:
+def structure_text(controller: AnyController) -> str:
+    """``"pid"``; a multi-sensor controller with its parts: ``"two_sensor (pid + tf)"``."""
+    if not is_multi_sensor(controller):
+        return controller.structure
+    parts = " + ".join(part.structure for part in controller_parts(controller).values())
+    return f"{controller.structure} ({parts})"
+
+
+def _tf_code(title: str, controller: Controller, suffix: str = "") -> str:
+    num, den = controller.transfer_function()
+    return (f"# {title}\nnum{suffix} = [{', '.join(repr(float(v)) for v in num)}]\n"
+            f"den{suffix} = [{', '.join(repr(float(v)) for v in den)}]")
+
+
+def controllers_blocks(controllers: list[tuple[str, AnyController]]) -> list[Block]:
+    """The controllers table (structure, order, file) and their transfer functions.
+
+    A multi-sensor controller gets a row for the file and one per part (its
+    structure and order), and one transfer function per part, ``num_m``/``den_m``
+    (e_m -> u) and ``num_a``/``den_a`` (e_a -> u).
+    """
     rows, code = [], []
     for label, c in controllers:
         rows.append([label, c.structure, str(c.order), json.dumps(c.to_dict())])
-        num, den = c.transfer_function()
-        code.append(f"# {label}\nnum = [{', '.join(repr(float(v)) for v in num)}]\n"
-                    f"den = [{', '.join(repr(float(v)) for v in den)}]")
+        if not is_multi_sensor(c):
+            code.append(_tf_code(label, c))
+            continue
+        for name, part in controller_parts(c).items():
+            sub, what, unit = CHANNELS[name]
+            rows.append([f"{label}: part C_{sub}, e_{sub} → u ({what})", part.structure,
+                         str(part.order), f'its "{name}" entry'])
+            code.append(_tf_code(f"{label}: part C_{sub}(z), e_{sub} = -({what}) -> u [Nm], "
+                                 f"gain {unit}", part, f"_{sub}"))
+    text = f"As discrete transfer functions in powers of z^-1 (Ts = {bm.SAMPLE_TIME} s):"
+    if any(is_multi_sensor(c) for _, c in controllers):
+        text = (f"As discrete transfer functions in powers of z^-1 (Ts = {bm.SAMPLE_TIME} s), "
+                "a two-sensor controller one per part, u = C_m(e_m) + C_a(e_a):")
     return [Table(["controller", "structure", "order", "controller file"], rows, "Controllers",
                   "llrl"),
-            Paragraph(f"As discrete transfer functions in powers of z^-1 (Ts = {bm.SAMPLE_TIME} s):"),
+            Paragraph(text),
             Code("\n\n".join(code))]
 
 
 # --- The design part -----------------------------------------------------------
 
 
-def design_report(out_dir: Path, c2: Controller, c1: Controller | None, names: dict[str, str],
-                  comparisons: list[tuple[str, Controller]] = (), report: Report | None = None,
+def design_report(out_dir: Path, c2: AnyController, c1: AnyController | None,
+                  names: dict[str, str], comparisons: list[tuple[str, AnyController]] = (),
+                  report: Report | None = None,
                   evaluator: Evaluator | None = None) -> tuple[Report, list[Block]]:
     """Evaluate the design (C1, C2) and draw its figures; return the report and page blocks.
 
@@ -1166,9 +1464,11 @@ def design_report(out_dir: Path, c2: Controller, c1: Controller | None, names: d
     bode_items += list(comparisons)
     name = FIGURE_FILES["controller_bode"]
     files.append(controller_bode_figure(bode_items, out_dir / name))
+    inputs = ("per sensor input: the motor part C_m, e_m → u, and the tool-acceleration part "
+              "C_a, e_a → u" if any(is_multi_sensor(c) for _, c in bode_items) else "e → u")
     blocks += [Heading("Controller frequency response (paper Fig. 15, 16)"),
                FigureRef(name, "Magnitude and phase of " + ", ".join(l for l, _ in bode_items)
-                         + " (e → u).")]
+                         + f" ({inputs}).")]
 
     loops: dict[str, list[LoopAnalysis]] = {}
     blocks.append(Heading("Loop gain, margins and sensitivity (Mnom, linearized)"))
@@ -1178,13 +1478,25 @@ def design_report(out_dir: Path, c2: Controller, c1: Controller | None, names: d
         for a in analyses:
             report.margins[(role, a.slope)] = a.margins
         name = FIGURE_FILES["loop_gain" if same else f"loop_gain_{role}"]
-        files.append(loop_figure(
-            f"Loop gain L = P(z)·z⁻¹·C(z) of Mnom with {labels[role]}", analyses, K1_VALUES,
-            out_dir / name))
+        what = "L = L_m + L_a" if is_multi_sensor(controller) else "L = P(z)·z⁻¹·C(z)"
+        files.append(loop_figure(f"Loop gain {what} of Mnom with {labels[role]}", analyses,
+                                 K1_VALUES, out_dir / name))
         blocks.append(FigureRef(name, f"Loop gain with {labels[role]}: the plant linearized at "
                                       "k1_low and k1_high, zero-order hold, the 0.5 ms measurement "
                                       "delay; gain and phase margins marked (python-control "
                                       "stability_margins), and the sensitivity S = 1/(1+L)."))
+        if is_multi_sensor(controller):
+            name = FIGURE_FILES["loop_channels" if same else f"loop_channels_{role}"]
+            files.append(channel_figure(
+                f"Loop gain per sensor channel of Mnom with {labels[role]}: L = L_m + L_a, "
+                "broken at the plant input\nL_m = C_m(z)·z⁻¹·G_qm(z) (motor angle), "
+                "L_a = C_a(z)·z⁻¹·G_a(z) (tool acceleration)",
+                [(labels[role], analyses)], K1_VALUES, out_dir / name))
+            blocks.append(FigureRef(name, f"The loop gain of each sensor channel of {labels[role]} "
+                                          "alone beside their sum L (whose margins are above): "
+                                          "L_m through the motor angle, L_a through the tool "
+                                          "acceleration (G_a: the plant's linearized acceleration "
+                                          "output), each behind the one-sample delay."))
     blocks += [margins_table(loops, {role: role.replace("=", " = ") for role in roles}),
                Paragraph("Margins of the linearized loop at one gear slope; the benchmark's "
                          f"robustness runs use gain x{bm.ROBUST_GAIN:g} and Td = "
