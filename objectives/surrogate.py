@@ -5,8 +5,12 @@ kinks, the measures are maxima, peak-to-peaks and last-exit times, the cost
 takes the worst model of a set. This module replaces each of these by a
 smooth function with a parameter that recovers the true one in its limit, and
 differentiates the result exactly (reverse-mode AD) with respect to the
-controller's realization ``vec(A) (column-major), B, C, D``
-(:func:`realization`).
+controller's realization ``vec(A), vec(B), C, D`` (column-major, one column of
+``B`` and entry of ``D`` per sensor; :func:`realization`). The loop is the
+controller's (:mod:`objectives.sensors`): the benchmark's motor angle alone,
+or with the tool acceleration of BENCHMARK.md §9 for a ``two_sensor``
+controller, whose parts' block-diagonal realization is differentiated through
+both channels at once.
 
 Approximations (all parameters in :class:`SurrogateSettings`)
 -------------------------------------------------------------
@@ -16,11 +20,14 @@ Closed loop
     gear's ramps softplus-smoothed, ``max(s, 0) -> eps log(1 + exp(s/eps))``,
     ``eps = gear_width`` [rad] (:func:`objectives.plant.gear_torque`). The
     width is a run-time input of the generated code, so one compiled library
-    per controller order serves every width. The saturation is kept exact
-    (``fmin/fmax``: its derivative is 0 in saturation, 1 outside, a valid
-    subgradient at the corner). As ``gear_width -> 0`` the loop is the RK4
-    loop of the true gear, which agrees with the true (exact ZOH) rollout to
-    about 1e-7 of the range of z (``tests/test_integrator.py``).
+    per controller order and loop serves every width. A measured tool
+    acceleration takes the same smooth gear (it contains the gear torque).
+    The saturation is kept exact (``fmin/fmax``: its derivative is 0 in
+    saturation, 1 outside, a valid subgradient at the corner). As
+    ``gear_width -> 0`` the loop is the RK4 loop of the true gear, which
+    agrees with the true (exact ZOH) rollout to about 1e-7 of the range of z
+    (``tests/test_integrator.py``; for the two-sensor loop
+    ``tests/test_surrogate.py``).
 Smooth max
     ``smax_T(x) = T log sum_k exp(x_k / T)``: above ``max(x)`` by at most
     ``T log(len(x))`` (less where only a few samples are near the top), equal
@@ -56,8 +63,9 @@ Worst model of a set
     by at most ``model_temperature log(10)``.
 Cost
     ``V_nom, V1, V2`` the weighted sums (:data:`objectives.benchmark.WEIGHTS`)
-    of the smooth worst cases, ``V_C2 = V1 + 0.3 V2``; objectives ``"V_nom"``
-    (roles C1 and C2), ``"V1"``, ``"V2"``, ``"V_C2"`` (role C2), or one of the
+    of the smooth worst cases, ``V_C2 = V1 + 0.3 V2``, ``V = 0.6 V_nom + V_C2``
+    (C1 = C2); objectives ``"V_nom"`` (roles C1 and C2), ``"V1"``, ``"V2"``,
+    ``"V_C2"``, ``"V"`` (role C2), or one of the
     15 measure names (its smooth worst over the role's scored runs).
 Constraints
     Smooth penalties added to the objective, each
@@ -89,8 +97,8 @@ Divergence
 Computation
     Per run, a compiled C driver (CasADi code generation of the SX sample and
     of its transposed Jacobian, built by ``cc`` and cached like
-    :mod:`objectives.loop`, one library per controller order) runs the forward
-    rollout, keeping the loop states; the soft measures and their
+    :mod:`objectives.loop`, one library per controller order and loop) runs
+    the forward rollout, keeping the loop states; the soft measures and their
     derivatives with respect to the samples ``z_k, u_k`` are closed-form
     numpy. The cost's derivative with respect to each run's measures then
     seeds one reverse sweep per run (exact reverse-mode AD: the sample's
@@ -118,20 +126,23 @@ import scipy.special
 
 from objectives import benchmark as bm
 from objectives import constraints, loop
-from objectives.controller import Controller, from_dict
+from objectives.controller import Controller, MultiSensorController, from_dict
 from objectives.executor import StridedExecutor
-from objectives.cost import c2_share
+from objectives.cost import c2_share, total_cost
 from objectives.disturbances import disturbances
 from objectives.evaluate import RunSpec, role_specs
 from objectives.models import Model
 from objectives.plant import N_PARAMETERS, N_STATES, plant_rhs, rk4_step
+from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
 
 #: Samples of the full benchmark run.
 N = bm.N_SAMPLES
 #: Names of the per-model soft measures, in the order of their vectors.
 SOFT_MEASURE_NAMES: tuple[str, ...] = bm.MEASURE_NAMES + ("limit_cycle_um",)
 _LIMIT_CYCLE = len(bm.MEASURE_NAMES)
-OBJECTIVES = ("V_nom", "V1", "V2", "V_C2") + bm.MEASURE_NAMES
+OBJECTIVES = ("V_nom", "V1", "V2", "V_C2", "V") + bm.MEASURE_NAMES
+#: The objectives only role C2 has (they need the model sets M1 and M2).
+C2_OBJECTIVES = ("V1", "V2", "V_C2", "V")
 
 
 @dataclass(frozen=True)
@@ -215,48 +226,102 @@ class SurrogateSettings:
 
 # --- Realization ----------------------------------------------------------------
 
-def realization_size(order: int) -> int:
-    """Length of :func:`realization` for a controller of ``order`` states."""
-    return order * order + 2 * order + 1
+def realization_size(order: int, k: int = 1) -> int:
+    """Length of :func:`realization` for a controller of ``order`` states and ``k`` sensors."""
+    return order * order + order * k + order + k
 
 
-def realization(controller: Controller) -> np.ndarray:
-    """The realization vector ``[vec(A) (column-major), B, C, D]`` of a controller.
+def realization(controller: Controller | MultiSensorController) -> np.ndarray:
+    """The realization vector ``[vec(A), vec(B), C, D]`` (column-major) of a controller.
 
-    It is the controller's slice of :func:`objectives.loop.loop_parameters`;
+    ``B`` is ``order x k`` and ``D`` has ``k`` entries, one per sensor of its
+    loop (``k = 1``: ``[vec(A), B, C, D]``; a :class:`MultiSensorController`
+    gives its parts' block-diagonal realization). It is the controller's
+    slice of :func:`objectives.loop.loop_parameters`;
     :meth:`Surrogate.value_and_gradient` differentiates with respect to it.
     """
-    return np.concatenate([controller.A.ravel(order="F"), controller.B, controller.C,
-                           [controller.D]]).astype(float)
+    A, B, C, D = controller.realization()
+    return np.concatenate([A.ravel(order="F"), B.ravel(order="F"), C, D]).astype(float)
+
+
+def realization_blocks(template: MultiSensorController) -> np.ndarray:
+    """Which entries of a multi-sensor :func:`realization` its parts hold.
+
+    A boolean mask over the vector: False at the entries of ``A`` between
+    different parts and of ``B`` outside a sensor's own part, which a
+    ``two_sensor`` controller has zero (:func:`controller_from_realization`
+    cannot represent them).
+    """
+    orders = [part.order for part in template.parts.values()]
+    n, k = sum(orders), len(orders)
+    owner = np.repeat(np.arange(k), orders)            # the part of each state
+    in_A = (owner[:, None] == owner[None, :]).ravel(order="F")
+    in_B = (owner[:, None] == np.arange(k)[None, :]).ravel(order="F")
+    return np.concatenate([in_A, in_B, np.ones(n + k, dtype=bool)])
 
 
 def controller_from_realization(vector: np.ndarray, order: int,
-                                spec: dict[str, Any] | None = None) -> Controller:
-    """The ``"ss"`` :class:`Controller` of a realization vector.
+                                spec: dict[str, Any] | None = None,
+                                template: MultiSensorController | None = None,
+                                ) -> Controller | MultiSensorController:
+    """The controller of a realization vector: ``"ss"``, or ``"ss"`` parts.
 
     Parameters
     ----------
     vector : array_like
-        ``[vec(A) (column-major), B, C, D]``, length ``order^2 + 2 order + 1``.
+        ``[vec(A) (column-major), B, C, D]``, length ``order^2 + 2 order + 1``;
+        with ``template``, ``[vec(A), vec(B) (order x k), C, D (k)]``
+        (:func:`realization` of a controller like ``template``).
     order : int
-        Number of controller states.
+        Number of controller states (in all).
     spec : dict, optional
         A controller description whose ``name`` and ``description`` are kept.
+    template : MultiSensorController, optional
+        Gives the type, the parts' names and orders: the block-diagonal
+        realization is split back into one ``"ss"`` part per sensor (the
+        parts' states in the template's order).
 
     Raises
     ------
     ValueError
-        If the length does not match the order; :class:`objectives.controller.ControllerError`
-        (a ValueError) if an entry is not finite.
+        If the length does not match the order, if ``template`` has another
+        order, or if an entry outside the parts' blocks
+        (:func:`realization_blocks`) is nonzero;
+        :class:`objectives.controller.ControllerError` (a ValueError) if an
+        entry is not finite.
     """
     vector = np.asarray(vector, dtype=float).ravel()
-    if vector.size != realization_size(order):
-        raise ValueError(f"a realization of order {order} has {realization_size(order)} entries, "
-                         f"got {vector.size}")
+    k = 1 if template is None else len(template.parts)
+    if template is not None and template.order != order:
+        raise ValueError(f"the template controller has order {template.order}, not {order}")
+    size = realization_size(order, k)
+    if vector.size != size:
+        raise ValueError(f"a realization of order {order} with {k} input(s) has {size} "
+                         f"entries, got {vector.size}")
     n2 = order * order
-    A = vector[:n2].reshape(order, order, order="F")
-    B, C, D = vector[n2:n2 + order], vector[n2 + order:n2 + 2 * order], vector[-1]
-    description = {"type": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": float(D)}
+    if template is None:
+        A = vector[:n2].reshape(order, order, order="F")
+        B, C, D = vector[n2:n2 + order], vector[n2 + order:n2 + 2 * order], vector[-1]
+        description = {"type": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(),
+                       "D": float(D)}
+    else:
+        outside = ~realization_blocks(template) & (vector != 0)
+        if outside.any():
+            raise ValueError(f"a {template.structure} controller has no coupling between its "
+                             f"parts: realization entries {np.flatnonzero(outside).tolist()} "
+                             "must be 0")
+        A = vector[:n2].reshape(order, order, order="F")
+        B = vector[n2:n2 + order * k].reshape(order, k, order="F")
+        C = vector[n2 + order * k:n2 + order * k + order]
+        D = vector[-k:]
+        description = {"type": template.structure}
+        first = 0
+        for j, (name, part) in enumerate(template.parts.items()):
+            block = slice(first, first + part.order)
+            description[name] = {"type": "ss", "A": A[block, block].tolist(),
+                                 "B": B[block, j].tolist(), "C": C[block].tolist(),
+                                 "D": float(D[j])}
+            first += part.order
     for key in ("name", "description"):
         if spec and key in spec:
             description[key] = spec[key]
@@ -265,33 +330,40 @@ def controller_from_realization(vector: np.ndarray, order: int,
 
 # --- The smooth closed loop ---------------------------------------------------
 
-def step_function(order: int) -> ca.Function:
+def step_function(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> ca.Function:
     """One sample of the closed loop with the smooth gear, width as an input.
 
     ``step(state, inputs, params, gear_width) -> (next_state, [z_k, u_k])``;
     ``state, inputs, params`` as in :func:`objectives.loop.step_function`
-    (built from the same pieces), which for a fixed ``gear_width`` it equals.
+    for the loop with ``sensors`` (built from the same pieces), which for a
+    fixed ``gear_width`` it equals. The sensors' outputs take the same smooth
+    gear (a measured tool acceleration depends on the gear torque).
     """
-    s = loop.loop_symbols(order)
+    s = loop.loop_symbols(order) if sensors == MOTOR_ONLY else None
     width = ca.SX.sym("gear_width")
+    if s is None:
+        s = loop.loop_symbols(order, sensors, width)
     rhs = lambda x_, um, v_, p_: plant_rhs(x_, um, v_, p_, width)  # noqa: E731
     x_next = rk4_step(rhs, s.x, s.motor_torque, s.tool_torque, s.p, bm.SAMPLE_TIME,
                       bm.RK4_SUBSTEPS)
-    return ca.Function(f"tuner_surrogate_step_n{order}", [s.state, s.inputs, s.params, width],
+    return ca.Function(f"tuner_surrogate_step_n{order}{loop_tag(sensors)}",
+                       [s.state, s.inputs, s.params, width],
                        [ca.vertcat(x_next, s.rest_next), s.outputs],
                        ["state", "inputs", "params", "gear_width"], ["next_state", "outputs"])
 
 
-def adjoint_function(order: int, step: ca.Function | None = None) -> ca.Function:
+def adjoint_function(order: int, step: ca.Function | None = None,
+                     sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> ca.Function:
     """The transposed Jacobian of one sample, applied to adjoint seeds.
 
     ``adjoint(state, inputs, params, gear_width, next_state_bar, outputs_bar)
     -> (state_bar, realization_bar)``: for ``y = [next_state; outputs]`` of
     :func:`step_function` and ``ybar = [next_state_bar; outputs_bar]``,
     ``state_bar = (dy/dstate)^T ybar`` and ``realization_bar = (dy/dr)^T ybar``
-    with ``r`` the controller's slice of ``params``.
+    with ``r`` the controller's slice of ``params`` (:func:`realization`).
+    ``step`` must be :func:`step_function` of the same order and ``sensors``.
     """
-    step = step or step_function(order)
+    step = step or step_function(order, sensors)
     S = ca.SX.sym("state", step.size1_in(0))
     I = ca.SX.sym("inputs", step.size1_in(1))
     P = ca.SX.sym("params", step.size1_in(2))
@@ -300,8 +372,8 @@ def adjoint_function(order: int, step: ca.Function | None = None) -> ca.Function
     lam = ca.SX.sym("next_state_bar", step.size1_in(0))
     seed = ca.SX.sym("outputs_bar", 2)
     y, ybar = ca.vertcat(next_state, outputs), ca.vertcat(lam, seed)
-    r = P[N_PARAMETERS:N_PARAMETERS + realization_size(order)]
-    return ca.Function(f"tuner_surrogate_adjoint_n{order}",
+    r = P[N_PARAMETERS:N_PARAMETERS + realization_size(order, len(sensors))]
+    return ca.Function(f"tuner_surrogate_adjoint_n{order}{loop_tag(sensors)}",
                        [S, I, P, W, lam, seed],
                        [ca.jtimes(y, S, ybar, True), ca.jtimes(y, r, ybar, True)],
                        ["state", "inputs", "params", "gear_width", "next_state_bar",
@@ -309,7 +381,8 @@ def adjoint_function(order: int, step: ca.Function | None = None) -> ca.Function
 
 
 class Engine:
-    """Forward rollouts and reverse sweeps of the smooth loop for one controller order.
+    """Forward rollouts and reverse sweeps of the smooth loop for one controller
+    order and one loop's sensors.
 
     Compiled to C when possible (cached in :func:`objectives.loop.cache_dir`),
     else run in CasADi's virtual machine.
@@ -317,18 +390,21 @@ class Engine:
 
     _VM_CHUNK = 2000
 
-    def __init__(self, order: int, compiled: bool = True):
+    def __init__(self, order: int, compiled: bool = True,
+                 sensors: tuple[Sensor, ...] = MOTOR_ONLY):
         self.order = order
-        self.step = step_function(order)
-        self.adjoint_step = adjoint_function(order, self.step)
+        self.sensors = sensors
+        self.step = step_function(order, sensors)
+        self.adjoint_step = adjoint_function(order, self.step, sensors)
         self.n_state = self.step.size1_in(0)
-        self.n_real = realization_size(order)
-        self.name = f"tuner_surrogate_n{order}"
+        self.n_inputs = self.step.size1_in(1)
+        self.n_real = realization_size(order, len(sensors))
+        self.name = f"tuner_surrogate_n{order}{loop_tag(sensors)}"
         library = None
         if compiled:
             driver = loop.fill_template("surrogate.c", name=self.name,
                                         step=self.step.name(), adjoint=self.adjoint_step.name(),
-                                        ns=self.n_state, nr=self.n_real,
+                                        ns=self.n_state, ni=self.n_inputs, nr=self.n_real,
                                         zbound=repr(float(bm.Z_BOUND)))
             library = loop.compile_library(self.name, [self.step, self.adjoint_step], driver,
                                            (f"{self.name}_forward", f"{self.name}_adjoint"))
@@ -351,7 +427,7 @@ class Engine:
 
     def forward(self, params: np.ndarray, width: float, inputs: np.ndarray,
                 store: bool = False) -> tuple[np.ndarray, np.ndarray, bool, np.ndarray | None]:
-        """Roll out ``inputs`` (``n x 3``: w, v, noise) from rest.
+        """Roll out ``inputs`` (``n x n_inputs``: w, v, one noise per sensor) from rest.
 
         Returns ``(z [m], u [Nm], bounded, states)``; ``states`` (``(n + 1) x
         n_state``, for :meth:`adjoint`) only with ``store``. A run that leaves
@@ -397,24 +473,24 @@ class Engine:
         with self._vm_lock:
             if (kind, n) in self._vm:
                 return self._vm[(kind, n)]
-            ns = self.n_state
+            ns, ni = self.n_state, self.n_inputs
             P = ca.MX.sym("params", self.step.size1_in(2))
             W = ca.MX.sym("gear_width")
             if kind == "forward":
                 S = ca.MX.sym("state", ns)
-                I = ca.MX.sym("inputs", 3, n)
+                I = ca.MX.sym("inputs", ni, n)
                 states, outputs = self.step.mapaccum(n)(S, I, ca.repmat(P, 1, n),
                                                         ca.repmat(W, 1, n))
                 function = ca.Function(f"{self.name}_vm_forward{n}", [S, I, P, W],
                                        [states, outputs])
             else:  # one reverse step per column, the columns backwards in time
                 lam = ca.MX.sym("lam", ns)
-                column = ca.MX.sym("column", ns + 3 + 2)
-                lam_new, g = self.adjoint_step(column[:ns], column[ns:ns + 3], P, W, lam,
-                                          column[ns + 3:])
+                column = ca.MX.sym("column", ns + ni + 2)
+                lam_new, g = self.adjoint_step(column[:ns], column[ns:ns + ni], P, W, lam,
+                                               column[ns + ni:])
                 back = ca.Function("back", [lam, column, P, W], [lam_new, g])
                 L = ca.MX.sym("lam", ns)
-                columns = ca.MX.sym("columns", ns + 5, n)
+                columns = ca.MX.sym("columns", ns + ni + 2, n)
                 lams, gs = back.mapaccum(n)(L, columns, ca.repmat(P, 1, n), ca.repmat(W, 1, n))
                 function = ca.Function(f"{self.name}_vm_back{n}", [L, columns, P, W],
                                        [lams[:, -1], ca.sum2(gs)])
@@ -456,16 +532,18 @@ class Engine:
         return grad
 
 
-_ENGINES: dict[tuple[int, bool], Engine] = {}
+_ENGINES: dict[tuple[int, bool, tuple[Sensor, ...]], Engine] = {}
 _ENGINES_LOCK = threading.Lock()
 
 
-def engine(order: int, compiled: bool = True) -> Engine:
-    """The cached :class:`Engine` of a controller order."""
+def engine(order: int, compiled: bool = True,
+           sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> Engine:
+    """The cached :class:`Engine` of a controller order and a loop's sensors."""
+    key = (order, compiled, sensors)
     with _ENGINES_LOCK:
-        if (order, compiled) not in _ENGINES:
-            _ENGINES[(order, compiled)] = Engine(order, compiled)
-        return _ENGINES[(order, compiled)]
+        if key not in _ENGINES:
+            _ENGINES[key] = Engine(order, compiled, sensors)
+        return _ENGINES[key]
 
 
 # --- Soft measures ----------------------------------------------------------------
@@ -577,7 +655,8 @@ def soft_measures_of(z: np.ndarray, u: np.ndarray, band_mm: float, settings: Sur
 
 # --- Linear stability margin ------------------------------------------------------
 
-def spectral_radius_and_gradient(parameters: tuple[float, ...], controller: Controller,
+def spectral_radius_and_gradient(parameters: tuple[float, ...],
+                                 controller: Controller | MultiSensorController,
                                  slope: str, gain: float = 1.0,
                                  delay_samples: int = bm.DELAY_SAMPLES,
                                  gradient: bool = True) -> tuple[float, np.ndarray | None]:
@@ -588,25 +667,37 @@ def spectral_radius_and_gradient(parameters: tuple[float, ...], controller: Cont
     eigenvalue ``lambda`` and its right and left eigenvectors ``v, w``,
     ``d lambda / d M_ab = conj(w_a) v_b / (w^H v)`` and ``d rho = Re(conj(lambda)
     d lambda) / rho`` (exact where the dominant eigenvalue, or pair, is simple).
+    A sensor with direct feedthrough from the torque (``y = Cy x + Dy u``;
+    neither the motor angle nor the tool acceleration has any: u drives the
+    motor alone) puts ``C`` and ``D`` into its delay line's first row as well.
     """
+    sensors = loop_of(controller.sensors)
+    k = len(sensors)
+    n_real = realization_size(controller.order, k)
     M = constraints.closed_loop_matrix(parameters, controller, slope, gain, delay_samples)
     if not np.all(np.isfinite(M)):
-        return math.inf, np.full(realization_size(controller.order), np.nan) if gradient else None
+        return math.inf, np.full(n_real, np.nan) if gradient else None
     if not gradient:
         return float(np.max(np.abs(np.linalg.eigvals(M)))), None
     eigenvalues, left, right = scipy.linalg.eig(M, left=True, right=True)
-    k = int(np.argmax(np.abs(eigenvalues)))
-    lam, w, v = eigenvalues[k], left[:, k], right[:, k]
+    i = int(np.argmax(np.abs(eigenvalues)))
+    lam, w, v = eigenvalues[i], left[:, i], right[:, i]
     G = np.outer(np.conj(w), v) / (np.conj(w) @ v)           # d lambda / d M
     nx, d, nc = N_STATES, delay_samples, controller.order
-    xc = slice(nx + d, nx + d + nc)
-    measured = nx + d - 1
+    xc = slice(nx + k * d, nx + k * d + nc)
+    measured = [nx + j * d + d - 1 for j in range(k)]        # the read tap of each line
     _, gamma = constraints.discrete_plant(parameters, slope)
     dA = G[xc, xc]                                             # d lambda / d A_ij
-    dB = -G[xc, measured]
+    dB = np.column_stack([-G[xc, m] for m in measured])        # d lambda / d B_ij
     dC = gain * (gamma @ G[:nx, xc])
-    dD = -gain * (gamma @ G[:nx, measured])
-    dlam = np.concatenate([dA.ravel(order="F"), dB, dC, [dD]])
+    dD = np.array([-gain * (gamma @ G[:nx, m]) for m in measured])
+    for j, sensor in enumerate(sensors):
+        _, Dy = constraints._linear_output(parameters, sensor.output, slope)
+        if Dy:                     # line j's input row: Dy u = Dy gain (C xc - sum D_i y_i)
+            first = nx + j * d
+            dC = dC + gain * Dy * G[first, xc]
+            dD = dD - gain * Dy * G[first, measured]
+    dlam = np.concatenate([dA.ravel(order="F"), dB.ravel(order="F"), dC, dD])
     rho = abs(lam)
     return float(rho), np.real(np.conj(lam) * dlam) / rho
 
@@ -618,7 +709,7 @@ class SurrogateResult:
     """One surrogate evaluation.
 
     ``value = objective + penalty`` (``inf`` if a run diverged); ``V`` holds
-    the smooth ``V_nom, V1, V2, V_C2`` the role has; ``measures`` the soft
+    the smooth ``V_nom, V1, V2, V_C2, V`` the role has; ``measures`` the soft
     measures per run (keyed ``"M1[3]"``, robustness runs ``"Mnom, gain x2.5"``;
     None for a diverged run); ``penalties`` each constraint's share of
     ``penalty``; ``gradient`` d value / d realization (NaN if diverged) when
@@ -650,7 +741,9 @@ class Surrogate:
         stability; both with the robustness runs on Mnom (gain x2.5, Td = 2 ms).
     objective : str, optional
         ``"V_nom"`` (default for C1), ``"V_C2"`` (default for C2), ``"V1"``,
-        ``"V2"`` (C2 only), or a measure name (its smooth worst over the scored runs).
+        ``"V2"``, ``"V"`` (C2 only: ``V = 0.6 V_nom + V_C2`` with Mnom's run
+        of C2, as for C1 = C2), or a measure name (its smooth worst over the
+        scored runs).
     settings : SurrogateSettings
         Smoothing and penalty parameters.
     n_jobs : int, optional
@@ -673,7 +766,7 @@ class Surrogate:
         if role not in ("C1", "C2"):
             raise ValueError(f"role must be 'C1' or 'C2', got {role!r}")
         objective = objective or {"C1": "V_nom", "C2": "V_C2"}[role]
-        if objective not in OBJECTIVES or (role == "C1" and objective in ("V1", "V2", "V_C2")):
+        if objective not in OBJECTIVES or (role == "C1" and objective in C2_OBJECTIVES):
             allowed = ("V_nom",) + bm.MEASURE_NAMES if role == "C1" else OBJECTIVES
             raise ValueError(f"objective {objective!r} is not one of {', '.join(allowed)} "
                              f"for role {role}")
@@ -687,14 +780,16 @@ class Surrogate:
         self.store_states = store_states
         self.runs: list[RunSpec] = [s for s in role_specs(role)
                                     if s.regular or settings.robustness_runs]
-        self._inputs = np.ascontiguousarray(loop.benchmark_inputs(n_samples), dtype=float)
+        self._inputs: dict[tuple[Sensor, ...], np.ndarray] = {}
+        self._inputs_lock = threading.Lock()
 
     # -- public API ----------------------------------------------------------------
-    def value(self, controller: Controller) -> float:
+    def value(self, controller: Controller | MultiSensorController) -> float:
         """The surrogate objective (with penalties); ``inf`` if a run diverged."""
         return self.evaluate(controller).value
 
-    def value_and_gradient(self, controller: Controller) -> tuple[float, np.ndarray]:
+    def value_and_gradient(self, controller: Controller | MultiSensorController,
+                           ) -> tuple[float, np.ndarray]:
         """Value and its exact gradient with respect to :func:`realization`.
 
         A diverged run gives ``(inf, all-NaN gradient)``; nothing raises.
@@ -702,7 +797,8 @@ class Surrogate:
         result = self.evaluate(controller, gradient=True)
         return result.value, result.gradient
 
-    def soft_measures(self, controller: Controller, model: Model) -> dict[str, float]:
+    def soft_measures(self, controller: Controller | MultiSensorController,
+                      model: Model) -> dict[str, float]:
         """The 15 soft measures and ``"limit_cycle_um"`` of ``model``'s regular run.
 
         All values are NaN if the run diverged.
@@ -712,7 +808,8 @@ class Surrogate:
             return {k: math.nan for k in SOFT_MEASURE_NAMES}
         return soft.as_dict()
 
-    def evaluate(self, controller: Controller, gradient: bool = False) -> SurrogateResult:
+    def evaluate(self, controller: Controller | MultiSensorController,
+                 gradient: bool = False) -> SurrogateResult:
         """Value, its parts and, with ``gradient``, d value / d realization."""
         store = gradient and self.store_states
         done = self._parallel(self._soft_run, [(controller, r, store) for r in self.runs])
@@ -720,7 +817,7 @@ class Surrogate:
         names = [_run_name(r) for r in self.runs]
         measures = {name: None if s is None else s.as_dict() for name, s in zip(names, soft)}
         diverged = [name for name, s in zip(names, soft) if s is None]
-        n_real = realization_size(controller.order)
+        n_real = realization_size(controller.order, len(controller.sensors))
         if diverged:
             nan = np.full(n_real, np.nan) if gradient else None
             return SurrogateResult(math.inf, math.inf, math.inf, {}, measures, diverged, {}, nan)
@@ -745,40 +842,52 @@ class Surrogate:
         return result
 
     # -- internals -------------------------------------------------------------------
-    def _engine(self, controller: Controller) -> Engine:
-        return engine(controller.order, self.compiled)
+    def _engine(self, controller: Controller | MultiSensorController) -> Engine:
+        return engine(controller.order, self.compiled, loop_of(controller.sensors))
+
+    def _inputs_of(self, controller: Controller | MultiSensorController) -> np.ndarray:
+        """The benchmark's inputs for the controller's loop (w, v, one noise per sensor)."""
+        sensors = loop_of(controller.sensors)
+        with self._inputs_lock:
+            if sensors not in self._inputs:
+                self._inputs[sensors] = np.ascontiguousarray(
+                    loop.benchmark_inputs(self.n_samples, sensors), dtype=float)
+            return self._inputs[sensors]
 
     @staticmethod
-    def _params(controller: Controller, run: RunSpec) -> np.ndarray:
+    def _params(controller: Controller | MultiSensorController, run: RunSpec) -> np.ndarray:
         return loop.loop_parameters(run.model.parameter_vector, controller, run.gain,
                                     run.delay_samples)
 
-    def _soft_run(self, controller: Controller, run: RunSpec,
+    def _soft_run(self, controller: Controller | MultiSensorController, run: RunSpec,
                   store: bool) -> tuple[SoftRun | None, np.ndarray | None]:
         """Forward rollout and soft measures of one run (None if it diverged)."""
         with np.errstate(all="ignore"):
             z, u, bounded, states = self._engine(controller).forward(
-                self._params(controller, run), self.settings.gear_width, self._inputs, store)
+                self._params(controller, run), self.settings.gear_width,
+                self._inputs_of(controller), store)
             if not bounded:
                 return None, None
             return soft_measures_of(z, u, bm.SETTLING_BAND_MM[run.model.set_name], self.settings,
                                     limit_cycle_only=not run.regular), states
 
-    def _adjoint_run(self, controller: Controller, run: RunSpec, soft: SoftRun,
-                     states: np.ndarray | None, seed: np.ndarray) -> np.ndarray:
+    def _adjoint_run(self, controller: Controller | MultiSensorController, run: RunSpec,
+                     soft: SoftRun, states: np.ndarray | None, seed: np.ndarray) -> np.ndarray:
         """d(seed . soft measures)/d realization for one run."""
         gz, gu = soft.backward(seed)
         params = self._params(controller, run)
+        inputs = self._inputs_of(controller)
         with np.errstate(all="ignore"):
             if states is None:    # store_states=False: recompute the forward pass
                 *_, states = self._engine(controller).forward(
-                    params, self.settings.gear_width, self._inputs, store=True)
+                    params, self.settings.gear_width, inputs, store=True)
             return self._engine(controller).adjoint(params, self.settings.gear_width,
-                                                    self._inputs, states, gz, gu)
+                                                    inputs, states, gz, gu)
 
     def _parallel(self, function, tasks: list[tuple]) -> list:
         if tasks:
             self._engine(tasks[0][0])  # build (or load) once, not once per thread
+            self._inputs_of(tasks[0][0])
         return self.executor.map(lambda task: function(*task), tasks)
 
     def _hinge(self, value: float, threshold: float) -> tuple[float, float]:
@@ -789,10 +898,11 @@ class Surrogate:
         w = self.settings.penalty_weight
         return w * excess ** 2, 2 * w * excess / threshold
 
-    def _spectral_penalty(self, controller: Controller, gradient: bool):
+    def _spectral_penalty(self, controller: Controller | MultiSensorController, gradient: bool):
         """Penalty on spectral radii above ``exp(-spectral_margin_per_s Ts)``, and its gradient."""
         s = self.settings
-        total, grad = 0.0, np.zeros(realization_size(controller.order))
+        total = 0.0
+        grad = np.zeros(realization_size(controller.order, len(controller.sensors)))
         if s.spectral_margin_per_s is None:
             return total, grad
         threshold = math.exp(-s.spectral_margin_per_s * bm.SAMPLE_TIME)
@@ -843,6 +953,9 @@ class Surrogate:
         if "V1" in V and "V2" in V:
             V["V_C2"] = c2_share(V["V1"], V["V2"])
             dV["V_C2"] = bm.BETA_1 * dV["V1"] + bm.BETA_2 * dV["V2"]
+            if "V_nom" in V:
+                V["V"] = total_cost(V["V_nom"], V["V1"], V["V2"])
+                dV["V"] = bm.BETA_NOM * dV["V_nom"] + dV["V_C2"]
 
         if self.objective in V:
             objective, seeds = V[self.objective], dV[self.objective].copy()
@@ -871,8 +984,8 @@ class Surrogate:
         return float(objective), V, penalties, seeds
 
 
-__all__ = ["N", "OBJECTIVES", "SOFT_MEASURE_NAMES", "Engine", "SoftRun", "Surrogate",
-           "SurrogateResult", "SurrogateSettings", "adjoint_function", "controller_from_realization",
-           "engine", "realization", "realization_size", "smooth_max", "smooth_ptp",
-           "soft_measures_of", "soft_settling_time", "spectral_radius_and_gradient",
-           "step_function"]
+__all__ = ["C2_OBJECTIVES", "N", "OBJECTIVES", "SOFT_MEASURE_NAMES", "Engine", "SoftRun",
+           "Surrogate", "SurrogateResult", "SurrogateSettings", "adjoint_function",
+           "controller_from_realization", "engine", "realization", "realization_blocks",
+           "realization_size", "smooth_max", "smooth_ptp", "soft_measures_of",
+           "soft_settling_time", "spectral_radius_and_gradient", "step_function"]

@@ -125,3 +125,90 @@ def test_refine_starts_in_distinct_basins():
     assert [t.number for t in best_trials(study, 2)] == [0, 3]
     assert [t.number for t in best_trials(study, 5)] == [0, 3]
     assert [t.number for t in best_trials(study, 3, distance=0.0)] == [0, 1, 2]
+
+
+# --- Two sensors: a <motor>+acc structure (BENCHMARK.md section 9) ----------------------
+
+def acc_study(folder, n_trials=30):
+    """A small study like studies/acc_best.toml (its objective V, sampler and
+    space) with the structure pid+acc: the reference PID enqueued (acc_gain = 0)."""
+    import tomllib
+
+    from conftest import ROOT
+
+    shipped = tomllib.loads((ROOT / "studies" / "acc_best.toml").read_text())
+    keys = ("Kp", "Ki", "Kd", "Tf", "acc_gain", "acc_hz")   # pid+acc's part of its space
+    space = "".join(f"{k} = {shipped['space'][k]}\n" for k in keys)
+    path = folder / "acc.toml"
+    path.write_text(
+        f'name = "acc"\nstorage = "sqlite:///{folder}/acc.db"\ntarget = "c2"\n'
+        f'objectives = {json.dumps(shipped["objectives"])}\nstructure = "pid+acc"\n'
+        f'sampler = "cmaes"\nsigma0 = {shipped["sigma0"]}\nseed = 1\nn_trials = {n_trials}\n'
+        f'n_jobs = 2\nenqueue = ["{ROOT / "studies" / "reference_pid.json"}"]\n'
+        f"[space]\n{space}")
+    return path
+
+
+def test_the_chain_rule_runs_through_both_parts(tmp_path, monkeypatch):
+    """On a two_sensor controller the gradient with respect to the structure's
+    parameters (motor and acceleration part alike) is the realization gradient
+    through the parameter-to-realization map: checked on a surrogate linear in
+    the realization, against central differences of it; and refinement takes
+    the study's own objective V."""
+    from objectives.controller import MultiSensorController
+    from objectives.surrogate import realization
+    from tuner.refine import _Problem, refine_objective
+
+    monkeypatch.chdir(tmp_path)
+    loaded = load_study_file(acc_study(tmp_path))
+    assert refine_objective(loaded, "C2") == "V"
+    distributions = loaded.structure.distributions(loaded.space)
+    params = {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042, "acc_gain": 20.0, "acc_hz": 5.0}
+    trial = optuna.trial.create_trial(params=params, distributions=distributions, value=150.0)
+    weights = np.random.default_rng(0).standard_normal(
+        realization(loaded.structure.controller(params, loaded.space)).size)
+
+    class Linear:
+        def value_and_gradient(self, controller):
+            assert isinstance(controller, MultiSensorController)
+            return float(weights @ realization(controller)), weights
+
+    problem = _Problem(loaded, trial, Linear(), None)
+    u = problem.scaled(params)
+    _, gradient = problem.value_and_gradient(u)
+    for i, name in enumerate(problem.names):
+        h = 1e-5
+        up, down = u.copy(), u.copy()
+        up[i] += h
+        down[i] -= h
+        fd = (Linear().value_and_gradient(problem.controller(up))[0]
+              - Linear().value_and_gradient(problem.controller(down))[0]) / (2 * h)
+        assert gradient[i] == pytest.approx(fd, rel=1e-6, abs=1e-9), name
+    assert gradient[problem.names.index("acc_gain")] != 0
+
+
+@pytest.mark.slow
+def test_refine_a_two_sensor_study(tmp_path):
+    """Refinement of a pid+acc study's best trial, through both channels, does
+    not make the study's best worse; here it improves it (measured: V 148.53 ->
+    141.72 in three iterations, 93 s; 139.61 in ten), and the kept trial is a
+    feasible two_sensor controller with a lower true V."""
+    study_file = acc_study(tmp_path)
+    assert tuner(tmp_path, "run", study_file, timeout=600).returncode == 0
+    feasible = [t for t in load(tmp_path, "acc").get_trials(states=(TrialState.COMPLETE,))
+                if t.user_attrs["feasible"]]
+    best_before = min(t.user_attrs["V"] for t in feasible)
+    refined = tuner(tmp_path, "refine", study_file, "--top", "1", "--iterations", "3", timeout=900)
+    assert refined.returncode == 0, refined.stderr
+    assert "on the surrogate of V (" in refined.stdout, refined.stdout
+    after = [t for t in load(tmp_path, "acc").get_trials(states=(TrialState.COMPLETE,))
+             if t.user_attrs["feasible"]]
+    assert min(t.user_attrs["V"] for t in after) <= best_before
+    assert "kept as trial" in refined.stdout, refined.stdout
+    new = after[-1]
+    start = next(t for t in feasible if t.number == new.user_attrs["refined_from"])
+    assert new.user_attrs["source"] == f"refined from trial {start.number}"
+    assert new.user_attrs["V"] < start.user_attrs["V"] and new.user_attrs["V"] < best_before
+    assert new.user_attrs["controller"]["type"] == "two_sensor"
+    assert set(new.params) == set(start.params)
+    assert new.params["acc_gain"] != start.params["acc_gain"]

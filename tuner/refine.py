@@ -10,6 +10,14 @@ re-evaluated with the true piecewise-linear evaluator and kept only if it is
 feasible and its true objective is better; it is stored as a new trial of the
 same study (``source`` says from which trial), so the dashboard, ``show`` and
 ``export`` see it. Every failure is one line; the original trial stays.
+
+The objective is the study's own when it has a single cost objective the
+surrogate smooths (``V_nom``, ``V1``, ``V2``, ``V_C2``, ``V``; e.g. ``V`` of
+``studies/acc_best.toml``), else the role's default (V_nom for C1, V_C2 for
+C2). A ``<motor>+acc`` structure's two_sensor controllers are refined through
+both channels: the surrogate's gradient is with respect to the parts'
+block-diagonal realization (motor angle and tool acceleration inputs), and
+the chain rule goes through every parameter of both parts.
 """
 
 from __future__ import annotations
@@ -24,7 +32,7 @@ import scipy.optimize
 from optuna.distributions import FloatDistribution
 from optuna.trial import FrozenTrial, TrialState
 
-from objectives.controller import Controller
+from objectives.controller import Controller, MultiSensorController
 from objectives.evaluate import Evaluator
 from tuner.errors import InputError
 from tuner.export import load_studies
@@ -39,6 +47,27 @@ _SCALE = 0.1
 #: Surrogate value standing in for a diverged rollout during the search; the
 #: line search then backs off.
 _DIVERGED = 1e6
+#: The study objectives the surrogate smooths and a trial stores as an attribute.
+_COST_OBJECTIVES = {"C1": ("V_nom",), "C2": ("V_nom", "V1", "V2", "V_C2", "V")}
+
+
+def refine_objective(loaded: LoadedStudy, role: str) -> str:
+    """The objective refinement minimizes and compares for ``role``: the
+    study's, if it has one cost objective the surrogate smooths, else the
+    role's default (a measure or several objectives: the default)."""
+    names = loaded.study.objective_names(role)
+    if len(names) == 1 and names[0] in _COST_OBJECTIVES[role]:
+        return names[0]
+    return DEFAULT_OBJECTIVE[role]
+
+
+def _form(controller: Controller | MultiSensorController) -> str | None:
+    """The realization form ("tf" or "ss") to keep across neighbouring
+    parameters: the controller's, or its motor part's (the part a structure's
+    ``form`` applies to); None where the structure has no choice."""
+    if isinstance(controller, MultiSensorController):
+        controller = controller.parts["motor"]
+    return controller.structure if controller.structure in ("tf", "ss") else None
 
 
 @dataclass
@@ -102,7 +131,7 @@ class _Problem:
                                           f", best {best}", refresh=False)
             self.progress.update(1)
 
-    def controller(self, u: np.ndarray) -> Controller:
+    def controller(self, u: np.ndarray) -> Controller | MultiSensorController:
         return self.loaded.structure.controller(self.params(u), self.loaded.space, form=self.form)
 
     def value_and_gradient(self, u: np.ndarray) -> tuple[float, np.ndarray]:
@@ -168,12 +197,16 @@ def best_trials(study: optuna.Study, k: int, distance: float = BASIN_DISTANCE) -
 
 
 def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, role: str,
-                 surrogate, objective: Objective, max_iterations: int) -> Outcome:
-    """Refine one trial; store the result as a new trial if it is better."""
-    name = DEFAULT_OBJECTIVE[role]
+                 surrogate, objective: Objective, max_iterations: int,
+                 name: str | None = None) -> Outcome:
+    """Refine one trial; store the result as a new trial if it is better.
+
+    ``name`` is the true objective compared (a trial attribute; default
+    :func:`refine_objective`), the one ``surrogate`` smooths.
+    """
+    name = name or refine_objective(loaded, role)
     true_before = trial.user_attrs[name]
-    start_controller = loaded.structure.controller(trial.params, loaded.space)
-    form = start_controller.structure if start_controller.structure in ("tf", "ss") else None
+    form = _form(loaded.structure.controller(trial.params, loaded.space))
     problem = _Problem(loaded, trial, surrogate, form)
     u0 = np.clip(problem.scaled(trial.params), *np.array(problem.bounds).T)
     nan = float("nan")
@@ -235,7 +268,7 @@ def refine_study(loaded: LoadedStudy, top: int, max_iterations: int = 30) -> int
     evaluator = Evaluator(n_jobs=settings.n_jobs)
     for role, stored in studies.items():
         study = optuna.load_study(study_name=stored.study_name, storage=storage)
-        name = DEFAULT_OBJECTIVE[role]
+        name = refine_objective(loaded, role)
         candidates = best_trials(study, top)
         if not candidates:
             raise InputError(f"{loaded.path}: study '{study.study_name}' has no feasible trial "
@@ -246,6 +279,7 @@ def refine_study(loaded: LoadedStudy, top: int, max_iterations: int = 30) -> int
               f"of {name} (L-BFGS-B, at most {max_iterations} iterations each)")
         for trial in candidates:
             started = time.monotonic()
-            outcome = refine_trial(loaded, study, trial, role, surrogate, objective, max_iterations)
+            outcome = refine_trial(loaded, study, trial, role, surrogate, objective,
+                                   max_iterations, name)
             print(f"  {outcome.line(name)} ({time.monotonic() - started:.0f} s)", flush=True)
     return 0

@@ -1,5 +1,6 @@
 /* A template for objectives.loop.fill_template, its placeholders in braces: name, the
-   library; step, the smooth loop step; adjoint, its reverse; ns, the state size; nr, the
+   library; step, the smooth loop step; adjoint, its reverse; ns, the state size; ni, the
+   step's input size (w, v, one noise per sensor: the stride of inputs); nr, the
    realization size; zbound, the divergence bound on |z|. */
 #include <math.h>
 /* Status: 0 ok, 1 a CasADi function failed, 3 diverged (|z| >= bound or not finite),
@@ -12,7 +13,7 @@ static int {name}_run(const double* params, const double* width, const double* i
   if (states) memcpy(states, state, sizeof state);
   *done = 0;
   for (long k = 0; k < n; ++k) {
-    arg[0] = state; arg[1] = inputs + 3 * k; arg[2] = params; arg[3] = width;
+    arg[0] = state; arg[1] = inputs + {ni} * k; arg[2] = params; arg[3] = width;
     res[0] = next; res[1] = out;
     if ({step}(arg, res, iw, w, 0)) return 1;
     if (!(fabs(out[0]) < {zbound}) || !isfinite(out[1])) return 3;
@@ -47,7 +48,7 @@ int {name}_adjoint(const double* params, const double* width, const double* inpu
   memset(lam_next, 0, sizeof lam_next);
   for (long k = n - 1; k >= 0 && !status; --k) {
     seed[0] = gz[k]; seed[1] = gu[k];
-    arg[0] = states + {ns} * k; arg[1] = inputs + 3 * k; arg[2] = params; arg[3] = width;
+    arg[0] = states + {ns} * k; arg[1] = inputs + {ni} * k; arg[2] = params; arg[3] = width;
     arg[4] = lam_next; arg[5] = seed;
     res[0] = lam; res[1] = g;
     if ({adjoint}(arg, res, iw, w, 0)) { status = 1; break; }
