@@ -90,7 +90,7 @@ def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller | M
         u_row[measured[j]] = -gain * D[j]
     for j, sensor in enumerate(sensors):
         first = nx + j * d
-        Cy, Dy = _linear_output(parameters, sensor.output, slope)
+        Cy, Dy = linear_output(parameters, sensor.output, slope)
         M[first, :nx] = Cy                                # line_j[0] <- y_j
         if Dy:
             M[first] += Dy * u_row
@@ -102,7 +102,7 @@ def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller | M
 
 
 @lru_cache(maxsize=256)
-def _linear_output(parameters: tuple[float, ...], output: str, slope: str) -> tuple[np.ndarray, float]:
+def linear_output(parameters: tuple[float, ...], output: str, slope: str) -> tuple[np.ndarray, float]:
     """``(Cy, Dy)`` of a plant output at a gear slope (the motor angle: ``e_0``, 0)."""
     Cy, Dy, _ = linearize_output(np.array(parameters), output, slope)
     return Cy.ravel(), float(Dy.item())

@@ -692,7 +692,7 @@ def spectral_radius_and_gradient(parameters: tuple[float, ...],
     dC = gain * (gamma @ G[:nx, xc])
     dD = np.array([-gain * (gamma @ G[:nx, m]) for m in measured])
     for j, sensor in enumerate(sensors):
-        _, Dy = constraints._linear_output(parameters, sensor.output, slope)
+        _, Dy = constraints.linear_output(parameters, sensor.output, slope)
         if Dy:                     # line j's input row: Dy u = Dy gain (C xc - sum D_i y_i)
             first = nx + j * d
             dC = dC + gain * Dy * G[first, xc]

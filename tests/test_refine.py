@@ -29,6 +29,7 @@ def poor_study(folder, n_trials=1):
     return path
 
 
+@pytest.mark.slow
 def test_refine_improves_the_true_objective(tmp_path):
     study_file = poor_study(tmp_path)
     assert tuner(tmp_path, "run", study_file).returncode == 0

@@ -394,13 +394,13 @@ def test_two_sensor_spectral_radius_gradient(acc_pid, feedthrough, monkeypatch):
     from objectives.constraints import spectral_radius
 
     if feedthrough:
-        true_output = constraints._linear_output
+        true_output = constraints.linear_output
 
         def with_feedthrough(parameters, output, slope):
             Cy, Dy = true_output(parameters, output, slope)
             return (Cy, Dy + feedthrough) if output == "tool_acceleration" else (Cy, Dy)
 
-        monkeypatch.setattr(constraints, "_linear_output", with_feedthrough)
+        monkeypatch.setattr(constraints, "linear_output", with_feedthrough)
         M = constraints.closed_loop_matrix(model_sets()["M1"][2].parameters, acc_pid, "low")
         assert M[N_STATES + 1, N_STATES + 1] != 0     # its line: Dy u holds -D[1] y_a
     r0 = S.realization(acc_pid)
