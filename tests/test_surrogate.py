@@ -177,9 +177,12 @@ def test_soft_measures_converge_to_the_true_ones(pid, model):
         assert errors[-1][name] <= errors[0][name] + 1e-8, (name, errors)
 
 
-def test_the_surrogate_cost_converges_to_the_true_cost(pid):
-    true = Evaluator().evaluate_role(pid, "C1").V_nom
-    gaps = [abs(S.Surrogate("C1", settings=S.SurrogateSettings().scaled(f)).value(pid) - true)
+@pytest.mark.parametrize("name", ["pid", "acc_pid"])
+def test_the_surrogate_cost_converges_to_the_true_cost(name, request):
+    """Two-sensor (acc_pid) gaps measured 6.4e-3, 1.4e-4, 6.7e-8 relative."""
+    controller = request.getfixturevalue(name)
+    true = Evaluator().evaluate_role(controller, "C1").V_nom
+    gaps = [abs(S.Surrogate("C1", settings=S.SurrogateSettings().scaled(f)).value(controller) - true)
             for f in FACTORS]
     assert gaps[0] > gaps[1] > gaps[2] and gaps[2] < 1e-6 * true, gaps
 
@@ -340,14 +343,6 @@ def test_two_sensor_soft_measures_converge_to_the_rk4_measures(acc_pid, model):
             acc_pid, model)
         worst.append(max(abs(soft[k] - true[k]) / scale[k] for k in true))
     assert worst[0] > worst[1] > worst[2] and worst[2] < 1e-4, worst
-
-
-def test_the_two_sensor_surrogate_cost_converges_to_the_true_cost(acc_pid):
-    """Measured relative gaps 6.4e-3, 1.4e-4, 6.7e-8 (the motor-only test's bound 1e-6)."""
-    true = Evaluator().evaluate_role(acc_pid, "C1").V_nom
-    gaps = [abs(S.Surrogate("C1", settings=S.SurrogateSettings().scaled(f)).value(acc_pid) - true)
-            for f in FACTORS]
-    assert gaps[0] > gaps[1] > gaps[2] and gaps[2] < 1e-6 * true, gaps
 
 
 def test_two_sensor_gradient_matches_central_differences(acc_pid):
