@@ -658,8 +658,8 @@ class ToolAccelerationStructure(Structure):
             return bounds
         if key == "acc_hz":
             return _check_range(key, value, positive=True, high_below=NYQUIST_HZ, unit=" Hz")
-        if key.startswith("acc_"):
-            return PIDSectionsStructure(self.kinds)._check_value(key[4:], value)
+        if key.startswith("acc_"):   # a section's key (only those are in the space)
+            return self.acceleration._check_value(key[4:], value)
         return value   # the motor structure's, checked by its validate_space
 
     def distributions(self, space=None):
