@@ -127,8 +127,7 @@ def spectral_radius(parameters: tuple[float, ...], controller: Controller | Mult
     """
     radius = 0.0
     if isinstance(controller, MultiSensorController):
-        acting = {name: part for name, part in controller.parts.items()
-                  if part.D != 0 or np.any(part.C != 0)}
+        acting = {name: part for name, part in controller.parts.items() if not part.silent}
         if tuple(acting) == ("motor",):
             for part in controller.parts.values():
                 if part is not acting["motor"] and part.order:

@@ -83,6 +83,11 @@ class Controller:
         per sensor: the form the loop is built from."""
         return self.A, self.B[:, None], self.C, np.array([self.D])
 
+    @property
+    def silent(self) -> bool:
+        """Whether its output is identically zero (``C = 0``, ``D = 0``), whatever its input."""
+        return self.D == 0 and not np.any(self.C)
+
     def to_dict(self) -> dict[str, Any]:
         """The controller-file form, with ``Ts``."""
         return {**self.spec, "Ts": bm.SAMPLE_TIME}

@@ -140,7 +140,7 @@ _JACOBIANS: ca.Function | None = None
 
 
 def _jacobians() -> ca.Function:
-    """``(x, p) -> (A, B, Bv, C, E, then C_o, D_o, Dv_o for each of OUTPUTS)``."""
+    """``(x, p) -> (A, B, Bv, E, then Cy, Dy, Dyv for each of OUTPUTS)``."""
     global _JACOBIANS
     if _JACOBIANS is None:
         x = ca.SX.sym("x", N_STATES)
@@ -155,15 +155,24 @@ def _jacobians() -> ca.Function:
             outputs += [ca.jacobian(y, x), ca.jacobian(y, um), ca.jacobian(y, v)]
         _JACOBIANS = ca.Function(
             "plant_jacobians", [x, p],
-            [ca.jacobian(dx, x), ca.jacobian(dx, um), ca.jacobian(dx, v),
-             ca.jacobian(x[0], x), ca.jacobian(z, x), *outputs])
+            [ca.jacobian(dx, x), ca.jacobian(dx, um), ca.jacobian(dx, v), ca.jacobian(z, x),
+             *outputs])
     return _JACOBIANS
 
 
-def _linearization_point(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> np.ndarray:
+def _linearized(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> list[np.ndarray]:
+    """:func:`_jacobians` at a deflection inside the gear segment ``k1``."""
     x0 = np.zeros(N_STATES)
     x0[0] = segment_deflection(params, k1)  # qm - qa1 inside the segment
-    return x0
+    return [np.array(m, dtype=float) for m in _jacobians()(x0, params)]
+
+
+def _output_jacobians(jacobians: list[np.ndarray], output: str) -> list[np.ndarray]:
+    """``[Cy, Dy, Dyv]`` of one of :data:`OUTPUTS` in :func:`_linearized`'s list."""
+    if output not in OUTPUTS:
+        raise ValueError(f"unknown plant output {output!r} (one of {', '.join(OUTPUTS)})")
+    first = 4 + 3 * list(OUTPUTS).index(output)
+    return jacobians[first:first + 3]
 
 
 def linearize(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
@@ -174,10 +183,11 @@ def linearize(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
     A, B, C, E, Bv : numpy arrays
         ``dx = A x + B (u + w) + Bv v``, ``y = C x``, ``z = E x``. The paper's
         B has both torque inputs as columns of J^-1; B and Bv are its first
-        and last columns.
+        and last columns. ``C`` is the measured motor angle's row.
     """
-    jacobians = _jacobians()(_linearization_point(params, k1), params)
-    A, B, Bv, C, E = (np.array(m, dtype=float) for m in jacobians[:5])
+    jacobians = _linearized(params, k1)
+    A, B, Bv, E = jacobians[:4]
+    C = _output_jacobians(jacobians, "motor_angle")[0]
     return A, B, C, E, Bv
 
 
@@ -190,11 +200,7 @@ def linearize_output(params: np.ndarray, output: str,
     Cy, Dy, Dyv : numpy arrays
         ``y = Cy x + Dy (u + w) + Dyv v``, from the same Jacobians.
     """
-    if output not in OUTPUTS:
-        raise ValueError(f"unknown plant output {output!r} (one of {', '.join(OUTPUTS)})")
-    first = 5 + 3 * list(OUTPUTS).index(output)
-    jacobians = _jacobians()(_linearization_point(params, k1), params)
-    Cy, Dy, Dyv = (np.array(m, dtype=float) for m in jacobians[first:first + 3])
+    Cy, Dy, Dyv = _output_jacobians(_linearized(params, k1), output)
     return Cy, Dy, Dyv
 
 

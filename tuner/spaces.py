@@ -48,13 +48,11 @@ from typing import Any
 import optuna
 
 from objectives import benchmark as bm
-import numpy as np
-
 from objectives.controller import Controller, MultiSensorController, from_dict
 from objectives.design import DISCRETIZATIONS, Prototype, realize, series
 
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
-           "PIDSectionsStructure", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
+           "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
            "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure", "suggest"]
 
 MAX_ORDER = 13
@@ -370,36 +368,27 @@ SECTION_KINDS: dict[str, SectionKind] = {kind.name: kind for kind in (
 )}
 
 
-class PIDSectionsStructure(Structure):
-    """The benchmark PID in cascade with extra sections: ``pid+notch+lowpass``, ..
+class Sections:
+    """Extra sections in cascade, as one structure part: their parameters, space and parts.
 
-    ``C(z) = PID(z) prod S_j(z)``: the PID exactly as the ``pid`` structure
-    (parameters ``Kp``, ``Ki``, ``Kd``, ``Tf``) and each section ``S_j`` a
-    unit-DC-gain continuous prototype (see :data:`SECTION_KINDS`) mapped by
-    Tustin (default) or pole-zero matching. Sections are numbered per kind:
-    ``notch1_hz``, ``notch1_zeta_zero``, ``notch1_zeta_pole``,
-    ``notch2_hz``, .., ``lowpass1_hz``, ``lowpass1_ratio``, ``lowpass1_zeta``,
-    ``lead1_hz``, ``lead1_ratio``; every parameter is log-uniform. Each
-    section has an identity point inside its space, so every PID with
-    parameters in the space is a point of the structure (:meth:`params_of`).
-
-    Realized as a cascade ``ss`` (the PID's states last): its poles are the
-    PID's (1 and ``Tf/(Tf + Ts)``) and the sections' (strictly inside the unit
-    disk), exactly.
+    Sections are numbered per kind: ``notch1_hz``, .., ``notch2_hz``, ..,
+    ``lowpass1_hz``; their space keys are per kind (``notch_hz``,
+    ``lowpass_ratio``, ..). ``prefix`` goes before every parameter and space
+    key (``"acc_"``: ``acc_lowpass1_hz``, ``acc_lowpass_hz``). Every parameter
+    is log-uniform, and each section has an identity point inside its space.
     """
 
-    def __init__(self, kinds: tuple[str, ...]):
+    def __init__(self, kinds: tuple[str, ...], prefix: str = ""):
         unknown = [k for k in kinds if k not in SECTION_KINDS]
-        if not kinds or unknown:
+        if unknown:
             raise ValueError(f"unknown section kind(s) {unknown} (use {', '.join(SECTION_KINDS)})")
         self.kinds = tuple(kinds)
-        self.name = "+".join(("pid",) + self.kinds)
-        self.order = PIDStructure.order + sum(SECTION_KINDS[k].order for k in self.kinds)
-        if self.order > MAX_ORDER:
-            raise ValueError(f"order {self.order} is above {MAX_ORDER}")
+        self.prefix = prefix
+        self.order = sum(SECTION_KINDS[k].order for k in self.kinds)
 
-    def sections(self) -> list[tuple[str, SectionKind, int, int]]:
-        """``(prefix, kind, i, k)`` per section: ``("notch2", .., 1, 2)``."""
+    def each(self) -> list[tuple[str, SectionKind, int, int]]:
+        """``(name, kind, i, k)`` per section, ``name`` without the prefix:
+        ``("notch2", .., 1, 2)``."""
         counts = {name: self.kinds.count(name) for name in self.kinds}
         seen: dict[str, int] = {}
         result = []
@@ -409,37 +398,93 @@ class PIDSectionsStructure(Structure):
             result.append((f"{name}{i + 1}", SECTION_KINDS[name], i, counts[name]))
         return result
 
+    def default_space(self) -> dict[str, list[float]]:
+        return {f"{self.prefix}{key}": list(value) for name in dict.fromkeys(self.kinds)
+                for key, value in SECTION_KINDS[name].default_space.items()}
+
+    def check_value(self, key: str, value: Any) -> list[float]:
+        """One of :meth:`default_space`'s ranges, checked (a ratio must hold 1)."""
+        bounds = _check_range(key, value, positive=True)
+        if key.endswith("_ratio"):
+            _one_inside(bounds, key)  # the section's identity point
+        return bounds
+
+    def distributions(self, space: dict[str, Any]) -> dict[str, optuna.distributions.FloatDistribution]:
+        return {f"{self.prefix}{name}_{suffix}": _log_float(space[f"{self.prefix}{kind.name}_{key}"])
+                for name, kind, _, _ in self.each() for suffix, key in kind.parameters}
+
+    def parts(self, params: dict[str, float], discretization: str,
+              structure: str) -> list[Controller]:
+        """The sections of one sample, each a cascade ``ss`` controller."""
+        parts = []
+        for name, kind, _, _ in self.each():
+            values = {suffix: _parameter(params, f"{self.prefix}{name}_{suffix}", structure)
+                      for suffix, _ in kind.parameters}
+            parts.append(realize(kind.prototype(values), discretization, "", form="ss"))
+        return parts
+
+    def identity(self, space: dict[str, Any]) -> dict[str, float]:
+        """The parameters at which every section equals 1."""
+        unprefixed = {key[len(self.prefix):]: value for key, value in space.items()
+                      if key.startswith(self.prefix)}
+        return {f"{self.prefix}{name}_{suffix}": value for name, kind, i, k in self.each()
+                for suffix, value in kind.identity(unprefixed, i, k).items()}
+
+
+class PIDSectionsStructure(Structure):
+    """The benchmark PID in cascade with extra sections: ``pid+notch+lowpass``, ..
+
+    ``C(z) = PID(z) prod S_j(z)``: the PID exactly as the ``pid`` structure
+    (parameters ``Kp``, ``Ki``, ``Kd``, ``Tf``) and each section ``S_j`` a
+    unit-DC-gain continuous prototype (see :data:`SECTION_KINDS`) mapped by
+    Tustin (default) or pole-zero matching. Sections are numbered per kind:
+    ``notch1_hz``, ``notch1_zeta_zero``, ``notch1_zeta_pole``,
+    ``notch2_hz``, .., ``lowpass1_hz``, ``lowpass1_ratio``, ``lowpass1_zeta``,
+    ``lead1_hz``, ``lead1_ratio``; every parameter is log-uniform
+    (:class:`Sections`). Each section has an identity point inside its space,
+    so every PID with parameters in the space is a point of the structure
+    (:meth:`params_of`).
+
+    Realized as a cascade ``ss`` (the PID's states last): its poles are the
+    PID's (1 and ``Tf/(Tf + Ts)``) and the sections' (strictly inside the unit
+    disk), exactly.
+    """
+
+    def __init__(self, kinds: tuple[str, ...]):
+        if not kinds:
+            raise ValueError(f"unknown section kind(s) [] (use {', '.join(SECTION_KINDS)})")
+        self._sections = Sections(kinds)
+        self.kinds = self._sections.kinds
+        self.name = "+".join(("pid",) + self.kinds)
+        self.order = PIDStructure.order + self._sections.order
+        if self.order > MAX_ORDER:
+            raise ValueError(f"order {self.order} is above {MAX_ORDER}")
+
+    def sections(self) -> list[tuple[str, SectionKind, int, int]]:
+        """``(prefix, kind, i, k)`` per section: ``("notch2", .., 1, 2)``."""
+        return self._sections.each()
+
     def default_space(self):
         space = PIDStructure().default_space()
-        for name in dict.fromkeys(self.kinds):
-            space.update({key: list(value) for key, value in SECTION_KINDS[name].default_space.items()})
+        space.update(self._sections.default_space())
         space["discretization"] = "tustin"
         return space
 
     def _check_value(self, key, value):
         if key == "discretization":
             return _check_choice(key, value, DISCRETIZATIONS)
-        bounds = _check_range(key, value, positive=True)
-        if key.endswith("_ratio"):
-            _one_inside(bounds, key)  # the section's identity point
-        return bounds
+        return self._sections.check_value(key, value)
 
     def distributions(self, space=None):
         space = self.validate_space(space)
         result = {key: _log_float(space[key]) for key in PIDStructure.PARAMETERS}
-        for prefix, kind, _, _ in self.sections():
-            for suffix, range_key in kind.parameters:
-                result[f"{prefix}_{suffix}"] = _log_float(space[f"{kind.name}_{range_key}"])
+        result.update(self._sections.distributions(space))
         return result
 
     def controller(self, params, space=None, form=None):
         space = self.validate_space(space)
         pid = PIDStructure().controller(params)
-        parts = []
-        for prefix, kind, _, _ in self.sections():
-            values = {suffix: _parameter(params, f"{prefix}_{suffix}", self.name)
-                      for suffix, _ in kind.parameters}
-            parts.append(realize(kind.prototype(values), space["discretization"], "", form="ss"))
+        parts = self._sections.parts(params, space["discretization"], self.name)
         description = (f"{self.name} structure: the benchmark PID times "
                        + "; ".join(f"{prefix} {kind.formula}" for prefix, kind, _, _ in self.sections())
                        + f"; {space['discretization']}")
@@ -449,10 +494,7 @@ class PIDSectionsStructure(Structure):
         params = PIDStructure().params_of(controller)
         if params is None:
             return None
-        space = self.validate_space(space)
-        for prefix, kind, i, k in self.sections():
-            params.update({f"{prefix}_{suffix}": value
-                           for suffix, value in kind.identity(space, i, k).items()})
+        params.update(self._sections.identity(self.validate_space(space)))
         return params
 
 
@@ -619,35 +661,28 @@ class ToolAccelerationStructure(Structure):
     """
 
     SUFFIX = "acc"
+    PREFIX = "acc_"
 
     def __init__(self, motor: Structure, kinds: tuple[str, ...] = ()):
-        unknown = [k for k in kinds if k not in SECTION_KINDS]
-        if unknown:
-            raise ValueError(f"unknown section kind(s) {unknown} (use {', '.join(SECTION_KINDS)})")
         self.motor = motor
-        self.acceleration = PIDSectionsStructure(kinds) if kinds else None
-        self.kinds = tuple(kinds)
+        self.sections = Sections(kinds, self.PREFIX)
         self.name = f"{motor.name}+{self.SUFFIX}" + "".join(f"+{k}" for k in kinds)
-        self.acceleration_order = 1 + sum(SECTION_KINDS[k].order for k in kinds)
+        self.acceleration_order = 1 + self.sections.order
         self.order = motor.order + self.acceleration_order
 
-    def _split(self, space: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-        motor = {k: v for k, v in space.items() if not k.startswith("acc_")}
-        return motor, {k[4:]: v for k, v in space.items() if k.startswith("acc_")}
+    def _motor_space(self, space: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in space.items() if not k.startswith(self.PREFIX)}
 
     def default_space(self):
         space = self.motor.default_space()
         space.update({"acc_gain": [-50.0, 150.0], "acc_hz": [0.3, 100.0]})
-        for name in dict.fromkeys(self.kinds):
-            space.update({f"acc_{key}": list(value)
-                          for key, value in SECTION_KINDS[name].default_space.items()})
+        space.update(self.sections.default_space())
         return space
 
     def validate_space(self, space=None):
         merged = super().validate_space(space)
-        motor, _ = self._split(merged)
-        return {**self.motor.validate_space(motor),
-                **{k: v for k, v in merged.items() if k.startswith("acc_")}}
+        return {**self.motor.validate_space(self._motor_space(merged)),
+                **{k: v for k, v in merged.items() if k.startswith(self.PREFIX)}}
 
     def _check_value(self, key, value):
         if key == "acc_gain":
@@ -658,23 +693,17 @@ class ToolAccelerationStructure(Structure):
             return bounds
         if key == "acc_hz":
             return _check_range(key, value, positive=True, high_below=NYQUIST_HZ, unit=" Hz")
-        if key.startswith("acc_"):   # a section's key (only those are in the space)
-            return self.acceleration._check_value(key[4:], value)
+        if key.startswith(self.PREFIX):   # a section's key (only those are in the space)
+            return self.sections.check_value(key, value)
         return value   # the motor structure's, checked by its validate_space
 
     def distributions(self, space=None):
         space = self.validate_space(space)
-        motor, _ = self._split(space)
-        result = dict(self.motor.distributions(motor))
+        result = dict(self.motor.distributions(self._motor_space(space)))
         result["acc_gain"] = optuna.distributions.FloatDistribution(*space["acc_gain"])
         result["acc_hz"] = _log_float(space["acc_hz"])
-        for prefix, kind, _, _ in self._sections():
-            for suffix, range_key in kind.parameters:
-                result[f"acc_{prefix}_{suffix}"] = _log_float(space[f"acc_{kind.name}_{range_key}"])
+        result.update(self.sections.distributions(space))
         return result
-
-    def _sections(self):
-        return self.acceleration.sections() if self.acceleration else []
 
     def acceleration_part(self, params: dict[str, float]) -> Controller:
         """The tool-acceleration part of one sample, a cascade ``ss`` of order
@@ -683,18 +712,14 @@ class ToolAccelerationStructure(Structure):
         w0_hz = _parameter(params, "acc_hz", self.name)
         base = Prototype(gain / (2 * math.pi * w0_hz), integrator=False)
         base.add_real(w0_hz, zero=False)   # Ka / (s + w0)
-        parts = [realize(base, "tustin", "", form="ss")]
-        for prefix, kind, _, _ in self._sections():
-            values = {suffix: _parameter(params, f"acc_{prefix}_{suffix}", self.name)
-                      for suffix, _ in kind.parameters}
-            parts.append(realize(kind.prototype(values), "tustin", "", form="ss"))
-        sections = "".join(f" times {prefix}" for prefix, _, _, _ in self._sections())
-        return series(*parts, description=f"Ka/(s + w0){sections}, Tustin")
+        parts = self.sections.parts(params, "tustin", self.name)
+        names = "".join(f" times {name}" for name, _, _, _ in self.sections.each())
+        return series(realize(base, "tustin", "", form="ss"), *parts,
+                      description=f"Ka/(s + w0){names}, Tustin")
 
     def controller(self, params, space=None, form=None):
         space = self.validate_space(space)
-        motor_space, _ = self._split(space)
-        motor = self.motor.controller(params, motor_space, form)
+        motor = self.motor.controller(params, self._motor_space(space), form)
         acceleration = self.acceleration_part(params)
         return from_dict({"type": "two_sensor", "motor": motor.spec,
                           "tool_acceleration": acceleration.spec,
@@ -704,19 +729,15 @@ class ToolAccelerationStructure(Structure):
     def params_of(self, controller, space=None):
         if isinstance(controller, MultiSensorController):
             part = controller.parts.get("tool_acceleration")
-            if part is None or part.D != 0 or np.any(part.C != 0):
+            if part is None or not part.silent:
                 return None   # only a zero acceleration part has known parameters
             controller = controller.parts["motor"]
         space = self.validate_space(space)
-        motor_space, _ = self._split(space)
-        params = self.motor.params_of(controller, motor_space)
+        params = self.motor.params_of(controller, self._motor_space(space))
         if params is None:
             return None
         params.update({"acc_gain": 0.0, "acc_hz": _middle(space["acc_hz"])})
-        for prefix, kind, i, k in self._sections():
-            identity = kind.identity({key[4:]: v for key, v in space.items()
-                                      if key.startswith("acc_")}, i, k)
-            params.update({f"acc_{prefix}_{suffix}": value for suffix, value in identity.items()})
+        params.update(self.sections.identity(space))
         return params
 
 
