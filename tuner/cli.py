@@ -7,18 +7,21 @@ code 2; infeasible or diverging designs are results, printed like any other.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from objectives import benchmark as bm
-from objectives.controller import ControllerFileError, load
-from objectives.evaluate import Evaluation, Evaluator
 from tuner.errors import InputError, storage_failure
 
-EXIT_INPUT_ERROR = 2
+if TYPE_CHECKING:
+    from objectives.evaluate import Evaluation
 
+# Start-up: this module imports only the standard library and tuner.errors, so
+# that --help and a bad argument answer at once; each command imports what it
+# needs (numpy, scipy, casadi, optuna, pandas, matplotlib) in its function.
+
+EXIT_INPUT_ERROR = 2
 
 
 
@@ -29,6 +32,8 @@ def _number(value: float | None, digits: int = 3) -> str:
 def format_table(result: Evaluation) -> str:
     """A Table-I-style table: the 15 measures per set with the model that gave
     each worst value, the V's (dimensionless weighted sums) and feasibility."""
+    from objectives import benchmark as bm
+
     header = (f"{'measure':<8}{'unit':<6}{'Mnom':>9}{'M1 worst':>10}  {'at':<7}"
               f"{'M2 worst':>9}  {'at':<7}")
     lines = [header, "-" * len(header)]
@@ -68,6 +73,11 @@ def _positive_int(text: str) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from objectives.controller import ControllerFileError, load
+    from objectives.evaluate import Evaluator
+
     try:
         c2 = load(args.controller)
         c1 = load(args.c1) if args.c1 else None
@@ -89,9 +99,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
     run_benchmark(repeats=args.repeats, naive_samples=args.naive_samples)
     return 0
 
-
-# Study commands import optuna, pandas and pydantic only when used, so that
-# `evaluate` starts fast.
 
 def cmd_run(args: argparse.Namespace) -> int:
     from tuner.search import run_study
@@ -168,11 +175,36 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """A command's parser whose description may be written only when its help
+    is shown (``describe``): ``run``'s lists the structures and samplers,
+    which would otherwise import optuna, cmaes and scipy for every command."""
+
+    def __init__(self, *args, describe: Callable[[], str] | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._describe = describe
+
+    def format_help(self) -> str:
+        if self._describe is not None:
+            self.description, self._describe = self._describe(), None
+        return super().format_help()
+
+
+def _run_description() -> str:
+    from tuner.samplers import sampler_help
+    from tuner.spaces import structure_help
+
+    return ("Run the Optuna search of a study file. Running it again continues the "
+            "stored study; Ctrl-C stops after the current trial. "
+            f"Structures: {structure_help()}. Samplers: {sampler_help()}.")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m tuner",
         description="Tune and evaluate controllers for the flexible-manipulator benchmark.")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                     parser_class=_Parser)
 
     evaluate = commands.add_parser(
         "evaluate", help="score a controller on the benchmark (cost V and feasibility)",
@@ -187,14 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help="parallel runs (default: all cores)")
     evaluate.set_defaults(handler=cmd_evaluate)
 
-    from tuner.samplers import sampler_help
-    from tuner.spaces import structure_help
-
-    run = commands.add_parser(
-        "run", help="run (or continue) a tuning study",
-        description="Run the Optuna search of a study file. Running it again continues the "
-                    "stored study; Ctrl-C stops after the current trial. "
-                    f"Structures: {structure_help()}. Samplers: {sampler_help()}.")
+    run = commands.add_parser("run", help="run (or continue) a tuning study",
+                              describe=_run_description)
     run.add_argument("study", metavar="STUDY.toml", help="study file, e.g. studies/quick.toml")
     run.add_argument("--workers", type=_positive_int, metavar="N",
                      help="processes on the study, each with its share of the cores "
