@@ -24,8 +24,8 @@ from objectives.controller import Controller
 from objectives.cost import c2_share, total_cost, weighted_sum, worst_case
 from objectives.disturbances import disturbances
 from objectives.executor import StridedExecutor
-from objectives.loop import simulate
-from objectives.measures import is_bounded, limit_cycle_um, measures
+from objectives.loop import Response, Simulation, simulate
+from objectives.measures import BOUND_MARGIN, RunningMeasures, is_bounded, limit_cycle_um, measures
 from objectives.models import SET_NAMES, Model, model_sets
 
 
@@ -78,6 +78,8 @@ class Evaluation:
     violations: list[constraints.Violation]
     measures: dict[str, dict[str, float] | None]     # "nom", "M1" (worst), "M2" (worst)
     runs: list[RunResult] = field(repr=False, default_factory=list)
+    #: Simulated samples / a run's samples (BENCHMARK.md: 54,000): the work it took.
+    simulated_runs: float = 0.0
 
     @property
     def V_C2(self) -> float | None:
@@ -153,9 +155,14 @@ def run_one(spec: RunSpec, controller: Controller, compiled: bool = True,
             method: str = "exact", radii: dict[str, float] | None = None) -> RunResult:
     """Simulate one run and check its constraints (``radii``: its
     :func:`spectral_radii`, if already computed)."""
-    parameters = spec.model.parameter_vector
-    response = simulate(parameters, controller, spec.gain, spec.delay_samples, compiled=compiled,
-                        method=method)
+    response = simulate(spec.model.parameter_vector, controller, spec.gain, spec.delay_samples,
+                        compiled=compiled, method=method)
+    return run_result(spec, controller, response, radii)
+
+
+def run_result(spec: RunSpec, controller: Controller, response: Response,
+               radii: dict[str, float] | None = None) -> RunResult:
+    """The measures and constraints of one run's whole response."""
     with np.errstate(invalid="ignore", over="ignore"):
         bounded = is_bounded(response)
         max_abs_z = float(np.max(np.abs(response.tool_position)))
@@ -234,14 +241,17 @@ class Evaluator:
         ``<= stop_above``.
 
         V_nom, V1 and V2 are weighted sums of per-measure maxima over models,
-        with non-negative weights and measures, so the runs done so far give a
-        lower bound of each V (:func:`lower_bound`). The runs go in stages:
-        the models named in ``first`` (e.g. the incumbent's worst ones), the
-        other runs that enter ``objective``, then those that only carry
-        constraints (robustness runs, and for V_C2 the Mnom run). After each
-        stage but the last, a bound above ``stop_above`` (or a diverged run)
-        stops the evaluation. Otherwise the result is the full evaluation,
-        identical to :meth:`evaluate_role`'s.
+        with non-negative weights and measures, and every measure has a lower
+        bound from a prefix of its run (:class:`~objectives.measures.RunningMeasures`),
+        so the samples simulated so far bound each V from below. Runs go one
+        per thread, in order: the models named in ``first`` (e.g. the
+        incumbent's worst ones), the other runs that enter ``objective``, then
+        those that only carry constraints (robustness runs, and for V_C2 the
+        Mnom run). Each advances in chunks that end at the measures' windows
+        (:data:`CHECKPOINTS`); after each round of chunks, one per thread, a
+        bound above ``stop_above`` (or a diverged regular run) stops the
+        evaluation. Otherwise the result is the full evaluation, identical
+        to :meth:`evaluate_role`'s.
 
         Parameters
         ----------
@@ -255,43 +265,192 @@ class Evaluator:
         violation_cost : Penalty or None
             For a search that ranks infeasible designs by ``objective +
             violation_cost(violations)``: the bound then includes the penalty
-            of the violations known so far, with the linear stability checks
-            of every run (cheap: eigenvalues, no simulation) done before any
-            simulation.
+            of the violations known so far (their values final), with the
+            linear stability checks of the runs that only carry constraints
+            (cheap: eigenvalues, no simulation) done before any simulation.
         """
         specs = role_specs(role)
         sets = OBJECTIVE_SETS[objective]
         enters = [s for s in specs if s.scored and s.model.set_name in sets]
-        stages = [[s for s in enters if s.model.name in first],
-                  [s for s in enters if s.model.name not in first],
-                  [s for s in specs if s not in enters]]
-        unstable: list[constraints.Violation] = []
-        radii: dict[int, dict[str, float]] = {}  # by id(spec), reused by the last stage
+        rank = {name: i for i, name in enumerate(first)}
+        order = (sorted(enters, key=lambda s: rank.get(s.model.name, len(rank)))
+                 + [s for s in specs if s not in enters])
+        staged = _StagedEvaluation(controller, objective, violation_cost, self.compiled, self.method)
         if violation_cost is not None:
-            for s in stages[2]:
-                radii[id(s)] = spectral_radii(s, controller)
-                for slope, radius in radii[id(s)].items():
-                    if not radius < bm.SPECTRAL_RADIUS_LIMIT:
-                        unstable.append(constraints.violation(
-                            constraints.spectral_radius_name(slope), s.model.name, s.controller,
-                            s.case, radius, bm.SPECTRAL_RADIUS_LIMIT))
-        chosen = {role: controller}
-        done: list[RunResult] = []
-        for stage in stages[:-1]:
-            if not stage:
-                continue
-            done += self._run(stage, chosen)
-            bound = lower_bound(done, objective)
-            violations = unstable + [v for r in done for v in r.violations]
-            known = len(violations)
-            if violation_cost is not None and known:
-                bound += violation_cost(violations)
+            for spec in order[len(enters):]:
+                staged.check_linear(spec)
+        pending = list(reversed(order))
+        active: list[_PartialRun] = []
+        while True:
+            while pending and len(active) < self.n_jobs:
+                active.append(staged.start(pending.pop()))
+            bound = staged.bound()
             if bound > stop_above:
-                diverged = [r.spec.model.name for r in done if r.measures is None and r.spec.regular]
-                return Stopped(bound, stop_above, len(done), len(specs), diverged, known)
-        done += self._run(stages[-1], chosen, radii)
-        by_spec = {id(r.spec): r for r in done}
-        return summarize([by_spec[id(s)] for s in specs])
+                return staged.stopped(bound, stop_above, len(specs))
+            if not active:
+                break
+            if len(active) == 1:
+                active[0].advance()
+            else:
+                self.executor.map(_PartialRun.advance, active)
+            for run in [r for r in active if r.finished]:
+                active.remove(run)
+                staged.finish(run)
+        return summarize([staged.results[id(s)] for s in specs], staged.simulated)
+
+
+#: Sample indices where a staged evaluation checks its bound: where a measure
+#: becomes exact (T_NOISE's window, each settling window's end) and shortly
+#: after each disturbance, when most of a window's peak-to-peak has happened.
+CHECKPOINTS: tuple[int, ...] = tuple(sorted(
+    {bm.NOISE_WINDOW[1], bm.N_SAMPLES}
+    | {start + bm.WINDOW_SAMPLES for start in bm.WINDOW_STARTS}
+    | {start + bm.WINDOW_SAMPLES // 6 for start in bm.WINDOW_STARTS}))
+
+
+class _PartialRun:
+    """One run of a staged evaluation: its simulation so far and the running
+    bounds of its measures."""
+
+    def __init__(self, spec: RunSpec, controller: Controller, compiled: bool, method: str,
+                 radii: dict[str, float]):
+        self.spec = spec
+        self.controller = controller
+        self.radii = radii
+        self.simulation = Simulation(spec.model.parameter_vector, controller, spec.gain,
+                                     spec.delay_samples, compiled, method)
+        band = bm.SETTLING_BAND_MM[spec.model.set_name]
+        self.running = RunningMeasures(disturbances().static_torque, band)
+        self._next = 0   # index into CHECKPOINTS
+
+    @property
+    def finished(self) -> bool:
+        return self.simulation.done >= self.simulation.n_samples
+
+    def advance(self) -> None:
+        """Simulate up to the next checkpoint (in a worker thread)."""
+        end = CHECKPOINTS[self._next]
+        self._next += 1
+        self.simulation.advance(end)
+        if self.running.bounded:
+            self.running.update(self.simulation.tool_position, self.simulation.torque, end)
+
+    def known_violations(self) -> list[constraints.Violation]:
+        """Violations whose values are already final (a regular run's T_NOISE and
+        ended settling windows; if it diverges later, its bound is infinite)."""
+        if not self.spec.regular or not self.running.bounded:
+            return []
+        where = (self.spec.model.name, self.spec.controller, self.spec.case)
+        found = []
+        noise = self.running.exact_noise()
+        if noise is not None and not noise < bm.T_NOISE_LIMIT:
+            found.append(constraints.violation(f"T_NOISE < {bm.T_NOISE_LIMIT:g} Nm", *where,
+                                               noise, bm.T_NOISE_LIMIT))
+        if self.spec.settling_checked:
+            limit = bm.SETTLING_LIMIT_S[self.spec.model.set_name]
+            for i in range(bm.SETTLING_WINDOWS):
+                value = self.running.exact_settling(i)
+                if value is not None and not value < limit:
+                    found.append(constraints.violation(f"Ts{i + 1} < {limit:g} s", *where,
+                                                       value, limit))
+        return found
+
+
+class _StagedEvaluation:
+    """The bookkeeping of :meth:`Evaluator.evaluate_role_until`: runs started,
+    finished, their bounds and the violations known."""
+
+    def __init__(self, controller: Controller, objective: str, violation_cost: Penalty | None,
+                 compiled: bool, method: str):
+        self.controller = controller
+        self.objective = objective
+        self.violation_cost = violation_cost
+        self.compiled, self.method = compiled, method
+        self.radii: dict[int, dict[str, float]] = {}     # by id(spec)
+        self.linear: dict[int, list[constraints.Violation]] = {}   # by id(spec)
+        self.running: list[_PartialRun] = []
+        self.results: dict[int, RunResult] = {}          # by id(spec)
+
+    def check_linear(self, spec: RunSpec) -> None:
+        """The run's spectral radii, its violations known from now on."""
+        radii = self.radii[id(spec)] = spectral_radii(spec, self.controller)
+        self.linear[id(spec)] = []
+        for slope, radius in radii.items():
+            if not radius < bm.SPECTRAL_RADIUS_LIMIT:
+                self.linear[id(spec)].append(constraints.violation(
+                    constraints.spectral_radius_name(slope), spec.model.name, spec.controller,
+                    spec.case, radius, bm.SPECTRAL_RADIUS_LIMIT))
+
+    def start(self, spec: RunSpec) -> _PartialRun:
+        if id(spec) not in self.radii:
+            self.check_linear(spec)
+        run = _PartialRun(spec, self.controller, self.compiled, self.method, self.radii[id(spec)])
+        self.running.append(run)
+        return run
+
+    def finish(self, run: _PartialRun) -> None:
+        self.running.remove(run)
+        self.results[id(run.spec)] = run_result(run.spec, self.controller,
+                                                run.simulation.response(), run.radii)
+
+    @property
+    def simulated(self) -> float:
+        """Run-equivalents simulated so far (simulated samples / a run's)."""
+        samples = sum(r.simulation.done for r in self.running) + bm.N_SAMPLES * len(self.results)
+        return samples / bm.N_SAMPLES
+
+    def diverged(self) -> list[str]:
+        return ([r.spec.model.name for r in self.results.values()
+                 if r.measures is None and r.spec.regular]
+                + [r.spec.model.name for r in self.running
+                   if not r.running.bounded and r.spec.regular])
+
+    def bound(self) -> float:
+        """A lower bound of the objective (penalized with ``violation_cost``)."""
+        if self.diverged():
+            return math.inf
+        per_set: dict[str, np.ndarray] = {}
+        for name in OBJECTIVE_SETS[self.objective]:
+            rows = ([_measure_vector(r.measures) for r in self.results.values()
+                     if r.spec.scored and r.spec.model.set_name == name]
+                    + [r.running.bounds() for r in self.running
+                       if r.spec.scored and r.spec.model.set_name == name])
+            per_set[name] = np.max(rows, axis=0) if rows else np.zeros(len(bm.MEASURE_NAMES))
+        bound = _combine({k: float(np.dot(_WEIGHTS, v)) for k, v in per_set.items()},
+                         self.objective) * (1.0 - BOUND_MARGIN)
+        if self.violation_cost is not None:
+            known = self.known_violations()
+            if known:
+                bound += self.violation_cost(known)
+        return bound
+
+    def known_violations(self) -> list[constraints.Violation]:
+        # A finished run's violations include its linear ones.
+        linear = [v for key, found in self.linear.items() if key not in self.results
+                  for v in found]
+        finished = [v for r in self.results.values() for v in r.violations]
+        return linear + finished + [v for r in self.running for v in r.known_violations()]
+
+    def stopped(self, bound: float, stop_above: float, total: int) -> Stopped:
+        known = len(self.known_violations()) if self.violation_cost is not None else 0
+        return Stopped(bound, stop_above, len(self.results), total, self.diverged(), known,
+                       self.simulated)
+
+
+_WEIGHTS = np.array(bm.WEIGHTS)
+
+
+def _measure_vector(values: dict[str, float]) -> np.ndarray:
+    return np.array([values[k] for k in bm.MEASURE_NAMES])
+
+
+def _combine(v: dict[str, float], objective: str) -> float:
+    """``objective`` from the weighted sums of its sets."""
+    if objective == "V_C2":
+        return c2_share(v["M1"], v["M2"])
+    if objective == "V":
+        return total_cost(v["nom"], v["M1"], v["M2"])
+    return v[OBJECTIVE_SETS[objective][0]]
 
 
 def _run_spec(task: tuple[RunSpec, dict[str, float] | None], chosen: dict[str, Controller],
@@ -302,8 +461,9 @@ def _run_spec(task: tuple[RunSpec, dict[str, float] | None], chosen: dict[str, C
     return run_one(spec, chosen[spec.controller], compiled, method, radii)
 
 
-def summarize(results: list[RunResult]) -> Evaluation:
-    """Combine run results into measures per set, V's and violations."""
+def summarize(results: list[RunResult], simulated_runs: float | None = None) -> Evaluation:
+    """Combine run results into measures per set, V's and violations
+    (``simulated_runs``: what they took, default one run-equivalent each)."""
     per_set: dict[str, list[dict[str, float] | None]] = {name: [] for name in SET_NAMES}
     for r in results:
         if r.spec.scored:
@@ -315,7 +475,8 @@ def summarize(results: list[RunResult]) -> Evaluation:
     total = None if None in v.values() else total_cost(v["nom"], v["M1"], v["M2"])
     violations = [x for r in results for x in r.violations]
     return Evaluation(v["nom"], v["M1"], v["M2"], total, not violations, violations, table,
-                      list(results))
+                      list(results),
+                      float(len(results)) if simulated_runs is None else simulated_runs)
 
 
 @dataclass(frozen=True)
@@ -366,13 +527,22 @@ class Stopped:
     runs_total: int
     diverged: list[str]
     violations_known: int = 0
+    #: Run-equivalents simulated before the stop (simulated samples / a run's).
+    simulated_runs: float = 0.0
+
+    @property
+    def samples(self) -> int:
+        """Samples simulated before the stop, over all runs."""
+        return round(self.simulated_runs * bm.N_SAMPLES)
 
     @property
     def reason(self) -> str:
-        done = f"stopped after {self.runs_done} of {self.runs_total} runs"
+        done = (f"stopped after {self.simulated_runs:.2f} of {self.runs_total} runs "
+                f"({self.runs_done} complete)")
         if self.diverged:
             more = f" and {len(self.diverged) - 1} more" if len(self.diverged) > 1 else ""
-            return f"diverged: {self.diverged[0]}{more} (after {self.runs_done} of {self.runs_total} runs)"
+            return (f"diverged: {self.diverged[0]}{more} (after {self.simulated_runs:.2f} of "
+                    f"{self.runs_total} runs)")
         known = (f" (penalized, {self.violations_known} violation"
                  f"{'s' if self.violations_known != 1 else ''} known)" if self.violations_known else "")
         return f"{done}: lower bound {self.lower_bound:.4f}{known} > incumbent {self.stop_above:.4f}"

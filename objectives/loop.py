@@ -516,11 +516,12 @@ class Rollout:
                 log.warning("loading the rollout failed, using CasADi's VM (slower): %s", exc)
         self.compiled = function is not None
         if self.compiled:
-            double_p = ctypes.POINTER(ctypes.c_double)
-            function.argtypes = [double_p, double_p, double_p, ctypes.c_long, double_p, double_p,
-                                 ctypes.POINTER(ctypes.c_long)]
+            # Raw addresses: a run advances in chunks, each a call at an offset.
+            function.argtypes = [ctypes.c_void_p] * 7 + [ctypes.POINTER(ctypes.c_long)]
+            function.argtypes[3] = ctypes.c_long
             function.restype = ctypes.c_int
             self._function = function
+        self.n_state = self._sample.size1_in(0)
         self._vm: dict[int, ca.Function] = {}
 
     def _vm_rollout(self, n: int) -> ca.Function:
@@ -541,23 +542,51 @@ class Rollout:
                                       [states[:, -1], outputs])
         return self._vm[n]
 
-    def _run_vm(self, params: np.ndarray, table: np.ndarray | None,
-                inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    def _advance_vm(self, params: np.ndarray, table: np.ndarray | None, inputs: np.ndarray,
+                    state: np.ndarray, z: np.ndarray, u: np.ndarray) -> int:
         n = inputs.shape[0]
-        state = np.zeros(self._sample.size1_in(0))
-        z, u, fallbacks = np.empty(n), np.empty(n), 0
+        fallbacks = 0
         constants = [params] if table is None else [params, table]
         for first in range(0, n, self._VM_CHUNK):
             length = min(self._VM_CHUNK, n - first)
-            state, outputs = self._vm_rollout(length)(
+            last, outputs = self._vm_rollout(length)(
                 state, inputs[first:first + length].T, *constants)
-            state = np.array(state).ravel()
+            state[:] = np.array(last).ravel()
             outputs = np.array(outputs)
             z[first:first + length] = outputs[0]
             u[first:first + length] = outputs[1]
             if table is not None:
                 fallbacks += int(np.count_nonzero(outputs[2]))
-        return z, u, fallbacks
+        return fallbacks
+
+    def table(self, params: np.ndarray) -> np.ndarray | None:
+        """The model's :func:`discretization` for the exact method (None for RK4)."""
+        return discretization(params[:N_PARAMETERS]) if self.method == "exact" else None
+
+    def advance(self, params: np.ndarray, table: np.ndarray | None, inputs: np.ndarray,
+                state: np.ndarray, z: np.ndarray, u: np.ndarray, first: int = 0,
+                end: int | None = None) -> int:
+        """Advance samples ``first..end`` of a run, in place; returns the RK4 fallbacks.
+
+        ``state`` (length :attr:`n_state`, C-contiguous float) is the loop state at
+        sample ``first`` and becomes the state at ``end``; ``z[first:end]`` and
+        ``u[first:end]`` are written; ``inputs`` is the run's whole ``n x
+        n_inputs`` array. Chunks advanced one after the other give the same
+        numbers, bit for bit, as one call over their union.
+        """
+        end = inputs.shape[0] if end is None else end
+        if not self.compiled:
+            return self._advance_vm(params, table, inputs[first:end], state,
+                                    z[first:end], u[first:end])
+        count = ctypes.c_long(0)
+        status = self._function(params.ctypes.data,
+                                None if table is None else table.ctypes.data,
+                                inputs.ctypes.data + 8 * self.n_inputs * first, end - first,
+                                state.ctypes.data, z.ctypes.data + 8 * first,
+                                u.ctypes.data + 8 * first, ctypes.byref(count))
+        if status:
+            raise RuntimeError(f"the compiled rollout reported an error ({status})")
+        return count.value
 
     def run(self, params: np.ndarray, inputs: np.ndarray, count_fallbacks: bool = False):
         """Simulate; ``inputs`` is ``n x n_inputs`` (w, v, one noise per sensor,
@@ -572,23 +601,48 @@ class Rollout:
         inputs = np.ascontiguousarray(inputs, dtype=float)
         if inputs.ndim != 2 or inputs.shape[1] != self.n_inputs:
             raise ValueError(f"inputs must be n x {self.n_inputs}, got shape {inputs.shape}")
-        table = discretization(params[:N_PARAMETERS]) if self.method == "exact" else None
         n = inputs.shape[0]
-        if not self.compiled:
-            z, u, fallbacks = self._run_vm(params, table, inputs)
-        else:
-            z, u = np.empty(n), np.empty(n)
-            count = ctypes.c_long(0)
-            double_p = ctypes.POINTER(ctypes.c_double)
-            status = self._function(params.ctypes.data_as(double_p),
-                                    None if table is None else table.ctypes.data_as(double_p),
-                                    inputs.ctypes.data_as(double_p), n,
-                                    z.ctypes.data_as(double_p), u.ctypes.data_as(double_p),
-                                    ctypes.byref(count))
-            if status:
-                raise RuntimeError(f"the compiled rollout reported an error ({status})")
-            fallbacks = count.value
+        z, u = np.empty(n), np.empty(n)
+        fallbacks = self.advance(params, self.table(params), inputs, np.zeros(self.n_state), z, u)
         return (z, u, fallbacks) if count_fallbacks else (z, u)
+
+
+class Simulation:
+    """One closed-loop run of the benchmark sequence that advances in chunks.
+
+    ``advance(end)`` simulates up to sample ``end``; :attr:`done` samples of
+    ``tool_position`` and ``torque`` are valid. Run to the end, it is
+    :func:`simulate`'s response bit for bit.
+    """
+
+    def __init__(self, model_parameters: np.ndarray,
+                 controller: Controller | MultiSensorController, gain: float = 1.0,
+                 delay_samples: int = bm.DELAY_SAMPLES, compiled: bool = True,
+                 method: str = "exact"):
+        sensors = loop_of(controller.sensors)
+        self._rollout = rollout(controller.order, compiled, method, sensors)
+        self._inputs = run_inputs(sensors)
+        self._params = np.ascontiguousarray(
+            loop_parameters(model_parameters, controller, gain, delay_samples), dtype=float)
+        self._table = self._rollout.table(self._params)
+        self._state = np.zeros(self._rollout.n_state)
+        self.n_samples = self._inputs.shape[0]
+        self.tool_position = np.empty(self.n_samples)
+        self.torque = np.empty(self.n_samples)
+        self.done = 0
+
+    def advance(self, end: int) -> None:
+        """Simulate samples ``done..end``."""
+        end = min(end, self.n_samples)
+        if end > self.done:
+            self._rollout.advance(self._params, self._table, self._inputs, self._state,
+                                  self.tool_position, self.torque, self.done, end)
+            self.done = end
+
+    def response(self) -> Response:
+        """The whole run's response (simulating what is left)."""
+        self.advance(self.n_samples)
+        return Response(self.tool_position, self.torque)
 
 
 _ROLLOUTS: dict[tuple[int, bool, str, tuple[Sensor, ...]], Rollout] = {}
@@ -616,21 +670,28 @@ def benchmark_inputs(n_samples: int = bm.N_SAMPLES,
 _INPUTS: dict[tuple[Sensor, ...], np.ndarray] = {}
 
 
+def run_inputs(sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> np.ndarray:
+    """:func:`benchmark_inputs` of a loop, C-contiguous and cached (read-only)."""
+    if sensors not in _INPUTS:
+        inputs = np.ascontiguousarray(benchmark_inputs(sensors=sensors))
+        inputs.setflags(write=False)
+        _INPUTS[sensors] = inputs
+    return _INPUTS[sensors]
+
+
 def simulate(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
              gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES,
              n_samples: int = bm.N_SAMPLES, compiled: bool = True,
              method: str = "exact") -> Response:
     """Run the benchmark sequence through the closed loop of one model."""
     sensors = loop_of(controller.sensors)
-    if sensors not in _INPUTS:
-        _INPUTS[sensors] = np.ascontiguousarray(benchmark_inputs(sensors=sensors))
     params = loop_parameters(model_parameters, controller, gain, delay_samples)
     z, u = rollout(controller.order, compiled, method, sensors).run(
-        params, _INPUTS[sensors][:n_samples])
+        params, run_inputs(sensors)[:n_samples])
     return Response(z, u)
 
 
-__all__ = ["DISCRETIZATION_SIZE", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout",
+__all__ = ["DISCRETIZATION_SIZE", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout", "Simulation",
            "benchmark_inputs", "cache_dir", "discretization", "exact_step_function",
-           "gear_segment", "loop_parameters", "loop_symbols", "plant_rhs", "rollout",
+           "gear_segment", "loop_parameters", "loop_symbols", "plant_rhs", "rollout", "run_inputs",
            "segment_function", "simulate", "step_function", "zoh_function"]

@@ -46,3 +46,79 @@ def measures(response: Response, static_torque: np.ndarray, band_mm: float) -> d
     result["T_MAX"] = float(np.max(np.abs(u)))
     result["T_RMS"] = float(np.sqrt(np.mean((u - static_torque[:u.size]) ** 2)))
     return result
+
+
+#: Relative margin taken off a bound from a partial run: float sums over a
+#: prefix may round above the full run's value by an ulp or so.
+BOUND_MARGIN = 1e-9
+
+
+class RunningMeasures:
+    """Lower bounds of the 15 measures from the samples of a run simulated so far.
+
+    Fed in time order (:meth:`update`), it keeps each window's extrema, the
+    torque's maximum and partial sum of squares: a peak-to-peak or maximum over
+    a prefix is at most the whole run's, T_RMS's partial sum over the full
+    length too, and a settling time is exact once its window has ended (0
+    before). :meth:`bounds` never exceeds :func:`measures` of the whole run.
+    """
+
+    _WINDOW_ENDS = tuple(s + bm.WINDOW_SAMPLES for s in bm.WINDOW_STARTS)
+
+    def __init__(self, static_torque: np.ndarray, band_mm: float):
+        self.static_torque = static_torque
+        self.band_mm = band_mm
+        self.done = 0
+        n = len(bm.WINDOW_STARTS)
+        self._low = np.full(n, np.inf)
+        self._high = np.full(n, -np.inf)
+        self._settling = np.zeros(bm.SETTLING_WINDOWS)
+        self._noise = (np.inf, -np.inf)
+        self._torque_max = 0.0
+        self._squares = 0.0
+        self.bounded = True   # so far: finite and |z| < Z_BOUND
+
+    def update(self, tool_position: np.ndarray, torque: np.ndarray, end: int) -> None:
+        """Take samples ``done..end`` of the run's arrays (``z`` [m], ``u`` [Nm])."""
+        first, self.done = self.done, end
+        z, u = tool_position[first:end], torque[first:end]
+        with np.errstate(invalid="ignore", over="ignore"):
+            z_abs_max, u_abs_max = np.max(np.abs(z)), np.max(np.abs(u))
+            if not (z_abs_max < bm.Z_BOUND and np.isfinite(u_abs_max)):
+                self.bounded = False   # NaN fails both tests
+                return
+        self._torque_max = max(self._torque_max, float(u_abs_max))
+        self._squares += float(np.dot(u - self.static_torque[first:end],
+                                      u - self.static_torque[first:end]))
+        noise_first, noise_end = bm.NOISE_WINDOW
+        if first < noise_end and end > noise_first:
+            part = u[max(noise_first - first, 0):noise_end - first]
+            self._noise = (min(self._noise[0], part.min()), max(self._noise[1], part.max()))
+        for i, (start, stop) in enumerate(zip(bm.WINDOW_STARTS, self._WINDOW_ENDS)):
+            if first < stop and end > start:
+                part = z[max(start - first, 0):stop - first]
+                self._low[i] = min(self._low[i], part.min())
+                self._high[i] = max(self._high[i], part.max())
+                if i < bm.SETTLING_WINDOWS and end >= stop:
+                    self._settling[i] = settling_time(tool_position[start:stop] * 1e3, self.band_mm)
+
+    def bounds(self) -> np.ndarray:
+        """The 15 lower bounds, in :data:`~objectives.benchmark.MEASURE_NAMES` order."""
+        started = self._high >= self._low
+        windows = np.where(started, (self._high - self._low) * 1e3, 0.0)
+        noise = self._noise[1] - self._noise[0] if self._noise[1] >= self._noise[0] else 0.0
+        rms = np.sqrt(self._squares / bm.N_SAMPLES)
+        return np.concatenate([windows, self._settling, [noise, self._torque_max, rms]]) \
+            * (1.0 - BOUND_MARGIN)
+
+    def settled(self, window: int) -> bool:
+        """Whether settling window ``window`` (0-based) has ended."""
+        return self.done >= self._WINDOW_ENDS[window]
+
+    def exact_noise(self) -> float | None:
+        """T_NOISE once its window has ended, else None."""
+        return self._noise[1] - self._noise[0] if self.done >= bm.NOISE_WINDOW[1] else None
+
+    def exact_settling(self, window: int) -> float | None:
+        """Ts of settling window ``window`` (0-based) once it has ended, else None."""
+        return float(self._settling[window]) if self.settled(window) else None
