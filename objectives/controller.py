@@ -229,6 +229,41 @@ def tf_state_space(num: np.ndarray, den: np.ndarray):
     return A, B[:, 0], C[0, :], float(D[0, 0])
 
 
+def state_space_controller(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: float,
+                           description: str | None = None) -> Controller:
+    """The ``ss`` controller ``(A, B, C, D)``, as ``from_dict`` of its file form
+    would give it (the same spec and arrays), without reading the form back.
+
+    For realizations computed here (structures, cascades): the checks of
+    :func:`from_dict` (finite, magnitude, order) run on the arrays, and a
+    realization that fails one goes through :func:`from_dict`, which raises
+    its usual error. ``A`` is kept (not copied); ``description`` is stored
+    unless None.
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float).ravel()
+    C = np.asarray(C, dtype=float).ravel()
+    D = float(D)
+    n = B.size
+    spec = {"type": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": D}
+    if description is not None:
+        spec["description"] = description
+    if not (A.shape == (n, n) and C.size == n and n <= MAX_ORDER and math.isfinite(D)
+            and abs(D) <= MAX_MAGNITUDE and _bounded(A) and _bounded(B) and _bounded(C)):
+        return from_dict(spec)   # raises the error a file of it would give
+    if n == 0:
+        A = np.zeros((0, 0))
+    return Controller(spec, np.ascontiguousarray(A), B, C, D)
+
+
+def _bounded(array: np.ndarray) -> bool:
+    """Every entry finite and at most :data:`MAX_MAGNITUDE` in magnitude."""
+    if not array.size:
+        return True
+    with np.errstate(invalid="ignore"):
+        return bool(np.max(np.abs(array)) <= MAX_MAGNITUDE)
+
+
 def from_dict(spec: Any) -> Controller | MultiSensorController:
     """Validate a controller description (the file's JSON object)."""
     if isinstance(spec, dict) and spec.get("type") in MULTI_SENSOR_TYPES:

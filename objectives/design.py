@@ -22,9 +22,10 @@ import numpy as np
 import scipy.optimize
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, from_dict
+from objectives.controller import Controller, from_dict, state_space_controller
 
-__all__ = ["DISCRETIZATIONS", "ROOT_TOLERANCE", "Prototype", "Discrete", "realize", "series"]
+__all__ = ["DISCRETIZATIONS", "ROOT_TOLERANCE", "Prototype", "Discrete", "cascade", "realize",
+           "realize_state_space", "series"]
 
 DISCRETIZATIONS: tuple[str, ...] = ("tustin", "matched")
 
@@ -82,7 +83,9 @@ class Prototype:
                 mapped = [_discrete_factor(r, method, Ts) for r in group]
                 out.append(_root_group([root for root, _ in mapped]))
                 # A pair's two gains are conjugates: their product is real.
-                factor = np.prod([g for _, g in mapped]).real
+                # (Python's complex product, the same bits as np.prod's.)
+                factor = mapped[0][1] if len(mapped) == 1 else mapped[0][1] * mapped[1][1]
+                factor = factor.real
                 gain *= factor if zero else 1 / factor
         if self.integrator:
             # Tustin: 1/s -> (Ts/2)(z + 1)/(z - 1); matched: Ts/(z - 1). Pole exactly 1.
@@ -151,16 +154,15 @@ class Discrete:
         holding at most two poles exactly (a real pole, or the integrator, as
         a diagonal entry), so the realization is as stable as the design.
         """
-        A, B, C, D = np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0
-        for zeros, poles in zip(_chunks(self.zeros), _chunks(self.poles), strict=True):
-            As, Bs, Cs, Ds = _section(zeros, poles)
-            # Series connection, the new section's states first: A stays upper
-            # block triangular (quasi-triangular, so eigvals reads its blocks).
-            n, m = len(Bs), len(B)
-            A = np.block([[As, np.outer(Bs, C)], [np.zeros((m, n)), A]])
-            B = np.concatenate([Bs * D, B])
-            C = np.concatenate([Cs, Ds * C])
-            D = Ds * D
+        sections = [_section(zeros, poles)
+                    for zeros, poles in zip(_chunks(self.zeros), _chunks(self.poles), strict=True)]
+        # Series connection, each new section's states first: A stays upper
+        # block triangular (quasi-triangular, so eigvals reads its blocks).
+        if len(sections) == 1:   # the cascade of one: B D = B and D = D for D = 1
+            As, Bs, Cs, D = sections[0]
+            A, B, C = np.array(As), np.array(Bs, dtype=float), np.array(Cs)
+        else:
+            A, B, C, D = cascade(sections)
         # The gain at the output, so that the states do not scale with it.
         return A, B, self.gain * C, self.gain * D
 
@@ -197,11 +199,12 @@ def _chunks(groups: list[tuple]) -> list[tuple]:
     return pairs + [tuple(singles[i:i + 2]) for i in range(0, len(singles), 2)]
 
 
-def _section(zeros: tuple, poles: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """State space of ``prod(z - z_i)/prod(z - p_i)`` for one or two roots each."""
+def _section(zeros: tuple, poles: tuple) -> tuple[tuple, tuple, tuple, float]:
+    """State space of ``prod(z - z_i)/prod(z - p_i)`` for one or two roots each
+    (``A`` as rows, ``B``, ``C``: tuples of floats)."""
     if len(poles) == 1:
         # (z - z0)/(z - p) = 1 + (p - z0)/(z - p)
-        return np.array([[poles[0]]]), np.array([1.0]), np.array([poles[0] - zeros[0]]), 1.0
+        return ((poles[0],),), (1.0,), (poles[0] - zeros[0],), 1.0
     p1, p2 = poles
     if isinstance(p1, complex):
         # A complex pair s +- jw: A = [[s, 1], [-w^2, s]].
@@ -209,13 +212,13 @@ def _section(zeros: tuple, poles: tuple) -> tuple[np.ndarray, np.ndarray, np.nda
     else:
         # Two real poles on the diagonal, exactly: A = [[p1, 1], [0, p2]].
         a, b, q = p1, p2, 0.0
-    A = np.array([[a, 1.0], [-q, b]])
+    A = ((a, 1.0), (-q, b))
     # det(zI - A) = z^2 + a1 z + a2; the numerator z^2 + b1 z + b2.
     a1, a2 = -(a + b), a * b + q
     b1, b2 = -(zeros[0] + zeros[1]).real, (zeros[0] * zeros[1]).real
     # 1 + (r1 z + r0)/det with B = [0, 1]: C adj(zI - A) B = c2 z + (c1 - a c2).
     r1, r0 = b1 - a1, b2 - a2
-    return A, np.array([0.0, 1.0]), np.array([r0 + a * r1, r1]), 1.0
+    return A, (0.0, 1.0), (r0 + a * r1, r1), 1.0
 
 
 def realize(prototype: Prototype, discretization: str, description: str,
@@ -227,16 +230,55 @@ def realize(prototype: Prototype, discretization: str, description: str,
     ("tf" or "ss") forces either.
     """
     discrete = prototype.discretize(discretization)
-    num, den = discrete.transfer_function()
-    if form == "tf" or (form is None and discrete.holds(num, den)):
-        return from_dict({"type": "tf", "num": num.tolist(), "den": den.tolist(),
-                          "description": description})
+    if form != "ss":
+        num, den = discrete.transfer_function()
+        if form == "tf" or discrete.holds(num, den):
+            return from_dict({"type": "tf", "num": num.tolist(), "den": den.tolist(),
+                              "description": description})
     # The float64 coefficients of a high-order polynomial with clustered
     # roots near z = 1 have other roots, often unstable ones.
     A, B, C, D = discrete.state_space()
-    return from_dict({"type": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": D,
-                      "description": description + " (cascade state space: the transfer "
-                                     "function's coefficients would move its poles)"})
+    return state_space_controller(A, B, C, D, description + " (cascade state space: the "
+                                  "transfer function's coefficients would move its poles)")
+
+
+def realize_state_space(prototype: Prototype, discretization: str
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """``(A, B, C, D)`` of ``realize(prototype, discretization, .., form="ss")``,
+    without building the controller (its entries are the same, bit for bit)."""
+    return prototype.discretize(discretization).state_space()
+
+
+def cascade(parts: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The series connection ``parts[-1] ... parts[0]`` of realizations ``(A, B, C, D)``.
+
+    The states of ``parts[0]`` come last: with ``x = [x_k, .., x_0]``, part
+    ``i`` is driven by ``C_{i-1} x + D_{i-1} e`` of the cascade before it, so
+    ``A`` is block upper triangular with ``outer(B_i, C_{<i})`` above the
+    diagonal, ``B = [B_i D_{<i}]``, ``C = [C_i, D_i C_{<i}]`` and ``D = D_k ..
+    D_0``. An empty list is the identity (order 0, ``D = 1``). Written into
+    one preallocated matrix, with the products of the former ``np.block``
+    form in the same order, so the entries are the same bit for bit.
+    """
+    sizes = [len(part[1]) for part in parts]
+    n = sum(sizes)
+    # Complex only for prototypes whose roots do not pair (never a structure's).
+    dtype = np.result_type(float, *(np.asarray(x) for part in parts for x in part))
+    A, B, C = np.zeros((n, n), dtype), np.empty(n, dtype), np.empty(n, dtype)
+    D, start = 1.0, n
+    for (As, Bs, Cs, Ds), k in zip(parts, sizes):
+        new = start - k
+        if k:
+            Bs = np.asarray(Bs, dtype=dtype)
+            A[new:start, new:start] = As
+            np.multiply(Bs, D, out=B[new:start])
+            # outer(Bs, C) of the cascade so far, then D_i C of it.
+            np.multiply(Bs[:, None], C[None, start:], out=A[new:start, start:])
+        C[start:] *= Ds
+        C[new:start] = Cs
+        D = Ds * D
+        start = new
+    return A, B, C, D
 
 
 def series(first: Controller, *then: Controller, description: str = "") -> Controller:
@@ -246,13 +288,5 @@ def series(first: Controller, *then: Controller, description: str = "") -> Contr
     so its eigenvalues are those of the parts, exactly. A part equal to 1
     (zero ``C``, ``D = 1``) passes its input through unchanged, bit for bit.
     """
-    A, B, C, D = first.A, first.B, first.C, first.D
-    for part in then:
-        As, Bs, Cs, Ds = part.A, part.B, part.C, part.D
-        n, m = len(Bs), len(B)
-        A = np.block([[As, np.outer(Bs, C)], [np.zeros((m, n)), A]])
-        B = np.concatenate([Bs * D, B])
-        C = np.concatenate([Cs, Ds * C])
-        D = Ds * D
-    return from_dict({"type": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(),
-                      "D": float(D), "description": description})
+    A, B, C, D = cascade([(part.A, part.B, part.C, part.D) for part in (first, *then)])
+    return state_space_controller(A, B, C, float(D), description)

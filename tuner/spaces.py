@@ -48,8 +48,9 @@ from typing import Any
 import optuna
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, MultiSensorController, from_dict
-from objectives.design import DISCRETIZATIONS, Prototype, realize, series
+from objectives.controller import (MAX_MAGNITUDE, Controller, MultiSensorController, from_dict,
+                                   pid_state_space, state_space_controller)
+from objectives.design import DISCRETIZATIONS, Prototype, cascade, realize, realize_state_space, series
 
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
            "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
@@ -268,6 +269,15 @@ class PIDStructure(Structure):
         values = {key: _parameter(params, key, self.name) for key in self.PARAMETERS}
         return from_dict({"type": "pid", **values, "description": "pid structure"})
 
+    def realization(self, params: dict[str, float]) -> tuple:
+        """``(A, B, C, D)`` of :meth:`controller` (the same entries), without
+        building the controller; its errors are the same."""
+        Kp, Ki, Kd, Tf = (_parameter(params, key, self.name) for key in self.PARAMETERS)
+        if Tf >= 0 and max(abs(Kp), abs(Ki), abs(Kd), Tf) <= MAX_MAGNITUDE:
+            return pid_state_space(Kp, Ki, Kd, Tf)
+        pid = self.controller(params)   # raises the controller's error
+        return pid.A, pid.B, pid.C, pid.D
+
     def params_of(self, controller, space=None):
         if controller.structure != "pid":
             return None
@@ -385,6 +395,10 @@ class Sections:
         self.kinds = tuple(kinds)
         self.prefix = prefix
         self.order = sum(SECTION_KINDS[k].order for k in self.kinds)
+        # Per section: its kind and (suffix, parameter name) pairs, fixed by the kinds.
+        self._layout = tuple((kind, tuple((suffix, f"{prefix}{name}_{suffix}")
+                                          for suffix, _ in kind.parameters))
+                             for name, kind, _, _ in self.each())
 
     def each(self) -> list[tuple[str, SectionKind, int, int]]:
         """``(name, kind, i, k)`` per section, ``name`` without the prefix:
@@ -416,12 +430,19 @@ class Sections:
     def parts(self, params: dict[str, float], discretization: str,
               structure: str) -> list[Controller]:
         """The sections of one sample, each a cascade ``ss`` controller."""
-        parts = []
-        for name, kind, _, _ in self.each():
-            values = {suffix: _parameter(params, f"{self.prefix}{name}_{suffix}", structure)
-                      for suffix, _ in kind.parameters}
-            parts.append(realize(kind.prototype(values), discretization, "", form="ss"))
-        return parts
+        return [realize(prototype, discretization, "", form="ss")
+                for prototype in self._prototypes(params, structure)]
+
+    def realizations(self, params: dict[str, float], discretization: str,
+                     structure: str) -> list[tuple]:
+        """``(A, B, C, D)`` of each of :meth:`parts` (the same entries), without
+        building the controllers."""
+        return [realize_state_space(prototype, discretization)
+                for prototype in self._prototypes(params, structure)]
+
+    def _prototypes(self, params: dict[str, float], structure: str) -> list[Prototype]:
+        return [kind.prototype({suffix: _parameter(params, key, structure) for suffix, key in names})
+                for kind, names in self._layout]
 
     def identity(self, space: dict[str, Any]) -> dict[str, float]:
         """The parameters at which every section equals 1."""
@@ -459,6 +480,7 @@ class PIDSectionsStructure(Structure):
         self.order = PIDStructure.order + self._sections.order
         if self.order > MAX_ORDER:
             raise ValueError(f"order {self.order} is above {MAX_ORDER}")
+        self._settings_of: dict[str, tuple[str, str]] = {}
 
     def sections(self) -> list[tuple[str, SectionKind, int, int]]:
         """``(prefix, kind, i, k)`` per section: ``("notch2", .., 1, 2)``."""
@@ -482,13 +504,29 @@ class PIDSectionsStructure(Structure):
         return result
 
     def controller(self, params, space=None, form=None):
-        space = self.validate_space(space)
-        pid = PIDStructure().controller(params)
-        parts = self._sections.parts(params, space["discretization"], self.name)
-        description = (f"{self.name} structure: the benchmark PID times "
-                       + "; ".join(f"{prefix} {kind.formula}" for prefix, kind, _, _ in self.sections())
-                       + f"; {space['discretization']}")
-        return series(pid, *parts, description=description)
+        discretization, description = self._settings(space)
+        # series(PID, *sections) of the parts' realizations, entry for entry.
+        parts = [PIDStructure().realization(params),
+                 *self._sections.realizations(params, discretization, self.name)]
+        A, B, C, D = cascade(parts)
+        return state_space_controller(A, B, C, float(D), description)
+
+    def _settings(self, space: dict[str, Any] | None) -> tuple[str, str]:
+        """The discretization and the controllers' description of ``space``,
+        validated once per distinct space (by its ``repr``, which tells
+        values and their types apart)."""
+        key = repr(space)
+        settings = self._settings_of.get(key)
+        if settings is None:
+            space = self.validate_space(space)
+            description = (f"{self.name} structure: the benchmark PID times "
+                           + "; ".join(f"{prefix} {kind.formula}"
+                                       for prefix, kind, _, _ in self.sections())
+                           + f"; {space['discretization']}")
+            if len(self._settings_of) >= 16:
+                self._settings_of.clear()
+            settings = self._settings_of[key] = (space["discretization"], description)
+        return settings
 
     def params_of(self, controller, space=None):
         params = PIDStructure().params_of(controller)

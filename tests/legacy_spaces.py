@@ -1,0 +1,809 @@
+"""A frozen copy of tuner/spaces.py at commit f6aff78 (before the fast
+realization), on legacy_design: the reference the tests compare with.
+
+Controller structures and their Optuna search spaces.
+
+A *structure* is a family of fixed-order discrete controllers with named real
+parameters; its *space* is a plain (TOML-like) dict of ranges for them::
+
+    structure = get_structure("order5")
+    space = structure.validate_space({"frequency_hz": [1.0, 300.0]})
+    distributions = structure.distributions(space)
+    params = suggest(trial, distributions)
+    controller = structure.controller(params, space)
+
+Structures:
+
+``pid``
+    The benchmark PID (:func:`objectives.controller.pid_state_space`) with
+    log-uniform ``Kp``, ``Ki``, ``Kd``, ``Tf``.
+``leadlag``
+    ``K (1 + w_i/s) (s/w_z + 1)/(s/w_p + 1)``: a PI with one lead or lag.
+``order1`` .. ``order13``
+    ``K (1/s) prod(zero factors)/prod(pole factors)`` with ``n`` poles (the
+    optional integrator counting as one) and ``n`` zeros, as complex pairs
+    ``s^2/w^2 + 2 zeta s/w + 1`` plus one real factor ``s/w + 1`` when odd.
+
+The transfer-function structures are continuous prototypes in time-constant
+form, with every ``w = 2 pi f > 0`` and ``zeta > 0``, mapped to discrete time
+by Tustin (default) or pole-zero matching. So every sample is a real, biproper
+controller with its poles strictly inside the unit disk, except an integrator
+pole at exactly ``z = 1``.
+
+They are written as ``tf`` controllers when the float coefficients of num/den
+keep the designed poles and zeros (each to 1e-6 of its distance to the unit
+circle): in practice pid-like orders up to 3 or 4. The coefficients of a
+higher-order polynomial with roots clustered near ``z = 1`` (0.5 Hz is
+1 - 1.6e-3 at Ts = 0.5 ms) have roots elsewhere, often outside the unit disk;
+such samples become ``ss`` controllers, a cascade of first- and second-order
+sections with the same poles, zeros and gain.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import optuna
+
+from objectives import benchmark as bm
+from objectives.controller import Controller, MultiSensorController, from_dict
+from legacy_design import DISCRETIZATIONS, Prototype, realize, series
+
+__all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
+           "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
+           "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure", "suggest"]
+
+MAX_ORDER = 13
+#: Frequencies of the prototype must stay below this [Hz] (1000 Hz at Ts = 0.5 ms).
+NYQUIST_HZ = 0.5 / bm.SAMPLE_TIME
+
+
+class SpaceError(ValueError):
+    """A bad search-space setting.
+
+    Parameters
+    ----------
+    field : str
+        The space key at fault (e.g. ``"Kp"``, ``"frequency_hz"``, or
+        ``"structure"`` for an unknown structure name).
+    message : str
+        One line saying what is wrong and how to fix it; it names ``field``.
+    """
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+        self.message = message
+
+
+# --- Checking space values ----------------------------------------------------
+
+def _show(value: Any) -> str:
+    """``value`` as the user wrote it, for messages (JSON where possible)."""
+    try:
+        return json.dumps(value)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def _is_number(value: Any) -> bool:
+    # bool is an int subclass; `Kp = [true, 2]` is a typo, not a range.
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _check_range(key: str, value: Any, *, positive: bool,
+                 high_below: float | None = None, unit: str = "") -> list[float]:
+    """A ``[low, high]`` range as two floats with ``low < high``."""
+    if isinstance(value, tuple):
+        value = list(value)
+    if not isinstance(value, list) or len(value) != 2 or not all(map(_is_number, value)):
+        raise SpaceError(key, f"'{key}' must be a range [low, high] of two numbers, "
+                              f"got {_show(value)} (e.g. {key} = [1.0, 100.0])")
+    low, high = float(value[0]), float(value[1])
+    if not (math.isfinite(low) and math.isfinite(high)):
+        raise SpaceError(key, f"'{key}' must have finite bounds, got {_show(value)}")
+    if low > high:
+        raise SpaceError(key, f"'{key}' range is inverted: low {low:g} > high {high:g} "
+                              f"(write it as [{high:g}, {low:g}])")
+    if low == high:
+        raise SpaceError(key, f"'{key}' range is empty: low = high = {low:g} "
+                              "(give low < high; to fix a value, narrow the range around it)")
+    if positive and low <= 0:
+        raise SpaceError(key, f"'{key}' is searched on a log scale, so its bounds must be > 0, "
+                              f"got low {low:g} (use a small positive low bound)")
+    if high_below is not None and high >= high_below:
+        raise SpaceError(key, f"'{key}' high bound {high:g}{unit} is not below the Nyquist "
+                              f"frequency {high_below:g}{unit} (Ts = {bm.SAMPLE_TIME:g} s); "
+                              f"use a high bound < {high_below:g}")
+    return [low, high]
+
+
+def _check_bool(key: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise SpaceError(key, f"'{key}' must be true or false, got {_show(value)}")
+    return value
+
+
+def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        options = " or ".join(f'"{c}"' for c in choices)
+        raise SpaceError(key, f"'{key}' must be {options}, got {_show(value)}")
+    return value
+
+
+def _log_float(bounds: list[float]) -> optuna.distributions.FloatDistribution:
+    return optuna.distributions.FloatDistribution(bounds[0], bounds[1], log=True)
+
+
+def _parameter(params: dict[str, float], name: str, structure: str) -> float:
+    """``params[name]`` as a finite float, or a SpaceError naming it."""
+    if name not in params:
+        raise SpaceError(name, f"missing parameter '{name}' for structure '{structure}' "
+                               "(sample with this structure's distributions)")
+    value = params[name]
+    if not _is_number(value) or not math.isfinite(value):
+        raise SpaceError(name, f"parameter '{name}' must be a finite number, got {_show(value)}")
+    return float(value)
+
+
+# --- Structures ---------------------------------------------------------------
+
+class Structure:
+    """A controller structure: its parameters, their search space, and the map
+    from one sample of the parameters to a :class:`Controller`.
+
+    Subclasses set :attr:`name` and :attr:`order` and implement
+    :meth:`default_space`, :meth:`_check_value`, :meth:`distributions` and
+    :meth:`controller`.
+    """
+
+    #: Structure name, as in :data:`STRUCTURE_NAMES`.
+    name: str
+    #: Controller order (number of states) of every controller it produces.
+    order: int
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r})"
+
+    def default_space(self) -> dict[str, Any]:
+        """The default ranges and options, as a plain dict (a fresh copy)."""
+        raise NotImplementedError
+
+    def validate_space(self, space: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Merge ``space`` over :meth:`default_space` and check it.
+
+        Parameters
+        ----------
+        space : dict or None
+            Space settings; keys not given keep their defaults.
+
+        Returns
+        -------
+        dict
+            The full normalized space: ranges as ``[low, high]`` lists of
+            floats, options as bool / str. JSON-serializable, and a valid
+            input to this method again.
+
+        Raises
+        ------
+        SpaceError
+            For an unknown key, a value of the wrong type, an empty or
+            inverted range, a bound <= 0 in a log range, or a frequency at or
+            above Nyquist; ``.field`` names the key.
+        """
+        if space is None:
+            space = {}
+        if not isinstance(space, dict):
+            raise SpaceError("space", f"the search space for '{self.name}' must be a table "
+                                      f"of settings, got {_show(space)}")
+        merged = self.default_space()
+        unknown = [key for key in space if key not in merged]
+        if unknown:
+            key = unknown[0]
+            raise SpaceError(str(key), f"unknown key '{key}' in the search space for "
+                                       f"'{self.name}' (allowed: {', '.join(merged)})")
+        merged.update(space)
+        return {key: self._check_value(key, value) for key, value in merged.items()}
+
+    def _check_value(self, key: str, value: Any) -> Any:
+        """One space value, checked and normalized."""
+        raise NotImplementedError
+
+    def distributions(self, space: dict[str, Any] | None = None
+                      ) -> dict[str, optuna.distributions.BaseDistribution]:
+        """The Optuna search space: parameter name -> distribution.
+
+        ``space`` is (re)validated, so a partial space works too.
+        """
+        raise NotImplementedError
+
+    def controller(self, params: dict[str, float], space: dict[str, Any] | None = None,
+                   form: str | None = None) -> Controller:
+        """The controller of one sample ``params`` (e.g. ``trial.params``).
+
+        ``form`` ("tf" or "ss") forces the realization where a structure has a
+        choice: refinement differentiates one realization across neighbouring
+        parameters. Raises :class:`SpaceError` naming a missing or non-numeric
+        parameter.
+        """
+        raise NotImplementedError
+
+    def params_of(self, controller: Controller, space: dict[str, Any] | None = None
+                  ) -> dict[str, float] | None:
+        """The parameters of ``controller`` in this structure, or None.
+
+        For enqueueing a controller file as a trial (``study.enqueue_trial``)
+        and for warm starts: ``self.controller(self.params_of(c, space), space)``
+        has the transfer function of ``c``. A ``pid`` controller has them in
+        ``pid`` and every ``pid+...`` structure (its sections at their identity
+        point, placed within ``space``).
+        """
+        return None
+
+
+class PIDStructure(Structure):
+    """The benchmark PID, parameters ``Kp``, ``Ki``, ``Kd``, ``Tf``, each log-uniform.
+
+    Units: Kp [Nm/rad], Ki [Nm/(rad s)], Kd [Nm s/rad], Tf [s]. The defaults
+    hold the reference PID (22.9, 97.7, 2.37, 0.0042) well inside.
+    """
+
+    name = "pid"
+    order = 2
+    PARAMETERS = ("Kp", "Ki", "Kd", "Tf")
+
+    def default_space(self) -> dict[str, Any]:
+        return {"Kp": [2.0, 200.0], "Ki": [1.0, 2000.0], "Kd": [0.1, 20.0], "Tf": [5e-4, 0.05]}
+
+    def _check_value(self, key: str, value: Any) -> Any:
+        return _check_range(key, value, positive=True)
+
+    def distributions(self, space=None):
+        space = self.validate_space(space)
+        return {key: _log_float(space[key]) for key in self.PARAMETERS}
+
+    def controller(self, params, space=None, form=None):
+        values = {key: _parameter(params, key, self.name) for key in self.PARAMETERS}
+        return from_dict({"type": "pid", **values, "description": "pid structure"})
+
+    def params_of(self, controller, space=None):
+        if controller.structure != "pid":
+            return None
+        params = {key: float(controller.spec[key]) for key in self.PARAMETERS}
+        # A log range cannot hold 0 (e.g. a PI with Kd = 0, or Tf = 0).
+        if any(value <= 0 for value in params.values()):
+            return None
+        return params
+
+
+@dataclass(frozen=True)
+class SectionKind:
+    """One kind of extra section of a ``pid+...`` structure.
+
+    ``parameters`` are the suffixes of its Optuna parameters (``notch1_hz``,
+    ..), each drawn from the space key ``<kind>_<range>``; ``identity`` gives,
+    for one section, the parameter values at which it equals 1, from the
+    space and the section's place ``i`` of ``k`` (identity frequencies are
+    spread log-evenly so the sections of a warm start are not alike).
+    """
+
+    name: str
+    order: int
+    parameters: tuple[tuple[str, str], ...]      # (parameter suffix, space key suffix)
+    default_space: dict[str, list[float]]
+    formula: str
+    prototype: Callable[[dict[str, float]], Prototype]
+    identity: Callable[[dict[str, Any], int, int], dict[str, float]]
+
+
+def _spread(bounds: list[float], i: int, k: int) -> float:
+    """The ``i``-th of ``k`` log-even points inside ``bounds`` (never on them)."""
+    low, high = math.log(bounds[0]), math.log(bounds[1])
+    return math.exp(low + (high - low) * (i + 1) / (k + 1))
+
+
+def _middle(bounds: list[float]) -> float:
+    return math.sqrt(bounds[0] * bounds[1])
+
+
+def _one_inside(bounds: list[float], key: str) -> float:
+    """1.0, the identity ratio, which the range must hold."""
+    if not bounds[0] < 1.0 < bounds[1]:
+        raise SpaceError(key, f"'{key}' must hold 1 (the identity) strictly inside, got "
+                              f"[{bounds[0]:g}, {bounds[1]:g}] (e.g. {key} = [0.3, 20.0])")
+    return 1.0
+
+
+def _notch(p: dict[str, float]) -> Prototype:
+    prototype = Prototype(1.0, integrator=False)
+    prototype.add_pair(p["hz"], p["zeta_zero"], zero=True)
+    prototype.add_pair(p["hz"], p["zeta_pole"], zero=False)
+    return prototype
+
+
+def _lowpass(p: dict[str, float]) -> Prototype:
+    prototype = Prototype(1.0, integrator=False)
+    prototype.add_pair(p["hz"] * p["ratio"], p["zeta"], zero=True)
+    prototype.add_pair(p["hz"], p["zeta"], zero=False)
+    return prototype
+
+
+def _lead(p: dict[str, float]) -> Prototype:
+    prototype = Prototype(1.0, integrator=False)
+    prototype.add_real(p["hz"] * p["ratio"], zero=True)
+    prototype.add_real(p["hz"], zero=False)
+    return prototype
+
+
+#: The section kinds of ``pid+...`` structures, by name.
+SECTION_KINDS: dict[str, SectionKind] = {kind.name: kind for kind in (
+    SectionKind(
+        "notch", 2, (("hz", "hz"), ("zeta_zero", "damping"), ("zeta_pole", "damping")),
+        {"notch_hz": [2.0, 300.0], "notch_damping": [0.01, 1.0]},
+        "(s^2/w^2 + 2 zeta_zero s/w + 1)/(s^2/w^2 + 2 zeta_pole s/w + 1): a notch "
+        "(zeta_zero < zeta_pole) or a resonance peak (zeta_zero > zeta_pole)",
+        _notch,
+        lambda space, i, k: {"hz": _spread(space["notch_hz"], i, k),
+                             "zeta_zero": _middle(space["notch_damping"]),
+                             "zeta_pole": _middle(space["notch_damping"])}),
+    SectionKind(
+        "lowpass", 2, (("hz", "hz"), ("ratio", "ratio"), ("zeta", "damping")),
+        {"lowpass_hz": [20.0, 900.0], "lowpass_ratio": [0.3, 30.0],
+         "lowpass_damping": [0.2, 1.5]},
+        "(s^2/(r w)^2 + 2 zeta s/(r w) + 1)/(s^2/w^2 + 2 zeta s/w + 1): a second-order "
+        "roll-off above w of depth r^2 (r > 1) or a boost (r < 1)",
+        _lowpass,
+        lambda space, i, k: {"hz": _spread(space["lowpass_hz"], i, k),
+                             "ratio": _one_inside(space["lowpass_ratio"], "lowpass_ratio"),
+                             "zeta": _middle(space["lowpass_damping"])}),
+    SectionKind(
+        "lead", 1, (("hz", "hz"), ("ratio", "ratio")),
+        {"lead_hz": [1.0, 900.0], "lead_ratio": [0.05, 20.0]},
+        "(s/(r w) + 1)/(s/w + 1): a lead (r < 1) or a lag (r > 1)",
+        _lead,
+        lambda space, i, k: {"hz": _spread(space["lead_hz"], i, k),
+                             "ratio": _one_inside(space["lead_ratio"], "lead_ratio")}),
+)}
+
+
+class Sections:
+    """Extra sections in cascade, as one structure part: their parameters, space and parts.
+
+    Sections are numbered per kind: ``notch1_hz``, .., ``notch2_hz``, ..,
+    ``lowpass1_hz``; their space keys are per kind (``notch_hz``,
+    ``lowpass_ratio``, ..). ``prefix`` goes before every parameter and space
+    key (``"acc_"``: ``acc_lowpass1_hz``, ``acc_lowpass_hz``). Every parameter
+    is log-uniform, and each section has an identity point inside its space.
+    """
+
+    def __init__(self, kinds: tuple[str, ...], prefix: str = ""):
+        unknown = [k for k in kinds if k not in SECTION_KINDS]
+        if unknown:
+            raise ValueError(f"unknown section kind(s) {unknown} (use {', '.join(SECTION_KINDS)})")
+        self.kinds = tuple(kinds)
+        self.prefix = prefix
+        self.order = sum(SECTION_KINDS[k].order for k in self.kinds)
+
+    def each(self) -> list[tuple[str, SectionKind, int, int]]:
+        """``(name, kind, i, k)`` per section, ``name`` without the prefix:
+        ``("notch2", .., 1, 2)``."""
+        counts = {name: self.kinds.count(name) for name in self.kinds}
+        seen: dict[str, int] = {}
+        result = []
+        for name in self.kinds:
+            i = seen.get(name, 0)
+            seen[name] = i + 1
+            result.append((f"{name}{i + 1}", SECTION_KINDS[name], i, counts[name]))
+        return result
+
+    def default_space(self) -> dict[str, list[float]]:
+        return {f"{self.prefix}{key}": list(value) for name in dict.fromkeys(self.kinds)
+                for key, value in SECTION_KINDS[name].default_space.items()}
+
+    def check_value(self, key: str, value: Any) -> list[float]:
+        """One of :meth:`default_space`'s ranges, checked (a ratio must hold 1)."""
+        bounds = _check_range(key, value, positive=True)
+        if key.endswith("_ratio"):
+            _one_inside(bounds, key)  # the section's identity point
+        return bounds
+
+    def distributions(self, space: dict[str, Any]) -> dict[str, optuna.distributions.FloatDistribution]:
+        return {f"{self.prefix}{name}_{suffix}": _log_float(space[f"{self.prefix}{kind.name}_{key}"])
+                for name, kind, _, _ in self.each() for suffix, key in kind.parameters}
+
+    def parts(self, params: dict[str, float], discretization: str,
+              structure: str) -> list[Controller]:
+        """The sections of one sample, each a cascade ``ss`` controller."""
+        parts = []
+        for name, kind, _, _ in self.each():
+            values = {suffix: _parameter(params, f"{self.prefix}{name}_{suffix}", structure)
+                      for suffix, _ in kind.parameters}
+            parts.append(realize(kind.prototype(values), discretization, "", form="ss"))
+        return parts
+
+    def identity(self, space: dict[str, Any]) -> dict[str, float]:
+        """The parameters at which every section equals 1."""
+        unprefixed = {key[len(self.prefix):]: value for key, value in space.items()
+                      if key.startswith(self.prefix)}
+        return {f"{self.prefix}{name}_{suffix}": value for name, kind, i, k in self.each()
+                for suffix, value in kind.identity(unprefixed, i, k).items()}
+
+
+class PIDSectionsStructure(Structure):
+    """The benchmark PID in cascade with extra sections: ``pid+notch+lowpass``, ..
+
+    ``C(z) = PID(z) prod S_j(z)``: the PID exactly as the ``pid`` structure
+    (parameters ``Kp``, ``Ki``, ``Kd``, ``Tf``) and each section ``S_j`` a
+    unit-DC-gain continuous prototype (see :data:`SECTION_KINDS`) mapped by
+    Tustin (default) or pole-zero matching. Sections are numbered per kind:
+    ``notch1_hz``, ``notch1_zeta_zero``, ``notch1_zeta_pole``,
+    ``notch2_hz``, .., ``lowpass1_hz``, ``lowpass1_ratio``, ``lowpass1_zeta``,
+    ``lead1_hz``, ``lead1_ratio``; every parameter is log-uniform
+    (:class:`Sections`). Each section has an identity point inside its space,
+    so every PID with parameters in the space is a point of the structure
+    (:meth:`params_of`).
+
+    Realized as a cascade ``ss`` (the PID's states last): its poles are the
+    PID's (1 and ``Tf/(Tf + Ts)``) and the sections' (strictly inside the unit
+    disk), exactly.
+    """
+
+    def __init__(self, kinds: tuple[str, ...]):
+        if not kinds:
+            raise ValueError(f"unknown section kind(s) [] (use {', '.join(SECTION_KINDS)})")
+        self._sections = Sections(kinds)
+        self.kinds = self._sections.kinds
+        self.name = "+".join(("pid",) + self.kinds)
+        self.order = PIDStructure.order + self._sections.order
+        if self.order > MAX_ORDER:
+            raise ValueError(f"order {self.order} is above {MAX_ORDER}")
+
+    def sections(self) -> list[tuple[str, SectionKind, int, int]]:
+        """``(prefix, kind, i, k)`` per section: ``("notch2", .., 1, 2)``."""
+        return self._sections.each()
+
+    def default_space(self):
+        space = PIDStructure().default_space()
+        space.update(self._sections.default_space())
+        space["discretization"] = "tustin"
+        return space
+
+    def _check_value(self, key, value):
+        if key == "discretization":
+            return _check_choice(key, value, DISCRETIZATIONS)
+        return self._sections.check_value(key, value)
+
+    def distributions(self, space=None):
+        space = self.validate_space(space)
+        result = {key: _log_float(space[key]) for key in PIDStructure.PARAMETERS}
+        result.update(self._sections.distributions(space))
+        return result
+
+    def controller(self, params, space=None, form=None):
+        space = self.validate_space(space)
+        pid = PIDStructure().controller(params)
+        parts = self._sections.parts(params, space["discretization"], self.name)
+        description = (f"{self.name} structure: the benchmark PID times "
+                       + "; ".join(f"{prefix} {kind.formula}" for prefix, kind, _, _ in self.sections())
+                       + f"; {space['discretization']}")
+        return series(pid, *parts, description=description)
+
+    def params_of(self, controller, space=None):
+        params = PIDStructure().params_of(controller)
+        if params is None:
+            return None
+        params.update(self._sections.identity(self.validate_space(space)))
+        return params
+
+
+class _TransferFunctionStructure(Structure):
+    """Shared checks for the time-constant-form structures."""
+
+    def _check_value(self, key, value):
+        if key == "gain":
+            return _check_range(key, value, positive=True)
+        if key == "frequency_hz":
+            return _check_range(key, value, positive=True, high_below=NYQUIST_HZ, unit=" Hz")
+        if key == "damping":
+            # Damping is linear, but must stay > 0 so the poles are strictly stable.
+            bounds = _check_range(key, value, positive=False)
+            if bounds[0] <= 0:
+                raise SpaceError(key, f"'{key}' bounds must be > 0 so that poles stay strictly "
+                                      f"stable, got low {bounds[0]:g} (e.g. damping = [0.05, 1.5])")
+            return bounds
+        if key == "integrator":
+            return _check_bool(key, value)
+        if key == "discretization":
+            return _check_choice(key, value, DISCRETIZATIONS)
+        raise AssertionError(key)  # validate_space rejected unknown keys already
+
+    def _realize(self, prototype: Prototype, space: dict[str, Any],
+                 form: str | None = None) -> Controller:
+        description = f"{self.name} structure: {self.formula(space)}, {space['discretization']}"
+        return realize(prototype, space["discretization"], description, form)
+
+    def formula(self, space: dict[str, Any]) -> str:
+        """The continuous prototype, in words (for the controller description)."""
+        raise NotImplementedError
+
+
+class LeadLagStructure(_TransferFunctionStructure):
+    """``K (1 + w_i/s) (s/w_z + 1)/(s/w_p + 1)``: a PI times one lead or lag (order 2).
+
+    Parameters ``gain`` (K [Nm/rad], the mid-band gain of the PI) and
+    ``integral_hz``, ``zero_hz``, ``pole_hz`` (``w = 2 pi f``), all log-uniform;
+    ``zero_hz < pole_hz`` is a lead, ``zero_hz > pole_hz`` a lag.
+    """
+
+    name = "leadlag"
+    order = 2
+    FREQUENCIES = ("integral_hz", "zero_hz", "pole_hz")
+
+    def default_space(self):
+        return {"gain": [0.5, 500.0], "frequency_hz": [0.5, 400.0], "discretization": "tustin"}
+
+    def distributions(self, space=None):
+        space = self.validate_space(space)
+        return {"gain": _log_float(space["gain"]),
+                **{key: _log_float(space["frequency_hz"]) for key in self.FREQUENCIES}}
+
+    def formula(self, space):
+        return "K (1 + w_i/s) (s/w_z + 1)/(s/w_p + 1)"
+
+    def controller(self, params, space=None, form=None):
+        space = self.validate_space(space)
+        gain = _parameter(params, "gain", self.name)
+        f_i, f_z, f_p = (_parameter(params, key, self.name) for key in self.FREQUENCIES)
+        # 1 + w_i/s = (s/w_i + 1) / (s/w_i): an integrator with gain w_i and a real zero.
+        prototype = Prototype(gain * 2 * math.pi * f_i, integrator=True)
+        prototype.add_real(f_i, zero=True)
+        prototype.add_real(f_z, zero=True)
+        prototype.add_real(f_p, zero=False)
+        return self._realize(prototype, space, form)
+
+
+class OrderStructure(_TransferFunctionStructure):
+    """A biproper controller of order ``n`` in time-constant form.
+
+    ``C(s) = K (1/s if integrator) prod(zero factors) / prod(pole factors)``
+    with ``n`` poles (the integrator counting as one) and ``n`` zeros, each set
+    as complex pairs ``s^2/w^2 + 2 zeta s/w + 1`` plus one real factor
+    ``s/w + 1`` if its count is odd.
+
+    Parameters (all log-uniform except the dampings, which are uniform):
+    ``gain`` (K: the DC gain [Nm/rad], or with the integrator the integral
+    gain [Nm/(rad s)], since then ``C(s) ~ K/s`` at low frequency),
+    ``pole1_hz``, ``pole1_damping``, ``pole2_hz``, .., ``pole_real_hz``,
+    ``zero1_hz``, ``zero1_damping``, .., ``zero_real_hz``.
+    """
+
+    def __init__(self, order: int):
+        if not 1 <= order <= MAX_ORDER:
+            raise ValueError(f"order must be 1..{MAX_ORDER}, got {order}")
+        self.order = order
+        self.name = f"order{order}"
+
+    def default_space(self):
+        return {"gain": [1.0, 2000.0], "frequency_hz": [0.5, 400.0], "damping": [0.05, 1.5],
+                "integrator": True, "discretization": "tustin"}
+
+    def layout(self, integrator: bool) -> tuple[int, bool, int, bool]:
+        """``(pole pairs, real pole?, zero pairs, real zero?)`` for this order."""
+        free_poles = self.order - int(integrator)
+        return free_poles // 2, free_poles % 2 == 1, self.order // 2, self.order % 2 == 1
+
+    def parameter_names(self, integrator: bool = True) -> list[str]:
+        """Optuna parameter names, in the order of :meth:`distributions`."""
+        pole_pairs, real_pole, zero_pairs, real_zero = self.layout(integrator)
+        names = ["gain"]
+        for kind, pairs, real in (("pole", pole_pairs, real_pole), ("zero", zero_pairs, real_zero)):
+            for i in range(1, pairs + 1):
+                names += [f"{kind}{i}_hz", f"{kind}{i}_damping"]
+            if real:
+                names.append(f"{kind}_real_hz")
+        return names
+
+    def distributions(self, space=None):
+        space = self.validate_space(space)
+        result = {}
+        for name in self.parameter_names(space["integrator"]):
+            if name == "gain":
+                result[name] = _log_float(space["gain"])
+            elif name.endswith("_damping"):
+                low, high = space["damping"]
+                result[name] = optuna.distributions.FloatDistribution(low, high)
+            else:
+                result[name] = _log_float(space["frequency_hz"])
+        return result
+
+    def formula(self, space):
+        pole_pairs, real_pole, zero_pairs, real_zero = self.layout(space["integrator"])
+
+        def factors(pairs: int, real: bool) -> str:
+            parts = [f"{pairs} pair{'s' if pairs != 1 else ''}"] if pairs else []
+            return ", ".join(parts + (["1 real"] if real else [])) or "none"
+
+        return (f"K{'/s' if space['integrator'] else ''} * zeros ({factors(zero_pairs, real_zero)})"
+                f" / poles ({factors(pole_pairs, real_pole)})")
+
+    def controller(self, params, space=None, form=None):
+        space = self.validate_space(space)
+        prototype = Prototype(_parameter(params, "gain", self.name), space["integrator"])
+        for name in self.parameter_names(space["integrator"]):
+            match = re.fullmatch(r"(pole|zero)(\d+|_real)_hz", name)
+            if match is None:
+                continue  # gain and the dampings are read with their frequency
+            kind, index = match.groups()
+            frequency = _parameter(params, name, self.name)
+            if index == "_real":
+                prototype.add_real(frequency, zero=kind == "zero")
+            else:
+                damping = _parameter(params, f"{kind}{index}_damping", self.name)
+                prototype.add_pair(frequency, damping, zero=kind == "zero")
+        return self._realize(prototype, space, form)
+
+
+class ToolAccelerationStructure(Structure):
+    """A motor structure plus a tool-acceleration part (BENCHMARK.md §9).
+
+    ``<motor>+acc[+<section>..]``, e.g. ``pid+acc`` or
+    ``pid+notch+lead+acc+lowpass``: the motor part is the structure before
+    ``+acc`` with its parameters and space keys; the acceleration part is
+    ``Ka/(s + w0) prod S_j(s)`` by Tustin, parameters ``acc_gain`` (Ka
+    [Nm/(m/s)], linear, the range must hold 0),
+    ``acc_hz`` (w0 / 2 pi, log) and the sections after ``+acc`` (as in
+    ``pid+...``, prefixed ``acc_``: ``acc_lowpass1_hz``, space key
+    ``acc_lowpass_hz``). Controllers are ``two_sensor``; ``acc_gain = 0``
+    gives exactly the motor part's loop, so every controller of the motor
+    structure is a point of this one (:meth:`params_of`).
+    """
+
+    SUFFIX = "acc"
+    PREFIX = "acc_"
+
+    def __init__(self, motor: Structure, kinds: tuple[str, ...] = ()):
+        self.motor = motor
+        self.sections = Sections(kinds, self.PREFIX)
+        self.name = f"{motor.name}+{self.SUFFIX}" + "".join(f"+{k}" for k in kinds)
+        self.acceleration_order = 1 + self.sections.order
+        self.order = motor.order + self.acceleration_order
+
+    def _motor_space(self, space: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in space.items() if not k.startswith(self.PREFIX)}
+
+    def default_space(self):
+        space = self.motor.default_space()
+        space.update({"acc_gain": [-50.0, 150.0], "acc_hz": [0.3, 100.0]})
+        space.update(self.sections.default_space())
+        return space
+
+    def validate_space(self, space=None):
+        merged = super().validate_space(space)
+        return {**self.motor.validate_space(self._motor_space(merged)),
+                **{k: v for k, v in merged.items() if k.startswith(self.PREFIX)}}
+
+    def _check_value(self, key, value):
+        if key == "acc_gain":
+            bounds = _check_range(key, value, positive=False)
+            if not bounds[0] <= 0.0 <= bounds[1]:
+                raise SpaceError(key, f"'acc_gain' must hold 0 (no acceleration feedback), got "
+                                      f"[{bounds[0]:g}, {bounds[1]:g}] (e.g. acc_gain = [-50.0, 150.0])")
+            return bounds
+        if key == "acc_hz":
+            return _check_range(key, value, positive=True, high_below=NYQUIST_HZ, unit=" Hz")
+        if key.startswith(self.PREFIX):   # a section's key (only those are in the space)
+            return self.sections.check_value(key, value)
+        return value   # the motor structure's, checked by its validate_space
+
+    def distributions(self, space=None):
+        space = self.validate_space(space)
+        result = dict(self.motor.distributions(self._motor_space(space)))
+        result["acc_gain"] = optuna.distributions.FloatDistribution(*space["acc_gain"])
+        result["acc_hz"] = _log_float(space["acc_hz"])
+        result.update(self.sections.distributions(space))
+        return result
+
+    def acceleration_part(self, params: dict[str, float]) -> Controller:
+        """The tool-acceleration part of one sample, a cascade ``ss`` of order
+        :attr:`acceleration_order`."""
+        gain = _parameter(params, "acc_gain", self.name)
+        w0_hz = _parameter(params, "acc_hz", self.name)
+        base = Prototype(gain / (2 * math.pi * w0_hz), integrator=False)
+        base.add_real(w0_hz, zero=False)   # Ka / (s + w0)
+        parts = self.sections.parts(params, "tustin", self.name)
+        names = "".join(f" times {name}" for name, _, _, _ in self.sections.each())
+        return series(realize(base, "tustin", "", form="ss"), *parts,
+                      description=f"Ka/(s + w0){names}, Tustin")
+
+    def controller(self, params, space=None, form=None):
+        space = self.validate_space(space)
+        motor = self.motor.controller(params, self._motor_space(space), form)
+        acceleration = self.acceleration_part(params)
+        return from_dict({"type": "two_sensor", "motor": motor.spec,
+                          "tool_acceleration": acceleration.spec,
+                          "description": f"{self.name} structure: motor part {self.motor.name}, "
+                                         "tool-acceleration part " + acceleration.spec["description"]})
+
+    def params_of(self, controller, space=None):
+        if isinstance(controller, MultiSensorController):
+            part = controller.parts.get("tool_acceleration")
+            if part is None or not part.silent:
+                return None   # only a zero acceleration part has known parameters
+            controller = controller.parts["motor"]
+        space = self.validate_space(space)
+        params = self.motor.params_of(controller, self._motor_space(space))
+        if params is None:
+            return None
+        params.update({"acc_gain": 0.0, "acc_hz": _middle(space["acc_hz"])})
+        params.update(self.sections.identity(space))
+        return params
+
+
+# --- Lookup and sampling ------------------------------------------------------
+
+#: Structure families: (name pattern, label, what it is, factory from the regex
+#: match). The study file's allowed names, the CLI help and the error messages
+#: derive from this table.
+STRUCTURES: tuple[tuple[str, str, str, Callable[[re.Match], Structure]], ...] = (
+    (r"pid", "pid", "the benchmark PID (Kp, Ki, Kd, Tf)", lambda m: PIDStructure()),
+    (r"pid((?:\+(?:" + "|".join(SECTION_KINDS) + r"))+)", "pid+<section>+..",
+     "the PID times sections " + ", ".join(SECTION_KINDS)
+     + ", e.g. pid+notch+notch+lowpass; holds every PID",
+     lambda m: PIDSectionsStructure(tuple(m.group(1).split("+")[1:]))),
+    (r"(.+?)\+acc((?:\+(?:" + "|".join(SECTION_KINDS) + r"))*)", "<motor>+acc+..",
+     "a motor structure plus tool-acceleration feedback Ka/(s + w0) times sections, "
+     "e.g. pid+acc, pid+notch+acc+lowpass (two_sensor controllers)",
+     lambda m: ToolAccelerationStructure(get_structure(m.group(1)),
+                                         tuple(m.group(2).split("+")[1:]))),
+    (r"leadlag", "leadlag", "a PI times one lead or lag", lambda m: LeadLagStructure()),
+    (r"order([1-9]\d*)", f"order1..order{MAX_ORDER}", "n poles and n zeros in time-constant form",
+     lambda m: OrderStructure(int(m.group(1)))),
+)
+#: Names of the fixed-name structures and of the orders (``pid+...`` combines freely).
+STRUCTURE_NAMES: tuple[str, ...] = ("pid", "leadlag") + tuple(
+    f"order{n}" for n in range(1, MAX_ORDER + 1))
+
+
+def structure_help() -> str:
+    """``label: what it is`` for every structure family, one line."""
+    return "; ".join(f"{label}: {text}" for _, label, text, _ in STRUCTURES)
+
+
+def get_structure(name: str) -> Structure:
+    """The structure called ``name`` (see :data:`STRUCTURES`)."""
+    if isinstance(name, str):
+        for pattern, _, _, factory in STRUCTURES:
+            match = re.fullmatch(pattern, name)
+            if match:
+                try:
+                    return factory(match)
+                except ValueError as exc:
+                    raise SpaceError("structure", f"structure '{name}': {exc}") from None
+    shown = f"'{name}'" if isinstance(name, str) else _show(name)
+    raise SpaceError("structure", f"unknown structure {shown} (use {structure_help()})")
+
+
+def suggest(trial: optuna.trial.BaseTrial,
+            distributions: dict[str, optuna.distributions.BaseDistribution]) -> dict[str, float]:
+    """Sample every distribution with the trial's public ``suggest_*`` API.
+
+    Returns ``{name: value}`` in the order of ``distributions``.
+    """
+    params = {}
+    for name, distribution in distributions.items():
+        if isinstance(distribution, optuna.distributions.FloatDistribution):
+            params[name] = trial.suggest_float(name, distribution.low, distribution.high,
+                                               log=distribution.log, step=distribution.step)
+        elif isinstance(distribution, optuna.distributions.IntDistribution):
+            params[name] = trial.suggest_int(name, distribution.low, distribution.high,
+                                             log=distribution.log, step=distribution.step)
+        elif isinstance(distribution, optuna.distributions.CategoricalDistribution):
+            params[name] = trial.suggest_categorical(name, distribution.choices)
+        else:
+            raise TypeError(f"unsupported distribution for {name!r}: {distribution!r}")
+    return params
