@@ -9,6 +9,13 @@ threads overlap where it runs); any other executor with ``map`` is a setting,
 not a code path, e.g. loky's processes (``joblib.externals.loky``) or a Dask
 cluster (``distributed.Client(...).get_executor()``), for functions and tasks
 that pickle.
+
+Not ``joblib.Parallel(n_jobs, prefer="threads")``, though the design names it:
+kept alive as a context manager it reuses its threads, but each call still
+costs about 10 ms more than this pool's 0.1 ms (its result loop polls with
+``time.sleep(0.01)`` while the first task runs), which is more than a round of
+short runs takes; a full evaluation is about 1.2 times slower with it
+(``bench/executors.py``, figures in ``docs/speed.md``).
 """
 
 from __future__ import annotations

@@ -1,0 +1,402 @@
+"""Several runs advanced in lockstep (SIMD across lanes) against one run at a time.
+
+Today a run is one C call: the CasADi-generated sample functions of the exact
+loop (``zoh_function``, ``step_function``, ``segment_function`` of
+:mod:`objectives.loop`) driven over the 54,000 samples by
+``objectives/drivers/rollout_exact.c``. Here L runs of the same controller
+order (the models of a set, or any L designs) advance together, sample by
+sample, in one C call. No plant equation is written here: every piece of
+dynamics is CasADi-generated code, the drivers below only move data.
+
+Variants (each built with ``objectives.loop.compile_library``; the compiler
+flags set for the build only):
+
+* ``lane loop``: each lane's data contiguous (lane-major), the single-lane
+  ``zoh`` called for each lane inside each sample (``#pragma omp simd`` on the
+  lane loop); the lane's block is read straight from its own table.
+* ``SX lanes``: one CasADi Function of L lanes, ``zoh`` called on L columns of
+  SX symbols (its expressions inlined L times, nothing rewritten), data laid out
+  lane-minor (element i of lane l at ``i * L + l``), so that the same
+  operation of neighbouring lanes sits side by side for the compiler's SLP
+  vectorizer. Each lane's segment block is gathered into the lane-minor
+  buffer when its segment changes (only after a fallback).
+* In both, a lane whose gear ends the sample in another segment is redone
+  alone by the single-lane RK4 ``step`` (rare), as the one-run driver does.
+
+Checks every lockstep result against today's ``Rollout.run`` bit for bit
+(prints the largest difference), then measures runs per second of each
+variant against today's rollout in the same process: blocks alternated in
+pairs (order swapped every pair), medians, ratios.
+
+    python bench/lockstep.py [--pairs 7] [--lanes 4 8 10] [--repeats 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import os
+import re
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+import objectives.loop as loop
+from objectives.controller import load
+from objectives.loop import (DISCRETIZATION_SIZE, N_SEGMENTS, compile_library, discretization,
+                             loop_parameters, rollout, run_inputs, segment_function,
+                             step_function, zoh_function)
+from objectives.models import model_sets
+from objectives.plant import N_PARAMETERS
+
+ROOT = Path(__file__).resolve().parent.parent
+BLOCK = loop._SEGMENT_SIZE
+
+NATIVE = ("-O3", "-march=native", "-fopenmp-simd", "-ffp-contract=off", "-fno-trapping-math")
+NATIVE_FMA = ("-O3", "-march=native", "-fopenmp-simd", "-ffp-contract=fast", "-fno-trapping-math")
+PLAIN = ("-O2",)
+
+# The one-run driver of today (objectives/drivers/rollout_exact.c as of f6aff78), here
+# only to rebuild it with other flags: one run, its state from zero.
+ONE_RUN = r"""
+int {name}_rollout(const double* params, const double* tables, const double* inputs, long n,
+                   long lanes, double* z, double* u, long* n_fallback, int* failed) {
+  const double** arg; double** res; casadi_int* iw; double* w;
+  double state[{nstate}], next[{nstate}], out[3], segment = 0;
+  long fallbacks = 0;
+  int status = {name}_alloc(&arg, &res, &iw, &w);
+  (void)lanes;
+  memset(state, 0, sizeof state);
+  if (!status) {
+    arg[0] = state; arg[1] = params; res[0] = &segment;
+    status = {segment}(arg, res, iw, w, 0);
+  }
+  for (long k = 0; k < n && !status; ++k) {
+    if (!(segment >= 0 && segment < {nsegments})) { status = 2; break; }
+    arg[0] = state; arg[1] = inputs + {ninputs} * k; arg[2] = params;
+    arg[3] = tables + {blocksize} * (long)segment;
+    res[0] = next; res[1] = out;
+    if ({zoh}(arg, res, iw, w, 0)) { status = 1; break; }
+    if (out[2] == segment) {
+      memcpy(state, next, sizeof state);
+    } else {
+      ++fallbacks;
+      arg[0] = state; arg[1] = inputs + {ninputs} * k; arg[2] = params;
+      res[0] = next; res[1] = out;
+      if ({step}(arg, res, iw, w, 0)) { status = 1; break; }
+      memcpy(state, next, sizeof state);
+      arg[0] = state; arg[1] = params; res[0] = &segment;
+      if ({segment}(arg, res, iw, w, 0)) { status = 1; break; }
+    }
+    z[k] = out[0]; u[k] = out[1];
+  }
+  *n_fallback = fallbacks; *failed = status;
+  free(arg); free(res); free(iw); free(w);
+  return 0;
+}
+"""
+
+# Lane loop: lane l's state at states + l * nstate, its params at params + l * nparams,
+# its table at tables + l * ntable; outputs z, u are lanes x n (lane-major).
+LANE_LOOP = r"""
+int {name}_rollout(const double* params, const double* tables, const double* inputs, long n,
+                   long lanes, double* z, double* u, long* n_fallback, int* failed) {
+  const double** arg; double** res; casadi_int* iw; double* w;
+  double* states = calloc(2 * lanes * {nstate}, sizeof(double));
+  double* nexts = states + lanes * {nstate};
+  double* outs = malloc(3 * lanes * sizeof(double));
+  double* segments = malloc(lanes * sizeof(double));
+  int status = {name}_alloc(&arg, &res, &iw, &w);
+  if (!states || !outs || !segments) status = 3;
+  for (long l = 0; l < lanes && !status; ++l) {
+    n_fallback[l] = 0; failed[l] = 0;
+    arg[0] = states + l * {nstate}; arg[1] = params + l * {nparams}; res[0] = segments + l;
+    status = {segment}(arg, res, iw, w, 0);
+  }
+  for (long k = 0; k < n && !status; ++k) {
+    const double* in = inputs + {ninputs} * k;
+    #pragma omp simd
+    for (long l = 0; l < lanes; ++l) {
+      long s = (long)segments[l];
+      if (!(s >= 0 && s < {nsegments}) || failed[l]) { failed[l] = failed[l] ? failed[l] : 2; s = 0; }
+      const double* a[4] = {states + l * {nstate}, in, params + l * {nparams},
+                            tables + l * {ntable} + {blocksize} * s};
+      double* r[2] = {nexts + l * {nstate}, outs + 3 * l};
+      {zoh}(a, r, iw, w, 0);
+    }
+    for (long l = 0; l < lanes; ++l) {
+      double* out = outs + 3 * l;
+      if (!failed[l] && out[2] != segments[l]) {  /* a kink was crossed: RK4, this lane alone */
+        ++n_fallback[l];
+        arg[0] = states + l * {nstate}; arg[1] = in; arg[2] = params + l * {nparams};
+        res[0] = nexts + l * {nstate}; res[1] = out;
+        {step}(arg, res, iw, w, 0);
+        arg[0] = nexts + l * {nstate}; arg[1] = params + l * {nparams}; res[0] = segments + l;
+        {segment}(arg, res, iw, w, 0);
+      }
+      z[l * n + k] = out[0]; u[l * n + k] = out[1];
+    }
+    double* t = states; states = nexts; nexts = t;
+  }
+  free(states < nexts ? states : nexts); free(outs); free(segments);
+  free(arg); free(res); free(iw); free(w);
+  return status;
+}
+"""
+
+# SX lanes: the lanes Function's state, params and block are lanes x size matrices (CasADi
+# is column-major: element i of lane l at i * lanes + l); the caller's params and tables
+# are lane-major and gathered here once (params) or when a lane's segment changes (block).
+SX_LANES = r"""
+int {name}_rollout(const double* params, const double* tables, const double* inputs, long n,
+                   long lanes, double* z, double* u, long* n_fallback, int* failed) {
+  const double** arg; double** res; casadi_int* iw; double* w;
+  enum { L = {lanes} };
+  double S[2][{nstate} * L], P[{nparams} * L], B[{blocksize} * L], O[3 * L];
+  double one[{nstate}], next[{nstate}], out[2], segments[L];
+  double *state = S[0], *after = S[1];
+  int status = {name}_alloc(&arg, &res, &iw, &w);
+  if (lanes != L) status = 4;
+  memset(S, 0, sizeof S);
+  for (long l = 0; l < L && !status; ++l) {
+    n_fallback[l] = 0; failed[l] = 0;
+    for (int i = 0; i < {nparams}; ++i) P[i * L + l] = params[l * {nparams} + i];
+    arg[0] = one; arg[1] = params + l * {nparams}; res[0] = segments + l;
+    memset(one, 0, sizeof one);
+    status = {segment}(arg, res, iw, w, 0);
+    long s = (long)segments[l];
+    if (!(s >= 0 && s < {nsegments})) { failed[l] = 2; s = 0; }
+    for (int i = 0; i < {blocksize}; ++i) B[i * L + l] = tables[l * {ntable} + s * {blocksize} + i];
+  }
+  for (long k = 0; k < n && !status; ++k) {
+    const double* in = inputs + {ninputs} * k;
+    arg[0] = state; arg[1] = in; arg[2] = P; arg[3] = B; res[0] = after; res[1] = O;
+    if ({lanes_function}(arg, res, iw, w, 0)) { status = 1; break; }
+    for (long l = 0; l < L; ++l) {
+      if (O[2 * L + l] != segments[l] && !failed[l]) {  /* a kink: RK4, this lane alone */
+        ++n_fallback[l];
+        for (int i = 0; i < {nstate}; ++i) one[i] = state[i * L + l];
+        arg[0] = one; arg[1] = in; arg[2] = params + l * {nparams}; res[0] = next; res[1] = out;
+        {step}(arg, res, iw, w, 0);
+        for (int i = 0; i < {nstate}; ++i) after[i * L + l] = next[i];
+        O[l] = out[0]; O[L + l] = out[1];
+        arg[0] = next; arg[1] = params + l * {nparams}; res[0] = segments + l;
+        {segment}(arg, res, iw, w, 0);
+        long s = (long)segments[l];
+        if (!(s >= 0 && s < {nsegments})) { failed[l] = 2; s = 0; }
+        for (int i = 0; i < {blocksize}; ++i)
+          B[i * L + l] = tables[l * {ntable} + s * {blocksize} + i];
+      }
+      z[l * n + k] = O[l]; u[l * n + k] = O[L + l];
+    }
+    double* t = state; state = after; after = t;
+  }
+  free(arg); free(res); free(iw); free(w);
+  return status;
+}
+"""
+
+SIMD_LANES = SX_LANES.replace(
+    "if ({lanes_function}(arg, res, iw, w, 0)) { status = 1; break; }",
+    "{lanes_function}(state, in, P, B, after, O);")
+assert SIMD_LANES != SX_LANES
+
+
+def lane_kernel(order: int, lanes: int, name: str) -> str:
+    """C of ``zoh`` over ``lanes`` lanes in one SIMD loop, from CasADi's own code for ``zoh``.
+
+    CasADi generates the single-lane ``zoh``; its body is kept as it is and only
+    re-addressed: the loop over lanes goes around it (``#pragma omp simd``),
+    ``arg[i][j]`` becomes element ``j`` of lane ``l`` in a lane-minor array
+    (``j * lanes + l``; the inputs, shared by all lanes, stay ``j``), the null
+    checks of the arguments go (the driver passes every one), and CasADi's
+    ``fmin``/``fmax`` become its own pre-C99 form ``x<y ? x : y``, which the
+    compiler turns into ``vminpd``/``vmaxpd`` (the same value as C99 ``fmin``
+    unless an argument is NaN in second place or both are zeros of other
+    signs: the second arguments here are the finite torque limits).
+    """
+    zoh = zoh_function(order)
+    with tempfile.TemporaryDirectory() as tmp:
+        generator = ca.CodeGenerator("zoh.c", {"with_header": False})
+        generator.add(zoh)
+        generator.generate(tmp + os.sep)
+        code = Path(tmp, "zoh.c").read_text()
+    body = re.search(r"static int casadi_f0\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                     r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n(.*?)\n  return 0;\n\}",
+                     code, re.S).group(1)
+    shared = {1}   # the inputs
+    body = re.sub(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0",
+                  lambda m: (f"a{m[1]}_[{m[2]}]" if int(m[1]) in shared
+                             else f"a{m[1]}_[{m[2]} * L + l]"), body)
+    body = re.sub(r"if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=",
+                  lambda m: f"r{m[1]}_[{m[2]} * L + l]=", body)
+    body = body.replace("casadi_fmin(", "lane_fmin(").replace("casadi_fmax(", "lane_fmax(")
+    if re.search(r"\b(arg|res|w|iw)\[|casadi_\w+\(", body):
+        raise RuntimeError("unexpected CasADi code in zoh: the kernel cannot be re-addressed")
+    n_in, n_out = zoh.n_in(), zoh.n_out()
+    params = ", ".join([f"const double* restrict a{i}_" for i in range(n_in)]
+                       + [f"double* restrict r{i}_" for i in range(n_out)])
+    return (f"static inline double lane_fmin(double x, double y) {{ return x<y ? x : y; }}\n"
+            f"static inline double lane_fmax(double x, double y) {{ return x>y ? x : y; }}\n"
+            f"static void {name}_zoh_lanes({params}) {{\n  enum {{ L = {lanes} }};\n"
+            f"  #pragma omp simd\n  for (long l = 0; l < L; ++l) {{\n{body}\n  }}\n}}\n")
+
+
+def lanes_function(order: int, lanes: int) -> ca.Function:
+    """``zoh`` over ``lanes`` lanes: its SX expressions inlined once per lane, lane-minor."""
+    zoh = zoh_function(order)
+    S = ca.SX.sym("state", lanes, zoh.size1_in(0))
+    I = ca.SX.sym("inputs", zoh.size1_in(1))
+    P = ca.SX.sym("params", lanes, zoh.size1_in(2))
+    B = ca.SX.sym("block", lanes, zoh.size1_in(3))
+    calls = [zoh(S[l, :].T, I, P[l, :].T, B[l, :].T) for l in range(lanes)]
+    X = ca.horzcat(*[c[0] for c in calls]).T
+    O = ca.horzcat(*[c[1] for c in calls]).T
+    return ca.Function(f"{zoh.name()}_lanes{lanes}", [S, I, P, B], [X, O],
+                       ["state", "inputs", "params", "block"], ["next_state", "outputs"])
+
+
+@contextlib.contextmanager
+def compile_flags(flags: tuple[str, ...]):
+    """``compile_library`` with ``flags`` for the optimisation (the build's own are kept)."""
+    saved = loop._COMPILE_FLAGS
+    loop._COMPILE_FLAGS = (*flags, "-fPIC", "-shared", "-Wl,-Bsymbolic")
+    try:
+        yield
+    finally:
+        loop._COMPILE_FLAGS = saved
+
+
+class Lockstep:
+    """A compiled driver: ``run(params (lanes x np), tables (lanes x nt))`` -> z, u, fallbacks."""
+
+    def __init__(self, kind: str, order: int, lanes: int, flags: tuple[str, ...]):
+        zoh, step, segment = zoh_function(order), step_function(order), segment_function(order)
+        functions = [zoh, step, segment]
+        values = dict(zoh=zoh.name(), step=step.name(), segment=segment.name(),
+                      nstate=zoh.size1_in(0), ninputs=zoh.size1_in(1), nparams=zoh.size1_in(2),
+                      blocksize=BLOCK, nsegments=N_SEGMENTS, ntable=DISCRETIZATION_SIZE,
+                      lanes=lanes)
+        flag_tag = "_".join(f.strip("-").replace("=", "").replace("-", "") for f in flags)
+        name = f"lockstep_{kind}{lanes}_n{order}_{flag_tag}".replace("march", "m")
+        if kind == "sx":
+            fn = lanes_function(order, lanes)
+            functions.append(fn)
+            values["lanes_function"] = fn.name()
+            template = SX_LANES
+        elif kind == "simd":
+            values["lanes_function"] = f"{name}_zoh_lanes"
+            template = lane_kernel(order, lanes, name) + SIMD_LANES
+        else:
+            template = {"loop": LANE_LOOP, "one": ONE_RUN}[kind]
+        values["name"] = name
+        driver = template
+        for key, value in values.items():
+            driver = driver.replace("{" + key + "}", str(value))
+        with compile_flags(flags):
+            library = compile_library(name, functions, driver)
+        if library is None:
+            raise SystemExit("no C compiler: the lockstep bench needs one")
+        self.function = getattr(ctypes.CDLL(str(library)), f"{name}_rollout")
+        self.function.restype = ctypes.c_int
+        self.function.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] * 2 + [ctypes.c_void_p] * 4
+        self.lanes, self.kind = lanes, kind
+
+    def run(self, params: np.ndarray, tables: np.ndarray, inputs: np.ndarray):
+        lanes, n = params.shape[0], inputs.shape[0]
+        z, u = np.empty((lanes, n)), np.empty((lanes, n))
+        fallbacks = np.zeros(lanes, dtype=np.int64)
+        failed = np.zeros(lanes, dtype=np.intc)
+        status = self.function(params.ctypes.data, tables.ctypes.data, inputs.ctypes.data, n,
+                               lanes, z.ctypes.data, u.ctypes.data, fallbacks.ctypes.data,
+                               failed.ctypes.data)
+        if status or failed.any():
+            raise RuntimeError(f"lockstep rollout failed ({status}, {failed})")
+        return z, u, fallbacks
+
+
+def runs_of(controller, lanes: int):
+    """``lanes`` runs of ``controller``: the models of M1 then M2, cycled."""
+    models = model_sets()["M1"] + model_sets()["M2"]
+    chosen = [models[i % len(models)] for i in range(lanes)]
+    params = np.array([loop_parameters(m.parameter_vector, controller) for m in chosen])
+    tables = np.array([discretization(p[:N_PARAMETERS]) for p in params])
+    return np.ascontiguousarray(params), np.ascontiguousarray(tables)
+
+
+def alternate(cases: dict, pairs: int) -> dict[str, list[float]]:
+    names = list(cases)
+    times = {name: [] for name in names}
+    for i in range(pairs):
+        for name in (names if i % 2 == 0 else names[::-1]):
+            start = time.perf_counter()
+            cases[name]()
+            times[name].append(time.perf_counter() - start)
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=int, default=7)
+    parser.add_argument("--lanes", type=int, nargs="+", default=[4, 8, 10])
+    parser.add_argument("--repeats", type=int, default=2, help="calls per timed block")
+    parser.add_argument("--variants", nargs="+",
+                        default=["one -O3 native", "loop -O3 native", "sx -O2", "sx -O3 native",
+                                 "sx -O3 native fma", "simd -O2",
+                                 "simd -O3 native", "simd -O3 native fma"])
+    args = parser.parse_args()
+    controller = load(ROOT / "studies" / "reference_pid.json")
+    order = controller.order
+    inputs = run_inputs()
+    today = rollout(order)
+    flags = {"-O2": PLAIN, "-O3 native": NATIVE, "-O3 native fma": NATIVE_FMA}
+    print(f"controller order {order}, {inputs.shape[0]} samples per run, "
+          f"{args.pairs} alternating pairs of {args.repeats} calls; runs: the models of M1, M2")
+    for lanes in args.lanes:
+        params, tables = runs_of(controller, lanes)
+        reference = [today.run(p, inputs, count_fallbacks=True) for p in params]
+        cases = {"today": lambda: [today.run(p, inputs) for p in params]}
+        print(f"\n{lanes} lanes (fallbacks per run: "
+              f"{', '.join(str(r[2]) for r in reference)})")
+        for variant in args.variants:
+            kind, _, flag = variant.partition(" ")
+            if kind == "one":
+                engines = [Lockstep("one", order, 1, flags[flag])]
+                call = (lambda e=engines[0]: [e.run(params[l:l + 1], tables[l:l + 1], inputs)
+                                              for l in range(lanes)])
+                outcome = [e for l in range(lanes)
+                           for e in [engines[0].run(params[l:l + 1], tables[l:l + 1], inputs)]]
+                got = [(o[0][0], o[1][0], o[2][0]) for o in outcome]
+            else:
+                engine = Lockstep(kind, order, lanes, flags[flag])
+                call = (lambda e=engine: e.run(params, tables, inputs))
+                z, u, fb = engine.run(params, tables, inputs)
+                got = [(z[l], u[l], fb[l]) for l in range(lanes)]
+            diff = max(max(np.abs(g[0] - r[0]).max(), np.abs(g[1] - r[1]).max())
+                       for g, r in zip(got, reference))
+            same = all(np.array_equal(g[0], r[0]) and np.array_equal(g[1], r[1]) and g[2] == r[2]
+                       for g, r in zip(got, reference))
+            label = {"one": "one run at a time", "loop": "lane loop", "sx": "SX lanes",
+                     "simd": "SIMD lanes"}[kind]
+            cases[f"{label} {flag}"] = call
+            print(f"  {label + ' ' + flag:<28} bit for bit: {'yes' if same else 'NO'}"
+                  f" (max |difference| {diff:.3g})")
+        repeated = {name: (lambda c=c: [c() for _ in range(args.repeats)])
+                    for name, c in cases.items()}
+        times = alternate(repeated, args.pairs)
+        per_run = {name: statistics.median(t) / (args.repeats * lanes) for name, t in times.items()}
+        base = per_run["today"]
+        print(f"  {'':<28}{'ms per run':>11}{'runs/s':>9}{'x today':>9}")
+        for name, seconds in per_run.items():
+            pair = [b / a for a, b in zip(times[name], times["today"])]
+            print(f"  {name:<28}{seconds * 1e3:>11.3f}{1 / seconds:>9.0f}{base / seconds:>9.2f}"
+                  f"   pairs {min(pair):.2f}-{max(pair):.2f}")
+
+
+if __name__ == "__main__":
+    main()
