@@ -3,11 +3,16 @@
 The linear stability check closes the loop around the plant linearized at
 each gear slope (k1_low, the mid slope, k1_high), discretized exactly with a
 zero-order hold, with the measurement delay as a shift register per sensor.
+:func:`spectral_radius` computes one radius; :func:`spectral_radii` (one run,
+every slope) and :func:`spectral_radii_many` (many runs) the same values, with
+the plant's part of the matrices kept per run and one stacked eigenvalue
+call per matrix size.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -135,6 +140,188 @@ def spectral_radius(parameters: tuple[float, ...], controller: Controller | Mult
             controller = acting["motor"]
     return max(radius, _radius(closed_loop_matrix(parameters, controller, slope, gain,
                                                   delay_samples)))
+
+
+def spectral_radii(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
+                   gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES) -> dict[str, float]:
+    """``{slope: spectral_radius(parameters, controller, slope, gain, delay_samples)}``
+    for every slope of :data:`GEAR_SLOPES`, the same values bit for bit.
+
+    The three closed loops are built at once from the run's plant part (kept
+    per parameter tuple, loop and delay) and go to one stacked
+    ``np.linalg.eigvals`` call.
+    """
+    return spectral_radii_many([(parameters, gain, delay_samples)], controller)[0]
+
+
+def spectral_radii_many(cases: Sequence[tuple[tuple[float, ...], float, int]],
+                        controller: Controller | MultiSensorController) -> list[dict[str, float]]:
+    """:func:`spectral_radii` of each ``(parameters, gain, delay_samples)`` in
+    ``cases`` (e.g. every run of an evaluation), in order.
+
+    The controller's realization is read once, every matrix of one size is
+    filled in one stack and their eigenvalues come from one
+    ``np.linalg.eigvals`` call: the values are :func:`spectral_radius`'s
+    bit for bit.
+    """
+    if any(d < 1 for _, _, d in cases):   # no delay line: the plain check
+        return [{slope: spectral_radius(p, controller, slope, g, d) for slope in GEAR_SLOPES}
+                for p, g, d in cases]
+    silent, controller = _acting(controller)
+    A, B, C, D = controller.realization()
+    batch = _batch(tuple((p, g, int(d)) for p, g, d in cases), controller.sensors, A.shape[0])
+    radii = np.empty(len(batch.keys) * len(GEAR_SLOPES))
+    for group in batch.groups:
+        radii[group.rows] = _stack_radii(group.matrices(A, B, C, D))
+    per_case = radii.reshape(len(batch.keys), len(GEAR_SLOPES)).tolist()
+    return [{slope: max(silent, r) for slope, r in zip(GEAR_SLOPES, row)} for row in per_case]
+
+
+def _acting(controller: Controller | MultiSensorController
+            ) -> tuple[float, Controller | MultiSensorController]:
+    """``(radius, controller)``: of a multi-sensor controller whose only acting
+    part is the motor's, the largest radius of its silent parts and that part
+    (see :func:`spectral_radius`); of any other controller, 0 and itself."""
+    radius = 0.0
+    if isinstance(controller, MultiSensorController):
+        acting = {name: part for name, part in controller.parts.items() if not part.silent}
+        if tuple(acting) == ("motor",):
+            for part in controller.parts.values():
+                if part is not acting["motor"] and part.order:
+                    radius = max(radius, _radius(part.A))
+            controller = acting["motor"]
+    return radius, controller
+
+
+class _PlantPart:
+    """What the closed loops of one run (parameters, loop, delay) share at
+    every slope: ``[x, delay lines]`` of :func:`closed_loop_matrix`, without
+    the controller, stacked over :data:`GEAR_SLOPES`."""
+
+    def __init__(self, parameters: tuple[float, ...], sensors: tuple[str, ...], d: int):
+        loop = loop_of(sensors)
+        plants = [discrete_plant(parameters, slope) for slope in GEAR_SLOPES]
+        nx, k = plants[0][0].shape[0], len(loop)
+        self.nx, self.k, self.d = nx, k, d
+        self.size = nx + k * d
+        self.gamma = np.array([gamma for _, gamma in plants])             # (slopes, nx)
+        self.matrix = np.zeros((len(GEAR_SLOPES), self.size, self.size))
+        self.matrix[:, :nx, :nx] = [phi for phi, _ in plants]
+        self.measured = [nx + j * d + d - 1 for j in range(k)]
+        #: (slope index, line_j[0]'s row, Dy) of each output with a direct term.
+        self.direct: list[tuple[int, int, float]] = []
+        for j, sensor in enumerate(loop):
+            first = nx + j * d
+            for s, slope in enumerate(GEAR_SLOPES):
+                Cy, Dy = linear_output(parameters, sensor.output, slope)
+                self.matrix[s, first, :nx] = Cy
+                if Dy:
+                    self.direct.append((s, first, Dy))
+            self.matrix[:, first + 1:first + d, first:first + d - 1] = np.eye(d - 1)
+
+
+class _Group:
+    """The runs of a batch whose matrices have one size: their plant parts
+    stacked, and where their radii go in the batch's flat list."""
+
+    def __init__(self, parts: list[_PlantPart], gains: list[float], rows: list[int], nc: int):
+        first = parts[0]
+        self.nx, self.measured, self.k = first.nx, first.measured, first.k
+        self.nc, self.size = nc, first.size + nc
+        slopes = len(GEAR_SLOPES)
+        self.rows = np.array(rows)
+        self.template = np.zeros((len(parts) * slopes, self.size, self.size))
+        for i, part in enumerate(parts):
+            self.template[i * slopes:(i + 1) * slopes, :first.size, :first.size] = part.matrix
+        self.gamma = np.concatenate([part.gamma for part in parts])
+        self.gains = np.repeat(np.array(gains, dtype=float), slopes)
+        self.direct = [(i * slopes + s, row, Dy) for i, part in enumerate(parts)
+                       for s, row, Dy in part.direct]
+
+    def matrices(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """The closed loops of :func:`closed_loop_matrix`, entry for entry (the
+        same products in the same order)."""
+        M = self.template.copy()
+        nx, gains, gamma = self.nx, self.gains, self.gamma
+        xc = slice(self.size - self.nc, self.size)
+        # gain * outer(gamma, C)
+        np.multiply(np.multiply(gamma[:, :, None], C), gains[:, None, None], out=M[:, :nx, xc])
+        for j, column in enumerate(self.measured):
+            M[:, :nx, column] = ((-gains) * D[j])[:, None] * gamma   # -gain D_j gamma
+            M[:, xc, column] = -B[:, j]
+        M[:, xc, xc] = A
+        for row, first, Dy in self.direct:
+            # line_j[0] <- Cy x + Dy u, u = gain (Cc xc - sum_j Dc_j y_j)
+            gain = gains[row]
+            u_row = np.zeros(self.size)
+            u_row[xc] = gain * C
+            for j, column in enumerate(self.measured):
+                u_row[column] = -gain * D[j]
+            M[row, first] += Dy * u_row
+        return M
+
+
+class _Batch:
+    """The groups of one list of runs, for controllers of one loop and order."""
+
+    def __init__(self, keys: tuple, sensors: tuple[str, ...], nc: int):
+        self.keys = keys
+        slopes = len(GEAR_SLOPES)
+        by_size: dict[int, tuple[list, list, list]] = {}
+        for i, (parameters, gain, d) in enumerate(keys):
+            part = _plant_part(parameters, sensors, d)
+            parts, gains, rows = by_size.setdefault(part.size, ([], [], []))
+            parts.append(part)
+            gains.append(gain)
+            rows.extend(range(i * slopes, (i + 1) * slopes))
+        self.groups = [_Group(parts, gains, rows, nc) for parts, gains, rows in by_size.values()]
+
+
+# Kept by the identity of the parameter tuples (the models' own, alive for the
+# process), which skips hashing their floats; each entry holds its tuples, so
+# an id is never reused while its entry lives. Equal tuples of other identity
+# share the plant parts through a dict by value.
+_BATCHES: dict[tuple, _Batch] = {}
+_PLANT_PARTS: dict[tuple, _PlantPart] = {}
+_CACHE_SIZE = 256
+
+
+def _batch(keys: tuple, sensors: tuple[str, ...], nc: int) -> _Batch:
+    identity = (sensors, nc) + tuple((id(p), g, d) for p, g, d in keys)
+    batch = _BATCHES.get(identity)
+    if batch is None:
+        if len(_BATCHES) >= _CACHE_SIZE:
+            _BATCHES.clear()
+        batch = _BATCHES[identity] = _Batch(keys, sensors, nc)
+    return batch
+
+
+def _plant_part(parameters: tuple[float, ...], sensors: tuple[str, ...], d: int) -> _PlantPart:
+    key = (parameters, sensors, d)
+    part = _PLANT_PARTS.get(key)
+    if part is None:
+        if len(_PLANT_PARTS) >= _CACHE_SIZE:
+            _PLANT_PARTS.clear()
+        part = _PLANT_PARTS[key] = _PlantPart(parameters, sensors, d)
+    return part
+
+
+def _stack_radii(M: np.ndarray) -> np.ndarray:
+    """:func:`_radius` of each matrix of the stack ``M``, with one eigenvalue
+    call for the finite ones (LAPACK's result per matrix is the same as alone)."""
+    radii = np.full(len(M), math.inf)
+    finite = np.isfinite(M).all(axis=(1, 2))
+    if not M[0].size:
+        radii[:] = 0.0
+        return radii
+    if np.any(finite):
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):
+                found = np.max(np.abs(np.linalg.eigvals(M[finite])), axis=-1)
+        except np.linalg.LinAlgError:   # one matrix failed: each on its own
+            found = np.array([_radius(m) for m in M[finite]])
+        radii[finite] = np.where(np.isfinite(found), found, math.inf)
+    return radii
 
 
 def _radius(M: np.ndarray) -> float:
