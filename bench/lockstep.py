@@ -34,6 +34,7 @@ pairs (order swapped every pair), medians, ratios.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import contextlib
 import ctypes
 import os
@@ -47,12 +48,15 @@ import casadi as ca
 import numpy as np
 
 import objectives.loop as loop
+from objectives import benchmark as bm
 from objectives.controller import load
+from objectives.executor import StridedExecutor
 from objectives.loop import (DISCRETIZATION_SIZE, N_SEGMENTS, compile_library, discretization,
-                             loop_parameters, rollout, run_inputs, segment_function,
+                             loop_parameters, rollout, benchmark_inputs, segment_function,
                              step_function, zoh_function)
 from objectives.models import model_sets
 from objectives.plant import N_PARAMETERS
+from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
 
 ROOT = Path(__file__).resolve().parent.parent
 BLOCK = loop._SEGMENT_SIZE
@@ -60,6 +64,9 @@ BLOCK = loop._SEGMENT_SIZE
 NATIVE = ("-O3", "-march=native", "-fopenmp-simd", "-ffp-contract=off", "-fno-trapping-math")
 NATIVE_FMA = ("-O3", "-march=native", "-fopenmp-simd", "-ffp-contract=fast", "-fno-trapping-math")
 PLAIN = ("-O2",)
+# Portable: no -march; the lanes kernel is cloned for x86-64-v3 (AVX2, FMA) and the
+# baseline, the loader picking the clone for the CPU it runs on.
+CLONES = ("-O3", "-fopenmp-simd", "-ffp-contract=off", "-fno-trapping-math")
 
 # The one-run driver of today (objectives/drivers/rollout_exact.c as of f6aff78), here
 # only to rebuild it with other flags: one run, its state from zero.
@@ -207,7 +214,8 @@ SIMD_LANES = SX_LANES.replace(
 assert SIMD_LANES != SX_LANES
 
 
-def lane_kernel(order: int, lanes: int, name: str) -> str:
+def lane_kernel(order: int, lanes: int, name: str,
+                sensors: tuple[Sensor, ...] = MOTOR_ONLY, clones: bool = False) -> str:
     """C of ``zoh`` over ``lanes`` lanes in one SIMD loop, from CasADi's own code for ``zoh``.
 
     CasADi generates the single-lane ``zoh``; its body is kept as it is and only
@@ -218,9 +226,11 @@ def lane_kernel(order: int, lanes: int, name: str) -> str:
     ``fmin``/``fmax`` become its own pre-C99 form ``x<y ? x : y``, which the
     compiler turns into ``vminpd``/``vmaxpd`` (the same value as C99 ``fmin``
     unless an argument is NaN in second place or both are zeros of other
-    signs: the second arguments here are the finite torque limits).
+    signs: the second arguments here are the finite torque limits). With
+    ``clones`` the kernel is built for x86-64-v3 (AVX2, FMA) and for the
+    baseline x86-64 (``target_clones``), the clone chosen at load time.
     """
-    zoh = zoh_function(order)
+    zoh = zoh_function(order, sensors)
     with tempfile.TemporaryDirectory() as tmp:
         generator = ca.CodeGenerator("zoh.c", {"with_header": False})
         generator.add(zoh)
@@ -243,13 +253,15 @@ def lane_kernel(order: int, lanes: int, name: str) -> str:
                        + [f"double* restrict r{i}_" for i in range(n_out)])
     return (f"static inline double lane_fmin(double x, double y) {{ return x<y ? x : y; }}\n"
             f"static inline double lane_fmax(double x, double y) {{ return x>y ? x : y; }}\n"
-            f"static void {name}_zoh_lanes({params}) {{\n  enum {{ L = {lanes} }};\n"
+            + ('__attribute__((target_clones("arch=x86-64-v3", "default")))\n' if clones else "")
+            + f"static void {name}_zoh_lanes({params}) {{\n  enum {{ L = {lanes} }};\n"
             f"  #pragma omp simd\n  for (long l = 0; l < L; ++l) {{\n{body}\n  }}\n}}\n")
 
 
-def lanes_function(order: int, lanes: int) -> ca.Function:
+def lanes_function(order: int, lanes: int,
+                   sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> ca.Function:
     """``zoh`` over ``lanes`` lanes: its SX expressions inlined once per lane, lane-minor."""
-    zoh = zoh_function(order)
+    zoh = zoh_function(order, sensors)
     S = ca.SX.sym("state", lanes, zoh.size1_in(0))
     I = ca.SX.sym("inputs", zoh.size1_in(1))
     P = ca.SX.sym("params", lanes, zoh.size1_in(2))
@@ -272,26 +284,42 @@ def compile_flags(flags: tuple[str, ...]):
         loop._COMPILE_FLAGS = saved
 
 
-class Lockstep:
-    """A compiled driver: ``run(params (lanes x np), tables (lanes x nt))`` -> z, u, fallbacks."""
+LABELS = {"one": "one run at a time", "loop": "lane loop", "sx": "SX lanes",
+          "simd": "SIMD lanes"}
+FLAGS = {"-O2": PLAIN, "-O3 native": NATIVE, "-O3 native fma": NATIVE_FMA, "-O3 clones": CLONES}
 
-    def __init__(self, kind: str, order: int, lanes: int, flags: tuple[str, ...]):
-        zoh, step, segment = zoh_function(order), step_function(order), segment_function(order)
+
+class Lockstep:
+    """A compiled driver of ``lanes`` runs: ``run(params, tables, inputs) -> z, u, fallbacks``.
+
+    ``params`` is lanes x :func:`loop_parameters`, ``tables`` lanes x
+    :func:`discretization` (each lane's row contiguous), ``inputs`` n x
+    n_inputs, shared by all lanes; ``z`` and ``u`` come back lanes x n.
+    ``kind`` is ``"one"`` (today's driver, one run per call, ``lanes`` 1),
+    ``"loop"``, ``"sx"`` or ``"simd"`` (see the module docstring).
+    """
+
+    def __init__(self, kind: str, order: int, lanes: int, flags: tuple[str, ...],
+                 sensors: tuple[Sensor, ...] = MOTOR_ONLY):
+        zoh, segment = zoh_function(order, sensors), segment_function(order, sensors)
+        step = step_function(order, sensors=sensors)
         functions = [zoh, step, segment]
         values = dict(zoh=zoh.name(), step=step.name(), segment=segment.name(),
                       nstate=zoh.size1_in(0), ninputs=zoh.size1_in(1), nparams=zoh.size1_in(2),
                       blocksize=BLOCK, nsegments=N_SEGMENTS, ntable=DISCRETIZATION_SIZE,
                       lanes=lanes)
         flag_tag = "_".join(f.strip("-").replace("=", "").replace("-", "") for f in flags)
-        name = f"lockstep_{kind}{lanes}_n{order}_{flag_tag}".replace("march", "m")
+        name = (f"lockstep_{kind}{lanes}_n{order}{loop_tag(sensors)}_{flag_tag}"
+                .replace("march", "m"))
         if kind == "sx":
-            fn = lanes_function(order, lanes)
+            fn = lanes_function(order, lanes, sensors)
             functions.append(fn)
             values["lanes_function"] = fn.name()
             template = SX_LANES
         elif kind == "simd":
             values["lanes_function"] = f"{name}_zoh_lanes"
-            template = lane_kernel(order, lanes, name) + SIMD_LANES
+            template = lane_kernel(order, lanes, name, sensors,
+                                   clones=tuple(flags) == CLONES) + SIMD_LANES
         else:
             template = {"loop": LANE_LOOP, "one": ONE_RUN}[kind]
         values["name"] = name
@@ -308,6 +336,15 @@ class Lockstep:
         self.lanes, self.kind = lanes, kind
 
     def run(self, params: np.ndarray, tables: np.ndarray, inputs: np.ndarray):
+        params, tables = np.ascontiguousarray(params), np.ascontiguousarray(tables)
+        lanes, n = params.shape[0], inputs.shape[0]
+        if self.kind == "one":
+            out = [self._call(params[l:l + 1], tables[l:l + 1], inputs) for l in range(lanes)]
+            return (np.vstack([o[0] for o in out]), np.vstack([o[1] for o in out]),
+                    np.concatenate([o[2] for o in out]))
+        return self._call(params, tables, inputs)
+
+    def _call(self, params, tables, inputs):
         lanes, n = params.shape[0], inputs.shape[0]
         z, u = np.empty((lanes, n)), np.empty((lanes, n))
         fallbacks = np.zeros(lanes, dtype=np.int64)
@@ -320,13 +357,34 @@ class Lockstep:
         return z, u, fallbacks
 
 
-def runs_of(controller, lanes: int):
-    """``lanes`` runs of ``controller``: the models of M1 then M2, cycled."""
-    models = model_sets()["M1"] + model_sets()["M2"]
-    chosen = [models[i % len(models)] for i in range(lanes)]
-    params = np.array([loop_parameters(m.parameter_vector, controller) for m in chosen])
-    tables = np.array([discretization(p[:N_PARAMETERS]) for p in params])
-    return np.ascontiguousarray(params), np.ascontiguousarray(tables)
+def evaluation_runs(controller) -> list[np.ndarray]:
+    """The params of an evaluation's 23 runs (Mnom regular, gain x2.5, Td = 2 ms; M1; M2)."""
+    nominal = model_sets()["nom"][0].parameter_vector
+    runs = [loop_parameters(nominal, controller),
+            loop_parameters(nominal, controller, gain=bm.ROBUST_GAIN),
+            loop_parameters(nominal, controller, delay_samples=bm.ROBUST_DELAY_SAMPLES)]
+    return runs + set_runs(controller)
+
+
+def set_runs(controller) -> list[np.ndarray]:
+    """The params of the 20 runs of M1 and M2."""
+    return [loop_parameters(m.parameter_vector, controller)
+            for name in ("M1", "M2") for m in model_sets()[name]]
+
+
+def stacked(runs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    params = np.ascontiguousarray(np.array(runs, dtype=float))
+    tables = np.ascontiguousarray(np.array([discretization(p[:N_PARAMETERS]) for p in params]))
+    return params, tables
+
+
+def groups(runs: list, lanes: int) -> list[list]:
+    """``runs`` in groups of ``lanes``, the last one filled up from the start."""
+    out = []
+    for first in range(0, len(runs), lanes):
+        group = runs[first:first + lanes]
+        out.append(group + runs[:lanes - len(group)])
+    return out
 
 
 def alternate(cases: dict, pairs: int) -> dict[str, list[float]]:
@@ -340,62 +398,113 @@ def alternate(cases: dict, pairs: int) -> dict[str, list[float]]:
     return times
 
 
+def check(engine: Lockstep, today, runs: list[np.ndarray], inputs: np.ndarray):
+    """(bit for bit?, largest |difference|) of ``engine`` against ``today`` on ``runs``."""
+    same, largest = True, 0.0
+    for group in groups(runs, engine.lanes if engine.kind != "one" else len(runs)):
+        params, tables = stacked(group)
+        z, u, fallbacks = engine.run(params, tables, inputs)
+        for lane, p in enumerate(params):
+            z0, u0, f0 = today.run(p, inputs, count_fallbacks=True)
+            same &= (np.array_equal(z[lane], z0, equal_nan=True)
+                     and np.array_equal(u[lane], u0, equal_nan=True) and fallbacks[lane] == f0)
+            with np.errstate(invalid="ignore"):
+                finite = np.isfinite(z0) & np.isfinite(z[lane])
+                largest = max(largest, float(np.abs(z[lane] - z0)[finite].max(initial=0)),
+                              float(np.abs(u[lane] - u0).max()))
+    return same, largest
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pairs", type=int, default=7)
-    parser.add_argument("--lanes", type=int, nargs="+", default=[4, 8, 10])
-    parser.add_argument("--repeats", type=int, default=2, help="calls per timed block")
+    parser.add_argument("--lanes", type=int, nargs="+", default=[1, 2, 4, 8, 10])
+    parser.add_argument("--repeats", type=int, default=1, help="calls per timed block")
+    parser.add_argument("--designs", nargs="+",
+                        default=["studies/reference_pid.json",
+                                 "results/designs/c2_best/controller.json"])
     parser.add_argument("--variants", nargs="+",
-                        default=["one -O3 native", "loop -O3 native", "sx -O2", "sx -O3 native",
-                                 "sx -O3 native fma", "simd -O2",
-                                 "simd -O3 native", "simd -O3 native fma"])
+                        default=["one -O3 native", "loop -O3 native", "sx -O3 native",
+                                 "simd -O2", "simd -O3 native", "simd -O3 clones",
+                                 "simd -O3 native fma"])
+    parser.add_argument("--threads", type=int, default=2,
+                        help="threads of the last part (0: skip it)")
     args = parser.parse_args()
-    controller = load(ROOT / "studies" / "reference_pid.json")
-    order = controller.order
-    inputs = run_inputs()
-    today = rollout(order)
-    flags = {"-O2": PLAIN, "-O3 native": NATIVE, "-O3 native fma": NATIVE_FMA}
-    print(f"controller order {order}, {inputs.shape[0]} samples per run, "
-          f"{args.pairs} alternating pairs of {args.repeats} calls; runs: the models of M1, M2")
-    for lanes in args.lanes:
-        params, tables = runs_of(controller, lanes)
-        reference = [today.run(p, inputs, count_fallbacks=True) for p in params]
-        cases = {"today": lambda: [today.run(p, inputs) for p in params]}
-        print(f"\n{lanes} lanes (fallbacks per run: "
-              f"{', '.join(str(r[2]) for r in reference)})")
-        for variant in args.variants:
-            kind, _, flag = variant.partition(" ")
-            if kind == "one":
-                engines = [Lockstep("one", order, 1, flags[flag])]
-                call = (lambda e=engines[0]: [e.run(params[l:l + 1], tables[l:l + 1], inputs)
-                                              for l in range(lanes)])
-                outcome = [e for l in range(lanes)
-                           for e in [engines[0].run(params[l:l + 1], tables[l:l + 1], inputs)]]
-                got = [(o[0][0], o[1][0], o[2][0]) for o in outcome]
-            else:
-                engine = Lockstep(kind, order, lanes, flags[flag])
-                call = (lambda e=engine: e.run(params, tables, inputs))
-                z, u, fb = engine.run(params, tables, inputs)
-                got = [(z[l], u[l], fb[l]) for l in range(lanes)]
-            diff = max(max(np.abs(g[0] - r[0]).max(), np.abs(g[1] - r[1]).max())
-                       for g, r in zip(got, reference))
-            same = all(np.array_equal(g[0], r[0]) and np.array_equal(g[1], r[1]) and g[2] == r[2]
-                       for g, r in zip(got, reference))
-            label = {"one": "one run at a time", "loop": "lane loop", "sx": "SX lanes",
-                     "simd": "SIMD lanes"}[kind]
-            cases[f"{label} {flag}"] = call
-            print(f"  {label + ' ' + flag:<28} bit for bit: {'yes' if same else 'NO'}"
-                  f" (max |difference| {diff:.3g})")
-        repeated = {name: (lambda c=c: [c() for _ in range(args.repeats)])
-                    for name, c in cases.items()}
-        times = alternate(repeated, args.pairs)
-        per_run = {name: statistics.median(t) / (args.repeats * lanes) for name, t in times.items()}
-        base = per_run["today"]
-        print(f"  {'':<28}{'ms per run':>11}{'runs/s':>9}{'x today':>9}")
-        for name, seconds in per_run.items():
-            pair = [b / a for a, b in zip(times[name], times["today"])]
-            print(f"  {name:<28}{seconds * 1e3:>11.3f}{1 / seconds:>9.0f}{base / seconds:>9.2f}"
-                  f"   pairs {min(pair):.2f}-{max(pair):.2f}")
+    print(f"{args.pairs} alternating pairs of {args.repeats} calls; medians; "
+          "today = objectives.loop.rollout(order).run, one run per call")
+    for design in args.designs:
+        controller = load(ROOT / design)
+        order, sensors = controller.order, loop_of(controller.sensors)
+        inputs = np.ascontiguousarray(benchmark_inputs(sensors=sensors))
+        today = rollout(order, sensors=sensors)
+        print(f"\n{design}: controller order {order}, sensors {', '.join(s.output for s in sensors)}"
+              f", {inputs.shape[0]} samples per run")
+        # Bit for bit: the evaluation's 23 runs, and two gains at which the loop is unstable.
+        runs = evaluation_runs(controller)
+        wild = [loop_parameters(model_sets()["M2"][3].parameter_vector, controller, gain=g)
+                for g in (8.0, 60.0)]
+        for g, p in zip((8.0, 60.0), wild):
+            z0, _, f0 = today.run(p, inputs, count_fallbacks=True)
+            print(f"  a run of M2 model 4 at gain x{g:g} (saturated, unstable): max |z| "
+                  f"{np.nanmax(np.abs(z0)) * 1e3:.3g} mm, {f0} RK4 fallbacks")
+        engines = {}
+        for lanes in args.lanes:
+            for variant in args.variants:
+                kind, _, flag = variant.partition(" ")
+                if kind == "one" and lanes != args.lanes[0]:
+                    continue
+                engine = Lockstep(kind, order, 1 if kind == "one" else lanes, FLAGS[flag], sensors)
+                same, largest = check(engine, today, runs, inputs)
+                same_wild, largest_wild = check(engine, today, wild, inputs)
+                engines[lanes, variant] = engine
+                print(f"  {lanes:>2} lanes, {LABELS[kind] + ' ' + flag:<28} bit for bit with "
+                      f"today: 23 runs {'yes' if same else 'NO'}, 2 unstable "
+                      f"{'yes' if same_wild else 'NO'} (max |difference| {largest:.3g}, "
+                      f"{largest_wild:.3g})")
+        # Speed: the 20 runs of M1 and M2, in groups of `lanes`.
+        print(f"  {'speed, runs of M1 and M2':<40}{'ms per run':>11}{'runs/s':>9}{'x today':>9}")
+        for lanes in args.lanes:
+            params, tables = stacked(groups(set_runs(controller), lanes)[0])
+            cases = {"today": lambda p=params: [today.run(x, inputs) for x in p]}
+            for (l, variant), engine in engines.items():
+                if l == lanes or engine.kind == "one":
+                    cases[f"{LABELS[engine.kind]} {variant.partition(' ')[2]}"] = (
+                        lambda e=engine, p=params, t=tables: e.run(p, t, inputs))
+            repeated = {name: (lambda c=c: [c() for _ in range(args.repeats)])
+                        for name, c in cases.items()}
+            times = alternate(repeated, args.pairs)
+            per_run = {name: statistics.median(t) / (args.repeats * lanes)
+                       for name, t in times.items()}
+            for name, seconds in per_run.items():
+                pair = [b / a for a, b in zip(times[name], times["today"])]
+                print(f"  {lanes:>2} lanes, {name:<30}{seconds * 1e3:>11.3f}{1 / seconds:>9.0f}"
+                      f"{per_run['today'] / seconds:>9.2f}   pairs {min(pair):.2f}-{max(pair):.2f}")
+        if args.threads:
+            both_cores(engines, today, controller, inputs, args)
+
+
+def both_cores(engines, today, controller, inputs, args) -> None:
+    """The 20 set runs on ``args.threads`` threads: today's runs or lockstep groups."""
+    pool = StridedExecutor(args.threads, concurrent.futures.ThreadPoolExecutor(args.threads))
+    runs = set_runs(controller)
+    cases = {"today": lambda: pool.map(lambda p: today.run(p, inputs), runs)}
+    for (lanes, variant), engine in engines.items():
+        if engine.kind != "simd" or variant.endswith("fma") or lanes == 1:
+            continue
+        work = [stacked(g) for g in groups(runs, lanes)]
+        cases[f"SIMD lanes {lanes}, {variant.partition(' ')[2]}"] = (
+            lambda e=engine, w=work: pool.map(lambda pt: e.run(*pt, inputs), w))
+    times = alternate({n: (lambda c=c: [c() for _ in range(args.repeats)])
+                       for n, c in cases.items()}, args.pairs)
+    print(f"  {'20 runs of M1, M2 on ' + str(args.threads) + ' threads':<40}"
+          f"{'ms per set':>11}{'runs/s':>9}{'x today':>9}")
+    base = statistics.median(times["today"])
+    for name, t in times.items():
+        seconds = statistics.median(t) / args.repeats
+        pair = [b / a for a, b in zip(t, times["today"])]
+        print(f"  {name:<40}{seconds * 1e3:>11.2f}{20 / seconds:>9.0f}"
+              f"{base / statistics.median(t):>9.2f}   pairs {min(pair):.2f}-{max(pair):.2f}")
+    pool._executor.shutdown()
 
 
 if __name__ == "__main__":

@@ -50,3 +50,25 @@ def test_processes_and_a_dask_cluster_give_the_threads_numbers(reference_control
                       dashboard_address=None) as cluster, Client(cluster) as client:
         _same(Evaluator(n_jobs=2, executor=client.get_executor()).evaluate(reference_controller),
               threads)
+
+
+def test_maps_from_two_threads_at_once_share_the_pool():
+    import concurrent.futures
+
+    runs = StridedExecutor(2)
+    with concurrent.futures.ThreadPoolExecutor(2) as callers:
+        outcomes = list(callers.map(lambda k: runs.map(lambda x: x + k, list(range(7))),
+                                    range(6)))
+    assert outcomes == [[x + k for x in range(7)] for k in range(6)]
+    runs.close()
+
+
+def test_a_pickled_executor_makes_its_own_pool():
+    import pickle
+
+    runs = StridedExecutor(2)
+    assert runs.map(_square, [1, 2, 3]) == [1, 4, 9]
+    copy = pickle.loads(pickle.dumps(runs))
+    assert copy.n_jobs == 2 and copy.map(_square, [4, 5]) == [16, 25]
+    runs.close()
+    copy.close()
