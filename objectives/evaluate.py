@@ -80,6 +80,8 @@ class Evaluation:
     runs: list[RunResult] = field(repr=False, default_factory=list)
     #: Simulated samples / a run's samples (BENCHMARK.md: 54,000): the work it took.
     simulated_runs: float = 0.0
+    #: How its bound grew (staged evaluations only), to rank designs stopped against it.
+    profile: Profile | None = field(default=None, repr=False)
 
     @property
     def V_C2(self) -> float | None:
@@ -235,8 +237,8 @@ class Evaluator:
 
     def evaluate_role_until(self, controller: Controller, role: str, objective: str,
                             stop_above: float, first: tuple[str, ...] = (),
-                            violation_cost: Penalty | None = None
-                            ) -> Evaluation | Stopped:
+                            violation_cost: Penalty | None = None,
+                            profile: Profile | None = None) -> Evaluation | Stopped:
         """:meth:`evaluate_role`, stopped as soon as ``objective`` cannot be
         ``<= stop_above``.
 
@@ -268,6 +270,12 @@ class Evaluator:
             of the violations known so far (their values final), with the
             linear stability checks of the runs that only carry constraints
             (cheap: eigenvalues, no simulation) done before any simulation.
+        profile : Profile or None
+            The incumbent's (:attr:`Evaluation.profile`): a stopped design then
+            gets a :attr:`Stopped.ranking`.
+
+        A complete result carries its own :attr:`Evaluation.profile`; with
+        ``stop_above = inf`` this is a full evaluation that has one.
         """
         specs = role_specs(role)
         sets = OBJECTIVE_SETS[objective]
@@ -286,7 +294,7 @@ class Evaluator:
                 active.append(staged.start(pending.pop()))
             bound = staged.bound()
             if bound > stop_above:
-                return staged.stopped(bound, stop_above, len(specs))
+                return staged.stopped(bound, stop_above, len(specs), profile)
             if not active:
                 break
             if len(active) == 1:
@@ -296,7 +304,11 @@ class Evaluator:
             for run in [r for r in active if r.finished]:
                 active.remove(run)
                 staged.finish(run)
-        return summarize([staged.results[id(s)] for s in specs], staged.simulated)
+        evaluation = summarize([staged.results[id(s)] for s in specs], staged.simulated)
+        value = getattr(evaluation, objective)
+        if value is not None:
+            evaluation.profile = staged.profile(value)
+        return evaluation
 
 
 #: Sample indices where a staged evaluation checks its bound: where a measure
@@ -322,6 +334,8 @@ class _PartialRun:
         band = bm.SETTLING_BAND_MM[spec.model.set_name]
         self.running = RunningMeasures(disturbances().static_torque, band)
         self._next = 0   # index into CHECKPOINTS
+        #: The measures' bounds after each checkpoint so far (for a :class:`Profile`).
+        self.trace: list[np.ndarray] = []
 
     @property
     def finished(self) -> bool:
@@ -334,6 +348,8 @@ class _PartialRun:
         self.simulation.advance(end)
         if self.running.bounded:
             self.running.update(self.simulation.tool_position, self.simulation.torque, end)
+        if self.spec.scored:
+            self.trace.append(self.running.bounds())
 
     def known_violations(self) -> list[constraints.Violation]:
         """Violations whose values are already final (a regular run's T_NOISE and
@@ -370,6 +386,7 @@ class _StagedEvaluation:
         self.linear: dict[int, list[constraints.Violation]] = {}   # by id(spec)
         self.running: list[_PartialRun] = []
         self.results: dict[int, RunResult] = {}          # by id(spec)
+        self.traces: dict[tuple, list[np.ndarray]] = {}  # by _spec_key, finished runs
 
     def check_linear(self, spec: RunSpec) -> None:
         """The run's spectral radii, its violations known from now on."""
@@ -390,8 +407,21 @@ class _StagedEvaluation:
 
     def finish(self, run: _PartialRun) -> None:
         self.running.remove(run)
-        self.results[id(run.spec)] = run_result(run.spec, self.controller,
-                                                run.simulation.response(), run.radii)
+        result = self.results[id(run.spec)] = run_result(run.spec, self.controller,
+                                                         run.simulation.response(), run.radii)
+        if result.measures is not None and run.trace:
+            run.trace[-1] = _measure_vector(result.measures)
+        self.traces[_spec_key(run.spec)] = run.trace
+
+    def profile(self, value: float) -> Profile:
+        """The :class:`Profile` of this (complete) evaluation, whose objective is ``value``."""
+        return Profile(self.objective, value, dict(self.traces))
+
+    def progress(self) -> dict[tuple, int]:
+        """Per scored run started: how many checkpoints it has passed."""
+        done = {_spec_key(r.spec): len(CHECKPOINTS) for r in self.results.values() if r.spec.scored}
+        done.update({_spec_key(r.spec): r._next for r in self.running if r.spec.scored})
+        return done
 
     @property
     def simulated(self) -> float:
@@ -431,13 +461,70 @@ class _StagedEvaluation:
         finished = [v for r in self.results.values() for v in r.violations]
         return linear + finished + [v for r in self.running for v in r.known_violations()]
 
-    def stopped(self, bound: float, stop_above: float, total: int) -> Stopped:
-        known = len(self.known_violations()) if self.violation_cost is not None else 0
-        return Stopped(bound, stop_above, len(self.results), total, self.diverged(), known,
-                       self.simulated)
+    def stopped(self, bound: float, stop_above: float, total: int,
+                profile: Profile | None) -> Stopped:
+        known = self.known_violations() if self.violation_cost is not None else []
+        ranking = None
+        if profile is not None and math.isfinite(bound):
+            ranking = profile.estimate(self._bound_vectors(), self.progress())
+            if ranking is not None and known:
+                ranking += self.violation_cost(known)
+            ranking = None if ranking is None else max(ranking, bound)
+        return Stopped(bound, stop_above, len(self.results), total, self.diverged(), len(known),
+                       self.simulated, ranking)
+
+    def _bound_vectors(self) -> dict[tuple, np.ndarray]:
+        rows = {_spec_key(r.spec): _measure_vector(r.measures) for r in self.results.values()
+                if r.spec.scored and r.measures is not None}
+        rows.update({_spec_key(r.spec): r.running.bounds() for r in self.running if r.spec.scored})
+        return rows
 
 
 _WEIGHTS = np.array(bm.WEIGHTS)
+
+
+def _spec_key(spec: RunSpec) -> tuple:
+    """A run's identity across evaluations (``(set, model, controller, gain, delay)``)."""
+    return (spec.model.set_name, spec.model.name, spec.controller, spec.gain, spec.delay_samples)
+
+
+def _objective_of(rows: dict[tuple, np.ndarray], objective: str) -> float:
+    """``objective`` from measure vectors of some scored runs (by :func:`_spec_key`)."""
+    sums = {}
+    for name in OBJECTIVE_SETS[objective]:
+        vectors = [v for key, v in rows.items() if key[0] == name]
+        sums[name] = float(np.dot(_WEIGHTS, np.max(vectors, axis=0))) if vectors else 0.0
+    return _combine(sums, objective)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How the lower bound of a complete design grew run by run, checkpoint by
+    checkpoint: what a stopped design's bound is compared with to rank it.
+
+    A stopped design has a true lower bound, which only says that it lost;
+    for a sampler that ranks the losers too (CMA-ES), :meth:`estimate` scales
+    the incumbent's value by the ratio of the two designs' bounds over the
+    same runs and checkpoints. It is a ranking, never stored as a value.
+    """
+
+    objective: str
+    value: float
+    traces: dict[tuple, list[np.ndarray]] = field(repr=False)
+
+    def estimate(self, bounds: dict[tuple, np.ndarray], progress: dict[tuple, int]) -> float | None:
+        """The objective a stopped design would have if it were as much worse
+        than this one as its bound is than this one's at the same point."""
+        mine = {}
+        for key, passed in progress.items():
+            trace = self.traces.get(key)
+            if trace is None:
+                return None
+            mine[key] = trace[passed - 1] if passed else np.zeros(len(bm.MEASURE_NAMES))
+        reference = _objective_of(mine, self.objective)
+        if not reference > 0:
+            return None
+        return self.value * _objective_of({k: bounds[k] for k in progress}, self.objective) / reference
 
 
 def _measure_vector(values: dict[str, float]) -> np.ndarray:
@@ -529,6 +616,9 @@ class Stopped:
     violations_known: int = 0
     #: Run-equivalents simulated before the stop (simulated samples / a run's).
     simulated_runs: float = 0.0
+    #: What a sampler may rank it by (:meth:`Profile.estimate` plus the known
+    #: penalty; at least ``lower_bound``), or None without a profile. Not a value.
+    ranking: float | None = None
 
     @property
     def samples(self) -> int:

@@ -35,8 +35,10 @@ import optuna
 from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, TrialState
 
-from objectives.controller import Controller
-from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Stopped, worst_models
+from objectives.controller import Controller, ControllerError, from_dict
+from objectives.evaluate import (OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Profile, Stopped,
+                                 worst_models)
+from tuner.budget import SIMULATED_RUNS, Budget
 from tuner.errors import InputError
 from tuner.export import best_trial, is_diverged, measure_key, plural, summary
 from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
@@ -53,6 +55,9 @@ DIVERGED_VALUE = 1e4
 #: V + this penalty of its violations, so the ranking prefers the nearly feasible.
 PENALTY = Penalty(base=50.0, per_violation=10.0, per_excess=0.0)
 _CONSTRAINT_ATTR = "violation"  # user attribute: the constraint value
+#: User attribute of a stopped trial: what CMA-ES ranked it by (never a value;
+#: see :class:`objectives.evaluate.Profile`).
+RANKED_AS = "ranked_as"
 #: Optuna's system attribute of a trial's constraints, in the list form that
 #: optuna-dashboard reads too (``Trial.set_constraint``'s keyed form it does not).
 CONSTRAINTS_KEY = "constraints"
@@ -154,11 +159,14 @@ class Objective:
         #: A higher value to stop above instead (a CMA-ES run's own best), or None.
         self.threshold: float | None = None
         self.first: tuple[str, ...] = ()  # the incumbent's worst models, run first
+        self.profile: Profile | None = None    # how the incumbent's bound grew
+        self._stored_best: dict | None = None  # its controller, for the profile
         if study is not None:
             best = best_trial(study)
             if best is not None and best.user_attrs.get(self.names[0]) is not None:
                 self.incumbent = best.user_attrs[self.names[0]]
                 self.first = tuple(best.user_attrs.get("worst_models", ()))
+                self._stored_best = best.user_attrs.get("controller")
 
     def values(self, controller: Controller) -> tuple[list[float] | None, dict]:
         """Objective values (None if a run diverged) and trial attributes of
@@ -168,6 +176,7 @@ class Objective:
     def _values(self, evaluation: Evaluation, controller: Controller) -> tuple[list[float], dict]:
         attrs = trial_attributes(evaluation, controller, self.role)
         attrs[_CONSTRAINT_ATTR] = constraint_value(evaluation)
+        attrs[SIMULATED_RUNS] = evaluation.simulated_runs
         if self.names[0] in OBJECTIVE_SETS:
             attrs["worst_models"] = list(worst_models(evaluation, self.names[0])[:8])
         values = []
@@ -184,39 +193,58 @@ class Objective:
         """Evaluate one sample: ``(values, attrs, None)``, or ``(None, attrs,
         stopped)`` when early stopping proved it cannot beat the incumbent."""
         controller = self.loaded.structure.controller(params, self.loaded.space)
-        if self.early_stopping and self.incumbent is not None:
-            # The first stage, the incumbent's four worst models (at least one
-            # run per thread), decides most trials (measured: bound 104.64 of
-            # the reference PID's 104.82 after 4 of 23 runs).
-            first = self.first[:max(self.evaluator.n_jobs, 4)]
+        if self.early_stopping:
+            if self.incumbent is not None and self.profile is None and self._stored_best:
+                self._profile_stored_best()
+            # The incumbent's worst models first: they decide most trials.
             cost = PENALTY if self.penalize else None
             # Above the incumbent nothing can be the new best; above a higher
             # threshold the same holds, and fewer trials stop.
-            limit = self.incumbent if self.threshold is None else max(self.incumbent, self.threshold)
+            limit = (math.inf if self.incumbent is None else self.incumbent
+                     if self.threshold is None else max(self.incumbent, self.threshold))
             result = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
-                                                        limit, first, cost)
+                                                        limit, self.first, cost, self.profile)
         else:
             result = self.evaluator.evaluate_role(controller, self.role)
         if isinstance(result, Stopped):
             # Its controller follows from its parameters; few attributes, few writes.
-            return None, {"stopped": result.reason}, result
+            attrs = {"stopped": result.reason, SIMULATED_RUNS: result.simulated_runs}
+            if result.ranking is not None:
+                attrs[RANKED_AS] = result.ranking
+            return None, attrs, result
         values, attrs = self._values(result, controller)
         if values is None:  # no V: kept as a result, infeasible, with the reason
             diverged = [r.spec.model.name for r in result.runs if r.measures is None and r.spec.scored]
-            stopped = Stopped(math.inf, math.inf, len(result.runs), len(result.runs), diverged)
+            stopped = Stopped(math.inf, math.inf, len(result.runs), len(result.runs), diverged,
+                              simulated_runs=result.simulated_runs)
             attrs["stopped"] = stopped.reason
             return None, attrs, stopped
         if result.feasible and (self.incumbent is None or values[0] < self.incumbent):
             self.incumbent = values[0]
             self.first = tuple(attrs.get("worst_models", ()))
+            self.profile = result.profile
         return values, attrs, None
+
+    def _profile_stored_best(self) -> None:
+        """The stored incumbent's :class:`Profile` (one full evaluation; a
+        resumed search ranks its stopped trials as the first run did)."""
+        try:
+            controller = from_dict(self._stored_best)
+        except ControllerError:
+            self._stored_best = None
+            return
+        evaluation = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
+                                                        math.inf, self.first)
+        self._stored_best = None
+        if isinstance(evaluation, Evaluation) and evaluation.feasible:
+            self.profile = evaluation.profile
 
     def __call__(self, trial: optuna.Trial) -> list[float] | float:
         values, attrs, stopped = self.result(suggest(trial, self.distributions))
         if stopped is not None:   # "stopped", and all of a diverged design's
             _set_attrs(trial, attrs, {})
             if math.isfinite(stopped.lower_bound):  # a diverged design gets no value at all
-                trial.report(stopped.lower_bound, step=stopped.runs_done)
+                trial.report(stopped.lower_bound, step=stopped.samples)
             raise optuna.TrialPruned(stopped.reason)
         attrs["source"] = trial.user_attrs.get("source", "sampled")
         # Feasible when <= 0; TPE and NSGA-II prefer feasible trials. Written as
@@ -233,7 +261,7 @@ class Objective:
             bound = stopped.lower_bound
             trial = optuna.trial.create_trial(
                 state=TrialState.PRUNED, user_attrs=attrs, **common,
-                intermediate_values={stopped.runs_done: bound} if math.isfinite(bound) else None)
+                intermediate_values={stopped.samples: bound} if math.isfinite(bound) else None)
         else:
             attrs["source"] = "sampled"
             trial = optuna.trial.create_trial(
@@ -266,10 +294,10 @@ def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaE
     study.add_trial(trial)
     if trial.state == TrialState.COMPLETE:
         sampler.tell(trial.params, trial.values[0], bool(trial.user_attrs.get("feasible")))
-    else:  # stopped early: its lower bound; diverged: no bound, ranked last
+    else:  # stopped early: its ranking, else its lower bound; diverged: ranked last
         bound = (trial.intermediate_values[max(trial.intermediate_values)]
                  if trial.intermediate_values else DIVERGED_VALUE)
-        sampler.tell(trial.params, bound, False)
+        sampler.tell(trial.params, trial.user_attrs.get(RANKED_AS, bound), False)
     backend = storage_backend(study._storage)
     stored = backend.last_number if isinstance(backend, TunerStorage) else None
     trial.number = number if stored is None else stored
