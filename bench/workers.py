@@ -4,7 +4,10 @@ Runs a copy of ``studies/NAME.toml`` (default ``c2_pid``) for the same wall
 time: one process with all cores' threads (``workers = 1``), then
 ``--workers N`` processes (default: the cores) with their share of the
 threads, each on a fresh SQLite file; ``--repeats`` such pairs, one after
-the other, so that the machine's load changes hit both alike. Early stopping
+the other, so that the machine's load changes hit both alike. For each run
+of several workers, how long after worker 1's first trial each other
+worker's first trial started (the trials' stored start times, each trial's
+worker from the run log), and after the run's start. Early stopping
 is off, so that every trial is the same work (a full evaluation of the 23
 runs), unless ``--early-stopping`` keeps the file's setting. Prints the trials finished per second of each (from the run's own
 record, worker start-up included), their medians and the ratio of medians.
@@ -14,14 +17,19 @@ without Optuna or a storage (``--evaluation-seconds`` each): one process with
 one thread, one with all cores' threads, and one single-thread process per
 core at the same moment.
 
+``--start-only``: only the runs of N workers and when each worker's first
+trial started (e.g. ``--study c2_best --early-stopping --seconds 20 --start-only``).
+
     python bench/workers.py [--study c2_pid] [--seconds 30] [--repeats 3] [--workers N]
-                            [--evaluation-seconds 10] [--early-stopping]
+                            [--evaluation-seconds 10] [--early-stopping] [--start-only]
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -38,8 +46,8 @@ from search_progress import dump_toml  # noqa: E402
 
 
 def trials_per_second(name: str, folder: Path, seconds: float, workers: int,
-                      early_stopping: bool = False) -> tuple[float, int, float]:
-    """(trials per second, trials, share of them stopped early) of one timed run."""
+                      early_stopping: bool = False) -> tuple[float, int, "Mix", "Start"]:
+    """(trials per second, trials, their mix, the workers' start) of one timed run."""
     source = ROOT / "studies" / f"{name}.toml"
     raw = tomllib.loads(source.read_text())
     label = f"{name}-w{workers}"
@@ -57,7 +65,42 @@ def trials_per_second(name: str, folder: Path, seconds: float, workers: int,
                    env={**os.environ, "PYTHONPATH": str(ROOT)})
     study = optuna.load_study(study_name=label, storage=f"sqlite:///{folder / label}.db")
     last = study.user_attrs["last_run"]
-    return last["trials"] / last["seconds"], last["trials"], Mix(study, workers, last["seconds"])
+    start = Start(folder / "results" / label / "run.log", study)
+    return last["trials"] / last["seconds"], last["trials"], Mix(study, workers, last["seconds"]), start
+
+
+_WORKER_TRIAL = re.compile(r"\(worker (\d+)/\d+\): trial (\d+):")
+_STARTED = re.compile(r"^(\S+ \S+) INFO tuner\.run: .*: \d+ workers? on ")
+
+
+class Start:
+    """When each worker's first trial started: the stored trials' start
+    times (``datetime_start``), each trial's worker from the run log (every
+    trial has a line there, ``(worker K/N): trial NUMBER: ...``)."""
+
+    def __init__(self, run_log: Path, study: optuna.Study):
+        first: dict[int, int] = {}   # worker -> its first trial's number
+        self.run_started = None      # the "N workers on ..." line
+        for line in run_log.read_text().splitlines():
+            if self.run_started is None and (match := _STARTED.match(line)):
+                self.run_started = datetime.datetime.strptime(match[1], "%Y-%m-%d %H:%M:%S,%f")
+            if match := _WORKER_TRIAL.search(line):
+                worker, number = int(match[1]), int(match[2])
+                first[worker] = min(first.get(worker, number), number)
+        starts = {t.number: t.datetime_start for t in study.get_trials(deepcopy=False)}
+        #: worker -> when its first trial started
+        self.first = {w: starts[n] for w, n in sorted(first.items()) if starts.get(n)}
+
+    def after_first(self, worker: int) -> float | None:
+        """Seconds from worker 1's first trial to ``worker``'s (None: it ran none)."""
+        if 1 not in self.first or worker not in self.first:
+            return None
+        return (self.first[worker] - self.first[1]).total_seconds()
+
+    def after_run_start(self, worker: int) -> float | None:
+        if self.run_started is None or worker not in self.first:
+            return None
+        return (self.first[worker] - self.run_started).total_seconds()
 
 
 class Mix:
@@ -102,6 +145,20 @@ print(count / (time.monotonic() - start))
 """
 
 
+def first_trials(start: Start, workers: int) -> str:
+    """Each worker's first trial, after worker 1's and after the run's start."""
+    parts = []
+    for worker in range(1, workers + 1):
+        since_start = start.after_run_start(worker)
+        if since_start is None:
+            parts.append(f"worker {worker}: no trial")
+            continue
+        since_first = start.after_first(worker)
+        parts.append(f"worker {worker}: {since_start:.1f} s after the run's start"
+                     + (f" ({since_first:.1f} s after worker 1's)" if worker > 1 else ""))
+    return "first trial of " + "; ".join(parts)
+
+
 def evaluations_per_second(threads: int, processes: int, seconds: float) -> list[float]:
     """Each of ``processes`` processes started together: evaluations per second."""
     command = [sys.executable, "-c", _EVALUATIONS, str(ROOT / "studies" / "reference_pid.json"),
@@ -121,10 +178,12 @@ def main() -> None:
     parser.add_argument("--evaluation-seconds", type=float, default=10.0)
     parser.add_argument("--early-stopping", action="store_true",
                         help="keep the study file's early stopping (trials then differ in work)")
+    parser.add_argument("--start-only", action="store_true",
+                        help="only the runs of N workers: when each worker's first trial started")
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     cores = os.cpu_count() or 1
-    one, many, alike = [], [], []
+    one, many, alike, delays = [], [], [], []
     print(f"{args.study}, {args.seconds:g} s each, {args.repeats} pairs one after the other, "
           f"{cores} cores")
     print(f"{'pair':>4}  {'workers':>7}  {'threads each':>12}  {'trials':>7}  {'trials/s':>8}  "
@@ -132,16 +191,30 @@ def main() -> None:
     for pair in range(1, args.repeats + 1):
         with tempfile.TemporaryDirectory() as folder:
             for workers, runs in ((1, one), (args.workers, many)):
-                rate, trials, mix = trials_per_second(args.study, Path(folder), args.seconds,
-                                                      workers, args.early_stopping)
+                if args.start_only and workers == 1:
+                    continue
+                rate, trials, mix, start = trials_per_second(args.study, Path(folder),
+                                                             args.seconds, workers,
+                                                             args.early_stopping)
                 runs.append(rate)
-                if workers == 1:
+                if workers == 1 or args.start_only:
                     reference = mix.stopped
                 else:
                     alike.append(mix.rate_at(reference))
                 print(f"{pair:>4}  {workers:>7}  {max(1, cores // workers):>12}  {trials:>7,}  "
                       f"{rate:8.2f}  {mix.stopped:>13.0%}  {mix.rate_at(reference):>28.2f}",
                       flush=True)
+                if workers > 1:
+                    delays.append(start.after_first(2))
+                    print(f"      {first_trials(start, workers)}", flush=True)
+    if args.workers > 1:
+        measured = [d for d in delays if d is not None]
+        print(f"second worker's first trial: "
+              + (f"{statistics.median(measured):.1f} s after the first's (median; pairs: "
+                 f"{', '.join('-' if d is None else f'{d:.1f} s' for d in delays)})"
+                 if measured else "none ran a trial"))
+    if args.start_only:
+        return
     print(f"median trials/s: {statistics.median(one):.2f} with 1 worker, "
           f"{statistics.median(many):.2f} with {args.workers}")
     print(f"ratio: {statistics.median(many) / statistics.median(one):.2f} x the trials per second "

@@ -215,3 +215,39 @@ def test_sigterm_stops_every_worker_after_its_current_trial(tmp_path):
     states = peek.states()
     assert states.get("RUNNING", 0) == 0 and states.get("FAIL", 0) == 0, states
     assert states["COMPLETE"] >= 2
+
+
+@pytest.mark.slow
+def test_run_prestarts_its_workers_and_both_searches_share_them(tmp_path):
+    """`run --workers 2` starts worker 2's process before it sets the study up
+    (it imports meanwhile); target both searches C2, then C1, on that same
+    process, and no worker process outlives the run."""
+    import os
+    import re
+
+    storage_url = f"sqlite:///{tmp_path}/tiny.db"
+    study_file = write_study(tmp_path, storage_url, "cmaes", n_trials=6)
+    study_file.write_text(study_file.read_text().replace('target = "c2"', 'target = "both"'))
+    out = no_errors(start(tmp_path, study_file, "--workers", "2"))
+    assert "total V = 0.6 V_nom(C1, trial" in out
+    for name in ("tiny.c1", "tiny.c2"):
+        trials = optuna.load_study(study_name=name, storage=storage_url).trials
+        assert len(trials) == 6 and all(t.state in (TrialState.COMPLETE, TrialState.PRUNED)
+                                        for t in trials)
+    log = (tmp_path / "results" / "tiny" / "run.log").read_text()
+    pids = [int(p) for p in re.findall(r"\(worker 2/2\): process (\d+): searching ", log)]
+    assert len(pids) == 2 and pids[0] == pids[1], log   # one process, both searches
+    with pytest.raises(ProcessLookupError):
+        os.kill(pids[0], 0)
+
+
+def test_a_bad_study_file_with_workers_is_still_one_line_exit_2(tmp_path):
+    """The prestarted worker process is ended; the error is the same one line."""
+    study_file = write_study(tmp_path, f"sqlite:///{tmp_path}/tiny.db", "cmaes", n_trials=6,
+                             extra="workers = 2\nn_jobs_typo = 1")
+    ran = subprocess.run([sys.executable, "-m", "tuner", "run", str(study_file)], cwd=tmp_path,
+                         env=ENV, capture_output=True, text=True, timeout=120)
+    assert ran.returncode == 2
+    [line] = ran.stderr.splitlines()
+    assert line.startswith(f"python -m tuner run: error: {study_file}: field 'n_jobs_typo': "
+                           "unknown key (allowed: name, "), line

@@ -100,11 +100,44 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from tuner.search import run_study
-    from tuner.study import load_study_file
+def _local_workers(args: argparse.Namespace) -> int:
+    """How many workers ``run`` will have on this machine, from ``--workers``
+    and ``--cluster`` or the study file's ``workers`` and ``cluster``, read
+    without validating (1 whenever in doubt: the file is validated later)."""
+    import tomllib
 
-    return run_study(load_study_file(args.study), workers=args.workers, cluster=args.cluster)
+    if args.cluster:
+        return 1
+    try:
+        raw = tomllib.loads(Path(args.study).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return 1
+    workers = args.workers or raw.get("workers", 1)
+    if raw.get("cluster") or not isinstance(workers, int) or isinstance(workers, bool):
+        return 1
+    return workers if 1 < workers <= 256 else 1
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    # The other workers' processes start first thing: they import (seconds)
+    # while this one reads the study file, opens the storage and evaluates
+    # the enqueued controllers, so all of them start searching together.
+    workers = _local_workers(args)
+    if workers > 1:
+        from tuner import workers as local
+
+        local.prestart(workers)
+    finished = False
+    try:
+        from tuner.search import run_study
+        from tuner.study import load_study_file
+
+        code = run_study(load_study_file(args.study), workers=args.workers, cluster=args.cluster)
+        finished = True
+        return code
+    finally:
+        if workers > 1:
+            local.release(now=not finished)
 
 
 def cmd_refine(args: argparse.Namespace) -> int:

@@ -12,6 +12,15 @@ is the study's total: the storage refuses a trial beyond it
 Workers run as tasks of an executor with ``submit``: loky's process pool
 (joblib's process backend) on this machine, or a ``dask.distributed.Client``
 for a cluster; nothing else differs.
+
+Start-up: a worker process spends seconds importing (optuna, scipy, casadi,
+SQLAlchemy and alembic) before its first trial. ``python -m tuner run`` starts
+the processes of a run on this machine first thing (:func:`prestart`, from
+the command line's ``--workers`` and the study file's ``workers``), so that
+they import while this process reads the study file, opens the storage and
+evaluates the enqueued controllers; :func:`run_workers` then submits to them,
+and for target ``both`` the second search reuses them. :func:`release` ends
+them (the command line's last step, whatever happened).
 """
 
 from __future__ import annotations
@@ -21,9 +30,7 @@ import os
 import time
 from typing import Any
 
-import numpy as np
-
-__all__ = ["worker_seed", "worker_threads", "run_workers"]
+__all__ = ["worker_seed", "worker_threads", "run_workers", "prestart", "release"]
 
 log = logging.getLogger("tuner.run")
 
@@ -34,6 +41,8 @@ def worker_seed(seed: int | None, worker: int) -> int | None:
     process draws its own)."""
     if seed is None or worker == 0:
         return seed
+    import numpy as np   # (not at the top: prestart imports this module first thing)
+
     return int(np.random.SeedSequence([seed, worker]).generate_state(1)[0])
 
 
@@ -45,9 +54,13 @@ def worker_threads(n_jobs: int | None, workers: int, cores: int | None = None) -
     return max(1, (cores or os.cpu_count() or 1) // workers)
 
 
-def work(loaded: Any, role: str, seed: int | None, index: int, workers: int) -> dict[str, Any]:
+def work(loaded: Any, role: str, seed: int | None, index: int, workers: int,
+         submitted: float | None = None) -> dict[str, Any]:
     """One worker: search the role's stored study until it is done (a task
-    of the executor; every argument pickles, so it runs on a cluster too)."""
+    of the executor; every argument pickles, so it runs on a cluster too).
+    ``submitted``: when the task was submitted (``time.time()``), for the
+    run log's line on how long the worker took to start."""
+    entered = time.time()
     import optuna
 
     from objectives.evaluate import Evaluator
@@ -60,6 +73,10 @@ def work(loaded: Any, role: str, seed: int | None, index: int, workers: int) -> 
         study = optuna.load_study(study_name=settings.study_name(role), storage=storage)
         study.sampler = study_sampler(study, loaded, worker_seed(seed, index))
         evaluator = Evaluator(n_jobs=worker_threads(settings.n_jobs, workers))
+        if submitted is not None:   # the process's start and imports, or only the queue's
+            log.info("process %d: searching %.1f s after the worker was submitted (%.1f s "
+                     "until the task began, %.1f s for storage, study and sampler)", os.getpid(),
+                     time.time() - submitted, entered - submitted, time.time() - entered)
         started = time.monotonic()
         with _StopOnInterrupt(quiet=True) as stopper:
             search_role(loaded, role, study, evaluator, stopper, quiet=True)
@@ -70,15 +87,65 @@ def work(loaded: Any, role: str, seed: int | None, index: int, workers: int) -> 
         handler.close()
 
 
+def _warm_up() -> None:
+    """A new worker process's first step (loky's initializer): import what a
+    worker needs before its first trial, while the run is still setting up."""
+    try:
+        import optuna   # noqa: F401
+        import sqlalchemy.dialects.sqlite   # noqa: F401
+
+        import objectives.evaluate   # noqa: F401
+        import tuner.search   # noqa: F401  (tuner.study, spaces, samplers, storage, export)
+        # What RDBStorage imports when it opens a storage (its schema-version check).
+        import alembic.command   # noqa: F401
+        import alembic.migration   # noqa: F401
+        import alembic.script   # noqa: F401
+    except Exception:   # noqa: BLE001 - the task itself reports what is missing
+        pass
+
+
+#: Worker processes started by :func:`prestart`, not yet ended by :func:`release`.
+_prestarted: dict[str, Any] = {}
+
+
+def prestart(workers: int) -> None:
+    """Start the ``workers - 1`` processes of a run of ``workers`` workers
+    on this machine now (this process is worker 1), so that their imports
+    overlap this process's set-up; :func:`run_workers` uses them."""
+    if workers < 2 or _prestarted:
+        return
+    from joblib.externals.loky import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=workers - 1, initializer=_warm_up)
+    pool.submit(os.getpid)   # loky spawns its processes at the first task
+    _prestarted.update(pool=pool, processes=workers - 1)
+
+
+def release(now: bool = False) -> None:
+    """End the processes :func:`prestart` started (``now``: kill them)."""
+    pool = _prestarted.pop("pool", None)
+    _prestarted.clear()
+    if pool is not None:
+        pool.shutdown(wait=not now, kill_workers=now)
+
+
 class _Executor:
-    """``submit`` on loky's process pool, or on a Dask cluster's client."""
+    """``submit`` on loky's process pool, or on a Dask cluster's client.
+
+    On this machine, the processes :func:`prestart` started if there are as
+    many: closed without ``now``, they stay for the next search of the run
+    (:func:`release` ends them)."""
 
     def __init__(self, workers: int, cluster: str | None):
         self.cluster = cluster
+        self._shared = False
         if cluster is None:
-            from joblib.externals.loky import ProcessPoolExecutor
+            if _prestarted.get("processes") == workers:
+                self._pool, self._shared = _prestarted["pool"], True
+            else:
+                from joblib.externals.loky import ProcessPoolExecutor
 
-            self._pool = ProcessPoolExecutor(max_workers=workers)
+                self._pool = ProcessPoolExecutor(max_workers=workers, initializer=_warm_up)
         else:
             from tuner.errors import InputError
 
@@ -100,7 +167,10 @@ class _Executor:
         return self._pool.submit(function, *args, pure=False)
 
     def close(self, now: bool = False) -> None:
-        if self.cluster is None:
+        if self._shared:
+            if now:   # a worker may still be searching: end them, the next search starts afresh
+                release(now=True)
+        elif self.cluster is None:
             self._pool.shutdown(wait=not now, kill_workers=now)
         else:
             self._pool.close()
@@ -112,8 +182,10 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     by :func:`tuner.search.open_role`, with its sampler) and show its
     progress until they end.
 
-    On this machine, this process is the first worker and starts the others:
-    it searches while they start up (about 3 s of imports each). On a
+    On this machine, this process is the first worker and starts the others
+    (or submits to those :func:`prestart` started): it searches while they
+    start up (about 2-3 s of imports each, started in parallel with this
+    process's own when ``python -m tuner run`` prestarted them). On a
     cluster, all run there and this process only watches. ``log_handler``:
     the run log, whose lines of this process's trials get its worker label.
     """
@@ -146,7 +218,7 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     futures: list = []
     try:
         if executor is not None:
-            futures = [executor.submit(work, loaded, role, seed, i, workers)
+            futures = [executor.submit(work, loaded, role, seed, i, workers, time.time())
                        for i in range(here, workers)]
         if here:
             if log_handler is not None:
