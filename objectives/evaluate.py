@@ -148,9 +148,8 @@ def _set_specs() -> list[RunSpec]:
 
 def spectral_radii(spec: RunSpec, controller: Controller) -> dict[str, float]:
     """The closed loop's spectral radius at each gear slope, for one run."""
-    return {slope: constraints.spectral_radius(spec.model.parameters, controller, slope,
-                                               spec.gain, spec.delay_samples)
-            for slope in constraints.GEAR_SLOPES}
+    return constraints.spectral_radii(spec.model.parameters, controller, spec.gain,
+                                      spec.delay_samples)
 
 
 def run_one(spec: RunSpec, controller: Controller, compiled: bool = True,
@@ -285,18 +284,17 @@ class Evaluator:
                  + [s for s in specs if s not in enters])
         staged = _StagedEvaluation(controller, objective, violation_cost, self.compiled, self.method)
         if violation_cost is not None:
-            for spec in order[len(enters):]:
-                staged.check_linear(spec)
+            staged.check_linear(order[len(enters):])
         pending = list(reversed(order))
         active: list[_PartialRun] = []
         while True:
             while pending and len(active) < self.n_jobs:
                 active.append(staged.start(pending.pop()))
+            if not active:
+                break   # every run done: the full evaluation
             bound = staged.bound()
             if bound > stop_above:
                 return staged.stopped(bound, stop_above, len(specs), profile)
-            if not active:
-                break
             if len(active) == 1:
                 active[0].advance()
             else:
@@ -388,19 +386,20 @@ class _StagedEvaluation:
         self.results: dict[int, RunResult] = {}          # by id(spec)
         self.traces: dict[tuple, list[np.ndarray]] = {}  # by _spec_key, finished runs
 
-    def check_linear(self, spec: RunSpec) -> None:
-        """The run's spectral radii, its violations known from now on."""
-        radii = self.radii[id(spec)] = spectral_radii(spec, self.controller)
-        self.linear[id(spec)] = []
-        for slope, radius in radii.items():
-            if not radius < bm.SPECTRAL_RADIUS_LIMIT:
-                self.linear[id(spec)].append(constraints.violation(
-                    constraints.spectral_radius_name(slope), spec.model.name, spec.controller,
-                    spec.case, radius, bm.SPECTRAL_RADIUS_LIMIT))
+    def check_linear(self, specs: list[RunSpec]) -> None:
+        """The runs' spectral radii (in one batch), their violations known from now on."""
+        cases = [(s.model.parameters, s.gain, s.delay_samples) for s in specs]
+        for spec, radii in zip(specs, constraints.spectral_radii_many(cases, self.controller)):
+            self.radii[id(spec)] = radii
+            self.linear[id(spec)] = [
+                constraints.violation(constraints.spectral_radius_name(slope), spec.model.name,
+                                      spec.controller, spec.case, radius,
+                                      bm.SPECTRAL_RADIUS_LIMIT)
+                for slope, radius in radii.items() if not radius < bm.SPECTRAL_RADIUS_LIMIT]
 
     def start(self, spec: RunSpec) -> _PartialRun:
         if id(spec) not in self.radii:
-            self.check_linear(spec)
+            self.check_linear([spec])
         run = _PartialRun(spec, self.controller, self.compiled, self.method, self.radii[id(spec)])
         self.running.append(run)
         return run

@@ -50,7 +50,7 @@ BAD = {
     "inverted_range": ({"space": "Kp = [100.0, 5.0]"}, "field 'space.Kp'"),
     "range_not_numbers": ({"space": 'Kp = ["a", "b"]'}, "field 'space.Kp'"),
     "unknown_space_key": ({"space": "Kq = [1.0, 2.0]"}, "field 'space.Kq'"),
-    "no_stop": ({"n_trials": None}, "set n_trials or timeout"),
+    "no_stop": ({"n_trials": None}, "set budget, n_trials or timeout"),
     "unknown_objective": ({"objectives": '["V9"]'}, "unknown objective 'V9'"),
     "objective_for_c1": ({"target": '"c1"', "objectives": '["V2"]'}, "unknown objective 'V2'"),
     "missing_enqueue": ({"enqueue": '["nowhere.json"]'}, "field 'enqueue[0]'"),

@@ -476,6 +476,7 @@ def plural(n: int, word: str, words: str | None = None) -> str:
 
 #: Why a run ended, as ``run`` stores it in the study's ``last_run`` attribute.
 STOPPED_BY = {"n_trials": "reached n_trials", "timeout": "reached its timeout",
+              "budget": "used its budget",
               "interrupt": "stopped by Ctrl-C", "finished": "its sampler finished"}
 
 

@@ -372,19 +372,30 @@ def study_sampler(study: optuna.Study, loaded: LoadedStudy, seed: int | None = N
 # --- Progress ----------------------------------------------------------------------
 
 class Progress:
-    """Terminal progress and the run log: trials, best feasible, rate, ETA."""
+    """Terminal progress and the run log: trials, best feasible, rate,
+    simulation per trial, ETA (by the budget's run-equivalents when there is
+    one, else by trials)."""
 
-    def __init__(self, label: str, total: int | None, names: list[str], quiet: bool = False):
+    def __init__(self, label: str, total: int | None, names: list[str], quiet: bool = False,
+                 budget: Budget | None = None):
         from tqdm import tqdm
 
         self.names = names
         self.started = time.monotonic()
         self.new = 0
-        self.bar = tqdm(total=total, initial=0, desc=label, unit="trial", dynamic_ncols=True,
-                        disable=quiet,
-                        bar_format="{desc}: {n_fmt}/{total_fmt} trials |{bar}| "
-                                   "{elapsed}<{remaining}{postfix}" if total else
-                                   "{desc}: {n_fmt} trials, {elapsed}{postfix}")
+        self.simulated = 0.0   # run-equivalents of this run's trials
+        self.budget = budget
+        if budget is not None:
+            self.bar = tqdm(total=math.ceil(budget.budget), initial=self._budget_used(),
+                            desc=label, disable=quiet, dynamic_ncols=True,
+                            bar_format="{desc}: {n_fmt}/{total_fmt} run-equivalents |{bar}| "
+                                       "{elapsed}<{remaining}{postfix}")
+        else:
+            self.bar = tqdm(total=total, initial=0, desc=label, unit="trial", dynamic_ncols=True,
+                            disable=quiet,
+                            bar_format="{desc}: {n_fmt}/{total_fmt} trials |{bar}| "
+                                       "{elapsed}<{remaining}{postfix}" if total else
+                                       "{desc}: {n_fmt} trials, {elapsed}{postfix}")
         self.best: list[float] | None = None
         self.stopped = 0
         self.diverged = 0
@@ -407,13 +418,24 @@ class Progress:
         else:
             log.info("trial %d: %s", trial.number, trial.state.name.lower())
         self.new += 1
+        self.simulated += trial.user_attrs.get(SIMULATED_RUNS, 0.0)
         minutes = (time.monotonic() - self.started) / 60
         best = "none yet" if self.best is None else ", ".join(f"{v:.2f}" for v in self.best)
         stopped = (f", {self.stopped} stopped early" if self.stopped else "") + \
             (f", {self.diverged} diverged" if self.diverged else "")
-        self.bar.set_postfix_str(f"best feasible {'/'.join(self.names)}: {best}, "
-                                 f"{self.new / max(minutes, 1e-9):.0f}/min{stopped}", refresh=False)
-        self.bar.update(1)
+        trials = f"{self.new:,} trials, " if self.budget is not None else ""
+        self.bar.set_postfix_str(f"best feasible {'/'.join(self.names)}: {best}, {trials}"
+                                 f"{self.new / max(minutes, 1e-9):.0f}/min, "
+                                 f"{self.simulated / self.new:.2f} runs/trial{stopped}",
+                                 refresh=False)
+        if self.budget is not None:
+            self.bar.update(self._budget_used() - self.bar.n)
+        else:
+            self.bar.update(1)
+
+    def _budget_used(self) -> int:
+        """The budget's whole run-equivalents charged so far (the bar's count)."""
+        return min(math.floor(self.budget.charged), math.ceil(self.budget.budget))
 
     def close(self) -> None:
         self.bar.close()
@@ -605,16 +627,24 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
             print(f"{study_name}: already has {done} (n_trials = "
                   f"{settings.n_trials}); raise n_trials in {loaded.path} to continue")
         return study
+    budget = None if settings.budget is None else Budget(study, settings.budget, shared=quiet)
+    if budget is not None and budget.reached:
+        if not quiet:
+            print(f"{study_name}: already used its budget ({budget.charged:,.1f} of "
+                  f"{settings.budget:,g} run-equivalents, {done}); raise budget in "
+                  f"{loaded.path} to continue")
+        return study
     if settings.n_trials is not None and isinstance(storage, TunerStorage):
         storage.trial_limits[study._study_id] = settings.n_trials   # exact with many workers
     if "last_run" in study.user_attrs and not quiet:   # an earlier run searched it
         print(f"{study_name}: continuing with {done}")
-    progress = Progress(study_name, remaining, names, quiet=quiet)
+    progress = Progress(study_name, remaining, names, quiet=quiet, budget=budget)
     stored_best = best_trial(study)
     if stored_best is not None:  # the enqueued start or an earlier run's best
         progress.best = list(stored_best.values)
     asked = _StopRequested() if quiet else None
-    callbacks = [progress, stopper.callback] + ([asked] if asked else []) + list(callbacks)
+    callbacks = (([budget] if budget else []) + [progress, stopper.callback]
+                 + ([asked] if asked else []) + list(callbacks))
     started = time.monotonic()
     why = "interrupt"   # unless the search returns
     try:
@@ -630,7 +660,8 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
             limit = True   # other workers finished the study's n_trials
         why = stopped_by(stopper.requested or (asked is not None and asked.requested),
                          limit or (remaining is not None and progress.new >= remaining),
-                         settings.timeout, time.monotonic() - started)
+                         settings.timeout, time.monotonic() - started,
+                         budget is not None and budget.reached)
     finally:
         progress.close()
         if not quiet:
@@ -674,9 +705,10 @@ STOP_KEY = "tuner:stop_requested"
 
 
 def stopped_by(interrupted: bool, reached_n_trials: bool, timeout: float | None,
-               elapsed: float) -> str:
+               elapsed: float, reached_budget: bool = False) -> str:
     """Why a search ended, a key of :data:`tuner.export.STOPPED_BY`."""
     return ("interrupt" if interrupted
+            else "budget" if reached_budget
             else "n_trials" if reached_n_trials
             else "timeout" if timeout is not None and elapsed >= timeout
             else "finished")

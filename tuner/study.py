@@ -67,6 +67,9 @@ class Study(BaseModel):
                                                   # (default: on for cmaes)
     seed: int | None = None
     n_trials: PositiveInt | None = None
+    # Simulation work per search, in run-equivalents (27 s of closed loop each;
+    # tuner.budget): the same file gives the same trials on any machine.
+    budget: PositiveFloat | None = Field(default=None, allow_inf_nan=False)
     timeout: PositiveFloat | None = Field(default=None, allow_inf_nan=False)  # seconds, per search
     n_jobs: PositiveInt | None = None             # threads per evaluation (default: all cores,
                                                   # shared out among the workers)
@@ -104,8 +107,8 @@ class Study(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> "Study":
-        if self.n_trials is None and self.timeout is None:
-            raise ValueError("set n_trials or timeout (or both) so the study ends")
+        if self.n_trials is None and self.timeout is None and self.budget is None:
+            raise ValueError("set budget, n_trials or timeout (any of them) so the study ends")
         if self.objectives is not None:
             if self.target == "both":
                 raise ValueError("'objectives' needs target c1 or c2 (target both runs two "

@@ -1,0 +1,180 @@
+"""Simulating only what decides a trial (issue 19): bounds from a run's prefix,
+chunked runs bit for bit, staged evaluations against full ones, and a study
+bounded by its budget of simulated run-equivalents."""
+
+import math
+
+import numpy as np
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from conftest import ROOT
+from objectives import benchmark as bm
+from objectives.controller import load
+from objectives.disturbances import disturbances
+from objectives.evaluate import (CHECKPOINTS, OBJECTIVE_SETS, Evaluation, Evaluator, Penalty,
+                                 Stopped, worst_models)
+from objectives.loop import Response, Simulation, simulate
+from objectives.measures import RunningMeasures, measures
+from objectives.models import model_sets
+from test_early_stopping import neighbours, penalized
+from test_run import tuner
+from tuner.budget import MIN_CHARGE, SIMULATED_RUNS, charge, spent
+
+REFERENCE = ROOT / "studies" / "reference_pid.json"
+
+
+@pytest.fixture(scope="module")
+def evaluator():
+    return Evaluator(n_jobs=1)
+
+
+def test_a_run_in_chunks_is_the_one_call_run_bit_for_bit():
+    controller = neighbours(1, seed=3, structure="pid+notch+lowpass")[0]
+    model = model_sets()["M2"][4]
+    whole = simulate(model.parameter_vector, controller, gain=bm.ROBUST_GAIN)
+    chunked = Simulation(model.parameter_vector, controller, gain=bm.ROBUST_GAIN)
+    for end in (1, 999, 2000, 2001, 30_000, 30_000, bm.N_SAMPLES):
+        chunked.advance(end)
+        assert chunked.done == end
+    assert np.array_equal(whole.tool_position, chunked.tool_position)
+    assert np.array_equal(whole.torque, chunked.torque)
+
+
+def test_running_bounds_never_exceed_the_measures_and_end_exact():
+    static = disturbances().static_torque
+    for controller in neighbours(6, seed=11, structure="pid+notch"):
+        for model in (model_sets()["nom"][0], model_sets()["M1"][2], model_sets()["M2"][7]):
+            band = bm.SETTLING_BAND_MM[model.set_name]
+            simulation = Simulation(model.parameter_vector, controller)
+            running = RunningMeasures(static, band)
+            previous = np.zeros(len(bm.MEASURE_NAMES))
+            for end in CHECKPOINTS:
+                simulation.advance(end)
+                running.update(simulation.tool_position, simulation.torque, end)
+                bounds = running.bounds()
+                assert np.all(bounds >= previous)   # a bound only grows
+                previous = bounds
+            response = Response(simulation.tool_position, simulation.torque)
+            if not running.bounded:
+                continue
+            exact = np.array([measures(response, static, band)[k] for k in bm.MEASURE_NAMES])
+            assert np.all(previous <= exact)
+            assert np.allclose(previous, exact, rtol=1e-8, atol=0)
+
+
+@pytest.mark.parametrize("role, objective", [("C2", "V_C2"), ("C2", "V"), ("C2", "V1"),
+                                             ("C2", "V2"), ("C2", "V_nom"), ("C1", "V_nom")])
+@pytest.mark.parametrize("cost", [None, Penalty(50.0, 10.0, 0.0)])
+def test_bound_inside_runs_never_exceeds_the_objective(evaluator, role, objective, cost):
+    """Stopped just below each design's own value (and far below), the bound
+    is a true lower bound; above it, the evaluation is the full one."""
+    stops = 0
+    for controller in neighbours(5, seed=23, structure="pid+notch"):
+        full = evaluator.evaluate_role(controller, role)
+        value = penalized(full, objective, cost)
+        if value is None:
+            continue
+        for stop_above in (0.999 * value, 0.7 * value):
+            staged = evaluator.evaluate_role_until(controller, role, objective, stop_above,
+                                                   violation_cost=cost)
+            if isinstance(staged, Evaluation):   # decided by the last run: no stop needed
+                assert staged.to_dict() == full.to_dict()
+                continue
+            stops += 1
+            assert stop_above < staged.lower_bound <= value
+            assert 0 <= staged.simulated_runs < len(full.runs)
+        complete = evaluator.evaluate_role_until(controller, role, objective, value * 1.001,
+                                                 violation_cost=cost)
+        assert isinstance(complete, Evaluation)
+        assert complete.to_dict() == full.to_dict()
+        assert complete.simulated_runs == len(full.runs)
+    assert stops
+
+
+@pytest.mark.parametrize("n_jobs", [1, 2])
+def test_completed_staged_evaluation_is_evaluate_bit_for_bit(n_jobs):
+    evaluator = Evaluator(n_jobs=n_jobs)
+    reference = load(REFERENCE)
+    incumbent = evaluator.evaluate_role(reference, "C2")
+    first = worst_models(incumbent, "V_C2")
+    for controller in [reference, *neighbours(4, seed=5, structure="pid+lowpass")]:
+        full = evaluator.evaluate_role(controller, "C2")
+        staged = evaluator.evaluate_role_until(controller, "C2", "V_C2", math.inf, first,
+                                               Penalty(50.0, 10.0, 0.0))
+        assert staged.to_dict() == full.to_dict()
+        assert [(r.spec, r.measures, r.violations, r.spectral_radii, r.max_abs_z)
+                for r in staged.runs] == [(r.spec, r.measures, r.violations, r.spectral_radii,
+                                           r.max_abs_z) for r in full.runs]
+
+
+def test_a_stopped_design_is_ranked_against_the_incumbent(evaluator):
+    reference = load(REFERENCE)
+    incumbent = evaluator.evaluate_role_until(reference, "C2", "V_C2", math.inf)
+    assert incumbent.profile is not None and incumbent.profile.value == incumbent.V_C2
+    first = worst_models(incumbent, "V_C2")
+    ranked = 0
+    for controller in neighbours(8, seed=2):
+        staged = evaluator.evaluate_role_until(controller, "C2", "V_C2", incumbent.V_C2, first,
+                                               profile=incumbent.profile)
+        if isinstance(staged, Stopped) and math.isfinite(staged.lower_bound):
+            ranked += 1
+            # Never below its bound; a ranking, the bound stays the bound.
+            assert staged.ranking >= staged.lower_bound > incumbent.V_C2
+    assert ranked
+    # The incumbent itself, stopped at once against itself, ranks as itself.
+    again = evaluator.evaluate_role_until(reference, "C2", "V_C2", 0.9 * incumbent.V_C2, first,
+                                          profile=incumbent.profile)
+    assert again.ranking == pytest.approx(max(incumbent.V_C2, again.lower_bound), rel=1e-9)
+
+
+def test_charge_has_a_minimum():
+    assert charge(0.0) == MIN_CHARGE and charge(2.5) == 2.5
+
+
+def budget_study(folder, budget):
+    path = folder / "spend.toml"
+    path.write_text(
+        f'name = "spend"\nstorage = "sqlite:///{folder}/spend.db"\ntarget = "c2"\n'
+        f'structure = "pid"\nsampler = "cmaes"\nseed = 2\nbudget = {budget}\nn_jobs = 1\n'
+        f'enqueue = ["{REFERENCE}"]\n'
+        "[space]\nKp = [5.0, 100.0]\nKi = [5.0, 1000.0]\nKd = [0.3, 10.0]\nTf = [0.001, 0.02]\n")
+    return path
+
+
+def charges(folder):
+    study = optuna.load_study(study_name="spend", storage=f"sqlite:///{folder}/spend.db")
+    trials = study.get_trials(deepcopy=False)
+    assert all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials)
+    return study, [charge(t.user_attrs[SIMULATED_RUNS]) for t in trials]
+
+
+def test_budget_stops_where_it_says_and_a_resumed_study_continues_its_count(tmp_path):
+    study_file = budget_study(tmp_path, 60)
+    first = tuner(tmp_path, "run", study_file)
+    assert first.returncode == 0, first.stderr
+    assert "used its budget" in first.stdout
+    study, spent_first = charges(tmp_path)
+    # It stopped at the first trial that took the total to the budget.
+    assert sum(spent_first) >= 60 > sum(spent_first[:-1])
+    assert spent(study)[2] == pytest.approx(sum(spent_first))
+    assert spent(study)[0] == len(spent_first)
+
+    again = tuner(tmp_path, "run", study_file)
+    assert again.returncode == 0 and "already used its budget" in again.stdout
+
+    budget_study(tmp_path, 120)
+    more = tuner(tmp_path, "run", study_file)
+    assert more.returncode == 0, more.stderr
+    _, spent_all = charges(tmp_path)
+    assert spent_all[:len(spent_first)] == spent_first      # nothing re-run
+    assert sum(spent_all) >= 120 > sum(spent_all[:-1])
+
+    # The same file from scratch gives the same trials (the work, not the hour).
+    (tmp_path / "fresh").mkdir()
+    budget_study(tmp_path / "fresh", 60)
+    fresh = tuner(tmp_path / "fresh", "run", tmp_path / "fresh" / "spend.toml")
+    assert fresh.returncode == 0, fresh.stderr
+    _, spent_fresh = charges(tmp_path / "fresh")
+    assert spent_fresh == spent_first
