@@ -29,6 +29,10 @@ import pandas as pd
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerError, MultiSensorController, from_dict, save
+# User attribute: simulated run-equivalents of a trial, simulated seconds / 27 s
+# (defined once, in tuner.budget, which the search charges by it; named here for
+# the tables and summaries).
+from tuner.budget import SIMULATED_RUNS, spent
 from tuner.errors import InputError
 from tuner.storage import sqlite_path, trial_counts, trials_in_states
 from tuner.study import study_names
@@ -490,6 +494,16 @@ def _last_run(study: optuna.Study) -> str | None:
             f"in {float(last.get('seconds', 0)):.0f} s")
 
 
+def _simulation(study: optuna.Study) -> str | None:
+    """The mean simulated run-equivalents per trial over the trials that
+    store them (:data:`SIMULATED_RUNS`), summed in the database; None if none does."""
+    trials, simulated, _ = spent(study)
+    if not trials:
+        return None
+    return (f"{simulated / trials:.2f} run-equivalents per trial (mean over "
+            f"{plural(trials, 'trial')}; {simulated:,.0f} in all)")
+
+
 def _start_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
     """The first enqueued trial that finished with a value (the search's start)."""
     for trial in _complete_trials(study):
@@ -545,6 +559,9 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
                   f"{definition.get('structure', '?')}, objective{'s' if len(objectives) > 1 else ''} "
                   f"{', '.join(objectives)}",
                   f"  {'trials':<11}{plural(sum(count.values()), 'trial')}: {', '.join(parts)}"]
+        simulation = _simulation(study)
+        if simulation:
+            lines.append(f"  {'simulation':<11}{simulation}")
         last = _last_run(study)
         if last:
             lines.append(f"  {'last run':<11}{last}")
