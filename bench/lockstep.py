@@ -379,12 +379,10 @@ def stacked(runs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def groups(runs: list, lanes: int) -> list[list]:
-    """``runs`` in groups of ``lanes``, the last one filled up from the start."""
-    out = []
-    for first in range(0, len(runs), lanes):
-        group = runs[first:first + lanes]
-        out.append(group + runs[:lanes - len(group)])
-    return out
+    """``runs`` in groups of ``lanes``, the last one filled up from the start (cycled)."""
+    count = -(-len(runs) // lanes) * lanes
+    padded = [runs[i % len(runs)] for i in range(count)]
+    return [padded[first:first + lanes] for first in range(0, count, lanes)]
 
 
 def alternate(cases: dict, pairs: int) -> dict[str, list[float]]:

@@ -43,3 +43,4 @@ def test_simd_lanes_equal_one_run_at_a_time(lockstep, lanes):
 def test_groups_fill_the_last_group_from_the_start(lockstep):
     assert lockstep.groups(list(range(5)), 2) == [[0, 1], [2, 3], [4, 0]]
     assert lockstep.groups(list(range(4)), 4) == [[0, 1, 2, 3]]
+    assert lockstep.groups(list(range(2)), 8) == [[0, 1, 0, 1, 0, 1, 0, 1]]
