@@ -49,3 +49,24 @@ def test_no_simulation_line_without_the_attribute(tmp_path):
     url = stored_study(tmp_path, [None, None])
     assert not any(line.startswith("  simulation ")
                    for line in summary(url, "tiny", "c2").splitlines())
+
+
+def test_the_pareto_size_is_that_of_the_pareto_table(tmp_path):
+    """show counts the Pareto set without the trials frame: the same number."""
+    import math
+    import random
+
+    from tuner.export import pareto_frame, pareto_size
+
+    study = optuna.create_study(study_name="tiny", storage=f"sqlite:///{tmp_path}/tiny.db")
+    draw = random.Random(5)
+    for i in range(60):
+        v = [draw.choice([1.0, 2.0, 3.0]) for _ in range(3)]   # ties and dominated points
+        attrs = {"role": "C2", "feasible": draw.random() < 0.8, "V_nom": v[0], "V1": v[1],
+                 "V2": None if i % 17 == 0 else v[2]}
+        study.add_trial(create_trial(value=v[1] + 0.6 * v[2] if attrs["V2"] else math.inf,
+                                     user_attrs=attrs))
+    assert 0 < pareto_size(study) == len(pareto_frame(study))
+    shown = summary(f"sqlite:///{tmp_path}/tiny.db", "tiny", "c2")
+    assert f"  pareto     {len(pareto_frame(study))} feasible designs not dominated in V_nom, V1, V2" \
+        in shown.splitlines(), shown

@@ -21,11 +21,10 @@ import json
 import math
 import textwrap
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import optuna
-import pandas as pd
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerError, MultiSensorController, from_dict, save
@@ -36,6 +35,9 @@ from tuner.budget import SIMULATED_RUNS, spent
 from tuner.errors import InputError
 from tuner.storage import sqlite_path, trial_counts, trials_in_states
 from tuner.study import study_names
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 ROLES = ("C1", "C2")
 MEASURE_SETS = ("nom", "M1", "M2")
@@ -182,6 +184,8 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
         ``M2_T_RMS``) and ``controller`` (the controller file's JSON text).
         Missing numbers are NaN.
     """
+    import pandas as pd   # (not at the top: show and the search need no frame)
+
     trials = _complete_trials(study)
     objectives = objective_names(study)
     params: list[str] = []
@@ -268,6 +272,26 @@ def non_dominated(points: np.ndarray) -> np.ndarray:
     return keep
 
 
+def pareto_size(study: optuna.Study, complete: list[optuna.trial.FrozenTrial] | None = None) -> int:
+    """How many trials :func:`pareto_frame` holds, without building the
+    trials frame (``complete``: the study's complete trials, if already read)."""
+    criteria, signs = pareto_criteria(study)
+    objectives = {f"value_{o}": i for i, o in enumerate(objective_names(study))}
+    points = []
+    for trial in _complete_trials(study) if complete is None else complete:
+        if not _is_feasible(trial):
+            continue
+        values = trial.values or []
+        point = [_float(values[objectives[c]]) if c in objectives and objectives[c] < len(values)
+                 else math.nan if c in objectives else _float(trial.user_attrs.get(c))
+                 for c in criteria]
+        if not any(math.isnan(v) for v in point):
+            points.append(point)
+    if not points:
+        return 0
+    return int(non_dominated(np.array(points) * np.array(signs)).sum())
+
+
 def pareto_frame(study: optuna.Study) -> pd.DataFrame:
     """The non-dominated FEASIBLE complete trials, columns as :func:`trials_frame`.
 
@@ -282,15 +306,17 @@ def pareto_frame(study: optuna.Study) -> pd.DataFrame:
     return pareto.sort_values([criteria[0], "number"], kind="stable").reset_index(drop=True)
 
 
-def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
+def best_trial(study: optuna.Study, complete: list[optuna.trial.FrozenTrial] | None = None
+               ) -> optuna.trial.FrozenTrial | None:
     """The best FEASIBLE complete trial by the first objective, ``None`` if there is none.
 
     Infeasible trials are ignored whatever their values; ties go to the lowest
-    trial number.
+    trial number. ``complete``: the study's complete trials, if already read.
     """
     sign = 1.0 if study.directions[0] == optuna.study.StudyDirection.MINIMIZE else -1.0
     best, best_value = None, math.inf
-    for trial in sorted(_complete_trials(study), key=lambda t: t.number):
+    complete = _complete_trials(study) if complete is None else complete
+    for trial in sorted(complete, key=lambda t: t.number):
         value = _float(trial.values[0]) if trial.values else math.nan
         if _is_feasible(trial) and math.isfinite(value) and sign * value < best_value:
             best, best_value = trial, sign * value
@@ -504,9 +530,10 @@ def _simulation(study: optuna.Study) -> str | None:
             f"{plural(trials, 'trial')}; {simulated:,.0f} in all)")
 
 
-def _start_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
+def _start_trial(study: optuna.Study, complete: list[optuna.trial.FrozenTrial] | None = None
+                 ) -> optuna.trial.FrozenTrial | None:
     """The first enqueued trial that finished with a value (the search's start)."""
-    for trial in _complete_trials(study):
+    for trial in _complete_trials(study) if complete is None else complete:
         if str(trial.user_attrs.get("source", "")).startswith("enqueued"):
             return trial
     return None
@@ -541,7 +568,8 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         # Counted in the database: a study of 60,000 trials took a minute to load.
         count, diverged = trial_counts(study)
         complete = count[optuna.trial.TrialState.COMPLETE]
-        n_feasible = sum(_is_feasible(t) for t in _complete_trials(study))
+        trials = _complete_trials(study)   # read once: every figure below is over them
+        n_feasible = sum(_is_feasible(t) for t in trials)
         parts = [f"{complete:,} evaluated in full ({n_feasible:,} feasible"
                  + (f", {100 * n_feasible / complete:.0f} %)" if complete else ")")]
         pruned = count[optuna.trial.TrialState.PRUNED]
@@ -565,12 +593,12 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         last = _last_run(study)
         if last:
             lines.append(f"  {'last run':<11}{last}")
-        start = _start_trial(study)
+        start = _start_trial(study, trials)
         if start is not None:
             feasible = "feasible" if _is_feasible(start) else "infeasible"
             lines.append(f"  {'start':<11}{objectives[0]} = {_number(start.values[0], 3)} "
                          f"(trial {start.number}, {start.user_attrs.get('source')}, {feasible})")
-        trial = best_trial(study)
+        trial = best_trial(study, trials)
         if trial is None:
             lines.append(f"  {'best':<11}no feasible trial yet")
             continue
@@ -599,7 +627,7 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
             pass
         criteria = pareto_criteria(study)[0]
         if len(criteria) > 1:   # with one criterion the best is all there is
-            lines.append(f"  {'pareto':<11}{plural(len(pareto_frame(study)), 'feasible design')} "
+            lines.append(f"  {'pareto':<11}{plural(pareto_size(study, trials), 'feasible design')} "
                          f"not dominated in {', '.join(c.removeprefix('value_') for c in criteria)}")
     if len(studies) == 2:
         if set(best) == set(ROLES):
