@@ -244,15 +244,20 @@ class Evaluator:
         V_nom, V1 and V2 are weighted sums of per-measure maxima over models,
         with non-negative weights and measures, and every measure has a lower
         bound from a prefix of its run (:class:`~objectives.measures.RunningMeasures`),
-        so the samples simulated so far bound each V from below. Runs go one
-        per thread, in order: the models named in ``first`` (e.g. the
+        so the samples simulated so far bound each V from below. The runs go
+        one after the other: the models named in ``first`` (e.g. the
         incumbent's worst ones), the other runs that enter ``objective``, then
         those that only carry constraints (robustness runs, and for V_C2 the
         Mnom run). Each advances in chunks that end at the measures' windows
-        (:data:`CHECKPOINTS`); after each round of chunks, one per thread, a
-        bound above ``stop_above`` (or a diverged regular run) stops the
-        evaluation. Otherwise the result is the full evaluation, identical
-        to :meth:`evaluate_role`'s.
+        (:data:`CHECKPOINTS`), and after each chunk a bound above
+        ``stop_above`` (or a diverged regular run) stops the evaluation.
+        Otherwise the result is the full evaluation, identical to
+        :meth:`evaluate_role`'s.
+
+        That schedule is the same with any number of threads, so a stop, its
+        bound and its :attr:`Stopped.simulated_runs` are too: further
+        threads only simulate the next runs of the order ahead of time
+        (wasted if the evaluation stops before it reaches them).
 
         Parameters
         ----------
@@ -282,27 +287,26 @@ class Evaluator:
         rank = {name: i for i, name in enumerate(first)}
         order = (sorted(enters, key=lambda s: rank.get(s.model.name, len(rank)))
                  + [s for s in specs if s not in enters])
-        staged = _StagedEvaluation(controller, objective, violation_cost, self.compiled, self.method)
+        staged = _StagedEvaluation(controller, objective, violation_cost, self.compiled,
+                                   self.method, order)
         if violation_cost is not None:
             staged.check_linear(order[len(enters):])
-        pending = list(reversed(order))
-        active: list[_PartialRun] = []
-        while True:
-            while pending and len(active) < self.n_jobs:
-                active.append(staged.start(pending.pop()))
-            if not active:
-                break   # every run done: the full evaluation
-            bound = staged.bound()
-            if bound > stop_above:
-                return staged.stopped(bound, stop_above, len(specs), profile)
-            if len(active) == 1:
-                active[0].advance()
+        if staged.bound() > stop_above:   # the linear checks alone decide
+            return staged.stopped(stop_above, len(specs), profile)
+        while staged.current < len(order):
+            if staged.passed_in_current():
+                staged.step()
+                if staged.current == len(order):
+                    break   # every run done: the full evaluation
+                if staged.bound() > stop_above:
+                    return staged.stopped(stop_above, len(specs), profile)
+                continue
+            ahead = staged.runs_to_advance(self.n_jobs)
+            if len(ahead) == 1:
+                ahead[0].advance()
             else:
-                self.executor.map(_PartialRun.advance, active)
-            for run in [r for r in active if r.finished]:
-                active.remove(run)
-                staged.finish(run)
-        evaluation = summarize([staged.results[id(s)] for s in specs], staged.simulated)
+                self.executor.map(_PartialRun.advance, ahead)
+        evaluation = summarize([staged.result(s) for s in specs], staged.simulated)
         value = getattr(evaluation, objective)
         if value is not None:
             evaluation.profile = staged.profile(value)
@@ -319,8 +323,8 @@ CHECKPOINTS: tuple[int, ...] = tuple(sorted(
 
 
 class _PartialRun:
-    """One run of a staged evaluation: its simulation so far and the running
-    bounds of its measures."""
+    """One run of a staged evaluation: its simulation so far, the running
+    bounds of its measures and their history at each checkpoint passed."""
 
     def __init__(self, spec: RunSpec, controller: Controller, compiled: bool, method: str,
                  radii: dict[str, float]):
@@ -331,122 +335,150 @@ class _PartialRun:
                                      spec.delay_samples, compiled, method)
         band = bm.SETTLING_BAND_MM[spec.model.set_name]
         self.running = RunningMeasures(disturbances().static_torque, band)
-        self._next = 0   # index into CHECKPOINTS
-        #: The measures' bounds after each checkpoint so far (for a :class:`Profile`).
+        #: The measures' bounds after each checkpoint passed (scored runs), then
+        #: whether the run was bounded there.
         self.trace: list[np.ndarray] = []
+        self.bounded: list[bool] = []
+        self.result: RunResult | None = None   # once it has passed the last checkpoint
 
     @property
-    def finished(self) -> bool:
-        return self.simulation.done >= self.simulation.n_samples
+    def passed(self) -> int:
+        """Checkpoints passed."""
+        return len(self.bounded)
 
     def advance(self) -> None:
-        """Simulate up to the next checkpoint (in a worker thread)."""
-        end = CHECKPOINTS[self._next]
-        self._next += 1
+        """Simulate up to the next checkpoint (in a worker thread); at the last,
+        the run's measures and constraints."""
+        end = CHECKPOINTS[self.passed]
         self.simulation.advance(end)
         if self.running.bounded:
             self.running.update(self.simulation.tool_position, self.simulation.torque, end)
         if self.spec.scored:
             self.trace.append(self.running.bounds())
+        self.bounded.append(self.running.bounded)
+        if self.passed == len(CHECKPOINTS):
+            self.result = run_result(self.spec, self.controller, self.simulation.response(),
+                                     self.radii)
+            if self.result.measures is not None and self.spec.scored:
+                self.trace[-1] = _measure_vector(self.result.measures)
 
-    def known_violations(self) -> list[constraints.Violation]:
-        """Violations whose values are already final (a regular run's T_NOISE and
-        ended settling windows; if it diverges later, its bound is infinite)."""
-        if not self.spec.regular or not self.running.bounded:
+    def known_violations(self, passed: int) -> list[constraints.Violation]:
+        """The violations final after ``passed`` checkpoints, not the linear ones:
+        a finished run's all; before, a regular run's T_NOISE and settling
+        times of ended windows (if it diverges later, its bound is infinite)."""
+        if passed == len(CHECKPOINTS):
+            return [v for v in self.result.violations if not v.constraint.startswith(
+                _SPECTRAL_RADIUS)]
+        if not passed or not self.spec.regular or not self.bounded[passed - 1]:
             return []
+        at = CHECKPOINTS[passed - 1]
         where = (self.spec.model.name, self.spec.controller, self.spec.case)
         found = []
         noise = self.running.exact_noise()
-        if noise is not None and not noise < bm.T_NOISE_LIMIT:
+        if at >= bm.NOISE_WINDOW[1] and noise is not None and not noise < bm.T_NOISE_LIMIT:
             found.append(constraints.violation(f"T_NOISE < {bm.T_NOISE_LIMIT:g} Nm", *where,
                                                noise, bm.T_NOISE_LIMIT))
         if self.spec.settling_checked:
             limit = bm.SETTLING_LIMIT_S[self.spec.model.set_name]
             for i in range(bm.SETTLING_WINDOWS):
                 value = self.running.exact_settling(i)
-                if value is not None and not value < limit:
+                ended = at >= bm.WINDOW_STARTS[i] + bm.WINDOW_SAMPLES
+                if ended and value is not None and not value < limit:
                     found.append(constraints.violation(f"Ts{i + 1} < {limit:g} s", *where,
                                                        value, limit))
         return found
 
 
+_SPECTRAL_RADIUS = constraints.spectral_radius_name("low").split(" (")[0]
+
+
 class _StagedEvaluation:
-    """The bookkeeping of :meth:`Evaluator.evaluate_role_until`: runs started,
-    finished, their bounds and the violations known."""
+    """The bookkeeping of :meth:`Evaluator.evaluate_role_until`: the runs in
+    their order, how far the schedule has got (:attr:`current` run,
+    :attr:`passed` checkpoints in it), the bounds and violations known there.
+    Runs after the current one may be simulated ahead; they count only once
+    the schedule reaches them."""
 
     def __init__(self, controller: Controller, objective: str, violation_cost: Penalty | None,
-                 compiled: bool, method: str):
+                 compiled: bool, method: str, order: list[RunSpec]):
         self.controller = controller
         self.objective = objective
         self.violation_cost = violation_cost
         self.compiled, self.method = compiled, method
+        self.order = order
+        self.current = 0    # index into order
+        self.passed = 0     # checkpoints of the current run the schedule has checked
         self.radii: dict[int, dict[str, float]] = {}     # by id(spec)
-        self.linear: dict[int, list[constraints.Violation]] = {}   # by id(spec)
-        self.running: list[_PartialRun] = []
-        self.results: dict[int, RunResult] = {}          # by id(spec)
-        self.traces: dict[tuple, list[np.ndarray]] = {}  # by _spec_key, finished runs
+        self.linear: dict[int, list[constraints.Violation]] = {}   # by id(spec), counted
+        self.runs: dict[int, _PartialRun] = {}           # by id(spec), started
 
     def check_linear(self, specs: list[RunSpec]) -> None:
         """The runs' spectral radii (in one batch), their violations known from now on."""
         cases = [(s.model.parameters, s.gain, s.delay_samples) for s in specs]
         for spec, radii in zip(specs, constraints.spectral_radii_many(cases, self.controller)):
             self.radii[id(spec)] = radii
-            self.linear[id(spec)] = [
-                constraints.violation(constraints.spectral_radius_name(slope), spec.model.name,
-                                      spec.controller, spec.case, radius,
-                                      bm.SPECTRAL_RADIUS_LIMIT)
-                for slope, radius in radii.items() if not radius < bm.SPECTRAL_RADIUS_LIMIT]
+            self.linear[id(spec)] = _radius_violations(spec, radii)
 
-    def start(self, spec: RunSpec) -> _PartialRun:
+    def _start(self, spec: RunSpec) -> _PartialRun:
         if id(spec) not in self.radii:
-            self.check_linear([spec])
-        run = _PartialRun(spec, self.controller, self.compiled, self.method, self.radii[id(spec)])
-        self.running.append(run)
+            self.radii[id(spec)] = spectral_radii(spec, self.controller)
+        run = self.runs[id(spec)] = _PartialRun(spec, self.controller, self.compiled,
+                                                 self.method, self.radii[id(spec)])
         return run
 
-    def finish(self, run: _PartialRun) -> None:
-        self.running.remove(run)
-        result = self.results[id(run.spec)] = run_result(run.spec, self.controller,
-                                                         run.simulation.response(), run.radii)
-        if result.measures is not None and run.trace:
-            run.trace[-1] = _measure_vector(result.measures)
-        self.traces[_spec_key(run.spec)] = run.trace
+    def runs_to_advance(self, n_jobs: int) -> list[_PartialRun]:
+        """The current run and up to ``n_jobs - 1`` of the next ones, unfinished."""
+        ahead = []
+        for spec in self.order[self.current:]:
+            run = self.runs.get(id(spec)) or self._start(spec)
+            if run.result is None:
+                ahead.append(run)
+            if len(ahead) == n_jobs:
+                break
+        return ahead
 
-    def profile(self, value: float) -> Profile:
-        """The :class:`Profile` of this (complete) evaluation, whose objective is ``value``."""
-        return Profile(self.objective, value, dict(self.traces))
+    def passed_in_current(self) -> bool:
+        """Whether the current run has been simulated past the schedule's checkpoint."""
+        run = self.runs.get(id(self.order[self.current]))
+        return run is not None and run.passed > self.passed
 
-    def progress(self) -> dict[tuple, int]:
-        """Per scored run started: how many checkpoints it has passed."""
-        done = {_spec_key(r.spec): len(CHECKPOINTS) for r in self.results.values() if r.spec.scored}
-        done.update({_spec_key(r.spec): r._next for r in self.running if r.spec.scored})
+    def step(self) -> None:
+        """The schedule's next checkpoint (the current run simulated past it)."""
+        spec = self.order[self.current]
+        if self.passed == 0 and id(spec) not in self.linear:
+            self.linear[id(spec)] = _radius_violations(spec, self.radii[id(spec)])
+        self.passed += 1
+        if self.passed == len(CHECKPOINTS):
+            self.current, self.passed = self.current + 1, 0
+
+    def _counted(self) -> list[tuple[_PartialRun, int]]:
+        """The runs the schedule has reached, each with the checkpoints passed."""
+        done = [(self.runs[id(s)], len(CHECKPOINTS)) for s in self.order[:self.current]]
+        if self.passed:
+            done.append((self.runs[id(self.order[self.current])], self.passed))
         return done
+
+    def result(self, spec: RunSpec) -> RunResult:
+        return self.runs[id(spec)].result
 
     @property
     def simulated(self) -> float:
-        """Run-equivalents simulated so far (simulated samples / a run's)."""
-        samples = sum(r.simulation.done for r in self.running) + bm.N_SAMPLES * len(self.results)
-        return samples / bm.N_SAMPLES
+        """Run-equivalents the schedule has simulated (simulated samples / a run's)."""
+        return sum(CHECKPOINTS[passed - 1] for _, passed in self._counted()) / bm.N_SAMPLES
 
     def diverged(self) -> list[str]:
-        return ([r.spec.model.name for r in self.results.values()
-                 if r.measures is None and r.spec.regular]
-                + [r.spec.model.name for r in self.running
-                   if not r.running.bounded and r.spec.regular])
+        return [run.spec.model.name for run, passed in self._counted()
+                if run.spec.regular and not run.bounded[passed - 1]]
+
+    def _bound_vectors(self) -> dict[tuple, np.ndarray]:
+        return {_spec_key(run.spec): run.trace[passed - 1] for run, passed in self._counted()
+                if run.spec.scored}
 
     def bound(self) -> float:
         """A lower bound of the objective (penalized with ``violation_cost``)."""
         if self.diverged():
             return math.inf
-        per_set: dict[str, np.ndarray] = {}
-        for name in OBJECTIVE_SETS[self.objective]:
-            rows = ([_measure_vector(r.measures) for r in self.results.values()
-                     if r.spec.scored and r.spec.model.set_name == name]
-                    + [r.running.bounds() for r in self.running
-                       if r.spec.scored and r.spec.model.set_name == name])
-            per_set[name] = np.max(rows, axis=0) if rows else np.zeros(len(bm.MEASURE_NAMES))
-        bound = _combine({k: float(np.dot(_WEIGHTS, v)) for k, v in per_set.items()},
-                         self.objective) * (1.0 - BOUND_MARGIN)
+        bound = _objective_of(self._bound_vectors(), self.objective) * (1.0 - BOUND_MARGIN)
         if self.violation_cost is not None:
             known = self.known_violations()
             if known:
@@ -454,29 +486,33 @@ class _StagedEvaluation:
         return bound
 
     def known_violations(self) -> list[constraints.Violation]:
-        # A finished run's violations include its linear ones.
-        linear = [v for key, found in self.linear.items() if key not in self.results
-                  for v in found]
-        finished = [v for r in self.results.values() for v in r.violations]
-        return linear + finished + [v for r in self.running for v in r.known_violations()]
+        return ([v for found in self.linear.values() for v in found]
+                + [v for run, passed in self._counted() for v in run.known_violations(passed)])
 
-    def stopped(self, bound: float, stop_above: float, total: int,
-                profile: Profile | None) -> Stopped:
+    def stopped(self, stop_above: float, total: int, profile: Profile | None) -> Stopped:
+        bound = self.bound()
         known = self.known_violations() if self.violation_cost is not None else []
         ranking = None
         if profile is not None and math.isfinite(bound):
-            ranking = profile.estimate(self._bound_vectors(), self.progress())
+            progress = {_spec_key(run.spec): passed for run, passed in self._counted()
+                        if run.spec.scored}
+            ranking = profile.estimate(self._bound_vectors(), progress)
             if ranking is not None and known:
                 ranking += self.violation_cost(known)
             ranking = None if ranking is None else max(ranking, bound)
-        return Stopped(bound, stop_above, len(self.results), total, self.diverged(), len(known),
+        return Stopped(bound, stop_above, self.current, total, self.diverged(), len(known),
                        self.simulated, ranking)
 
-    def _bound_vectors(self) -> dict[tuple, np.ndarray]:
-        rows = {_spec_key(r.spec): _measure_vector(r.measures) for r in self.results.values()
-                if r.spec.scored and r.measures is not None}
-        rows.update({_spec_key(r.spec): r.running.bounds() for r in self.running if r.spec.scored})
-        return rows
+    def profile(self, value: float) -> Profile:
+        """The :class:`Profile` of this (complete) evaluation, whose objective is ``value``."""
+        return Profile(self.objective, value, {_spec_key(run.spec): run.trace
+                                               for run in self.runs.values() if run.spec.scored})
+
+
+def _radius_violations(spec: RunSpec, radii: dict[str, float]) -> list[constraints.Violation]:
+    return [constraints.violation(constraints.spectral_radius_name(slope), spec.model.name,
+                                  spec.controller, spec.case, radius, bm.SPECTRAL_RADIUS_LIMIT)
+            for slope, radius in radii.items() if not radius < bm.SPECTRAL_RADIUS_LIMIT]
 
 
 _WEIGHTS = np.array(bm.WEIGHTS)

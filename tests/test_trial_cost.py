@@ -178,3 +178,25 @@ def test_budget_stops_where_it_says_and_a_resumed_study_continues_its_count(tmp_
     assert fresh.returncode == 0, fresh.stderr
     _, spent_fresh = charges(tmp_path / "fresh")
     assert spent_fresh == spent_first
+
+
+def test_the_schedule_is_the_same_with_any_number_of_threads():
+    """More threads only simulate ahead: every stop, bound and count is the
+    one-thread schedule's, so a search's trajectory does not depend on n_jobs."""
+    one, two = Evaluator(n_jobs=1), Evaluator(n_jobs=2)
+    reference = load(REFERENCE)
+    incumbent = one.evaluate_role_until(reference, "C2", "V_C2", math.inf)
+    first = worst_models(incumbent, "V_C2")
+    cost = Penalty(50.0, 10.0, 0.0)
+    outcomes = set()
+    for i, controller in enumerate(neighbours(10, seed=9, structure="pid+notch")):
+        stop_above = incumbent.V_C2 + (0.5 if i % 2 else 80.0)   # some complete
+        a, b = (e.evaluate_role_until(controller, "C2", "V_C2", stop_above, first, cost,
+                                      incumbent.profile) for e in (one, two))
+        assert type(a) is type(b)
+        outcomes.add(type(a))
+        if isinstance(a, Stopped):
+            assert a == b
+        else:
+            assert a.to_dict() == b.to_dict() and a.simulated_runs == b.simulated_runs
+    assert outcomes == {Stopped, Evaluation}
