@@ -24,9 +24,11 @@ flags set for the build only):
   alone by the single-lane RK4 ``step`` (rare), as the one-run driver does.
 
 Checks every lockstep result against today's ``Rollout.run`` bit for bit
-(prints the largest difference), then measures runs per second of each
-variant against today's rollout in the same process: blocks alternated in
-pairs (order swapped every pair), medians, ratios.
+(prints the largest difference) on the 23 runs of an evaluation and two
+unstable (saturated) loops, then measures runs per second of each variant
+against today's rollout in the same process: the two called back to back in
+pairs (order swapped every pair), the median time of each and the median of
+the pairs' ratios; last, the 20 runs of M1 and M2 on both cores' threads.
 
     python bench/lockstep.py [--pairs 7] [--lanes 4 8 10] [--repeats 2]
 """
@@ -385,15 +387,27 @@ def groups(runs: list, lanes: int) -> list[list]:
     return [padded[first:first + lanes] for first in range(0, count, lanes)]
 
 
-def alternate(cases: dict, pairs: int) -> dict[str, list[float]]:
-    names = list(cases)
-    times = {name: [] for name in names}
+def paired(today, case, pairs: int) -> tuple[list[float], list[float]]:
+    """Seconds of ``today()`` and ``case()`` run back to back ``pairs`` times (order swapped
+    every pair), so that each ratio compares two calls under the same load."""
+    times: tuple[list[float], list[float]] = ([], [])
     for i in range(pairs):
-        for name in (names if i % 2 == 0 else names[::-1]):
+        for which in ((0, 1) if i % 2 == 0 else (1, 0)):
             start = time.perf_counter()
-            cases[name]()
-            times[name].append(time.perf_counter() - start)
+            (today, case)[which]()
+            times[which].append(time.perf_counter() - start)
     return times
+
+
+_REFERENCE: dict[bytes, tuple] = {}
+
+
+def reference(today, p: np.ndarray, inputs: np.ndarray):
+    """``today.run(p, inputs, count_fallbacks=True)``, computed once per run."""
+    key = p.tobytes() + inputs.tobytes()[:64] + str(inputs.shape).encode()
+    if key not in _REFERENCE:
+        _REFERENCE[key] = today.run(p, inputs, count_fallbacks=True)
+    return _REFERENCE[key]
 
 
 def check(engine: Lockstep, today, runs: list[np.ndarray], inputs: np.ndarray):
@@ -403,7 +417,7 @@ def check(engine: Lockstep, today, runs: list[np.ndarray], inputs: np.ndarray):
         params, tables = stacked(group)
         z, u, fallbacks = engine.run(params, tables, inputs)
         for lane, p in enumerate(params):
-            z0, u0, f0 = today.run(p, inputs, count_fallbacks=True)
+            z0, u0, f0 = reference(today, p, inputs)
             same &= (np.array_equal(z[lane], z0, equal_nan=True)
                      and np.array_equal(u[lane], u0, equal_nan=True) and fallbacks[lane] == f0)
             with np.errstate(invalid="ignore"):
@@ -460,23 +474,24 @@ def main() -> None:
                       f"{'yes' if same_wild else 'NO'} (max |difference| {largest:.3g}, "
                       f"{largest_wild:.3g})")
         # Speed: the 20 runs of M1 and M2, in groups of `lanes`.
-        print(f"  {'speed, runs of M1 and M2':<40}{'ms per run':>11}{'runs/s':>9}{'x today':>9}")
+        print(f"  {'speed, runs of M1 and M2':<40}{'ms per run':>11}{'runs/s':>9}{'x today':>9}"
+              "   (median of the pairs' ratios)")
         for lanes in args.lanes:
             params, tables = stacked(groups(set_runs(controller), lanes)[0])
-            cases = {"today": lambda p=params: [today.run(x, inputs) for x in p]}
+            base = lambda p=params: [today.run(x, inputs) for x in p]   # noqa: E731
             for (l, variant), engine in engines.items():
-                if l == lanes or engine.kind == "one":
-                    cases[f"{LABELS[engine.kind]} {variant.partition(' ')[2]}"] = (
-                        lambda e=engine, p=params, t=tables: e.run(p, t, inputs))
-            repeated = {name: (lambda c=c: [c() for _ in range(args.repeats)])
-                        for name, c in cases.items()}
-            times = alternate(repeated, args.pairs)
-            per_run = {name: statistics.median(t) / (args.repeats * lanes)
-                       for name, t in times.items()}
-            for name, seconds in per_run.items():
-                pair = [b / a for a, b in zip(times[name], times["today"])]
+                if l != lanes and engine.kind != "one":
+                    continue
+                case = lambda e=engine, p=params, t=tables: e.run(p, t, inputs)   # noqa: E731
+                t0, t1 = paired(lambda: [base() for _ in range(args.repeats)],
+                                lambda: [case() for _ in range(args.repeats)], args.pairs)
+                ratios = [a / b for a, b in zip(t0, t1)]
+                seconds = statistics.median(t1) / (args.repeats * lanes)
+                name = f"{LABELS[engine.kind]} {variant.partition(' ')[2]}"
                 print(f"  {lanes:>2} lanes, {name:<30}{seconds * 1e3:>11.3f}{1 / seconds:>9.0f}"
-                      f"{per_run['today'] / seconds:>9.2f}   pairs {min(pair):.2f}-{max(pair):.2f}")
+                      f"{statistics.median(ratios):>9.2f}   (today "
+                      f"{statistics.median(t0) / (args.repeats * lanes) * 1e3:.3f} ms; pairs "
+                      f"{min(ratios):.2f}-{max(ratios):.2f})")
         if args.threads:
             both_cores(engines, today, controller, inputs, args)
 
@@ -492,16 +507,18 @@ def both_cores(engines, today, controller, inputs, args) -> None:
         work = [stacked(g) for g in groups(runs, lanes)]
         cases[f"SIMD lanes {lanes}, {variant.partition(' ')[2]}"] = (
             lambda e=engine, w=work: pool.map(lambda pt: e.run(*pt, inputs), w))
-    times = alternate({n: (lambda c=c: [c() for _ in range(args.repeats)])
-                       for n, c in cases.items()}, args.pairs)
     print(f"  {'20 runs of M1, M2 on ' + str(args.threads) + ' threads':<40}"
           f"{'ms per set':>11}{'runs/s':>9}{'x today':>9}")
-    base = statistics.median(times["today"])
-    for name, t in times.items():
-        seconds = statistics.median(t) / args.repeats
-        pair = [b / a for a, b in zip(t, times["today"])]
+    today_call = cases.pop("today")
+    for name, case in cases.items():
+        t0, t1 = paired(lambda: [today_call() for _ in range(args.repeats)],
+                        lambda c=case: [c() for _ in range(args.repeats)], args.pairs)
+        ratios = [a / b for a, b in zip(t0, t1)]
+        seconds = statistics.median(t1) / args.repeats
         print(f"  {name:<40}{seconds * 1e3:>11.2f}{20 / seconds:>9.0f}"
-              f"{base / statistics.median(t):>9.2f}   pairs {min(pair):.2f}-{max(pair):.2f}")
+              f"{statistics.median(ratios):>9.2f}   (today "
+              f"{statistics.median(t0) / args.repeats * 1e3:.2f} ms; pairs "
+              f"{min(ratios):.2f}-{max(ratios):.2f})")
     pool._executor.shutdown()
 
 
