@@ -256,6 +256,23 @@ def state_space_controller(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: float
     return Controller(spec, np.ascontiguousarray(A), B, C, D)
 
 
+def multi_sensor_controller(kind: str, parts: dict[str, Controller],
+                            description: str | None = None) -> MultiSensorController:
+    """The ``kind`` (e.g. ``two_sensor``) controller of ``parts``, as
+    ``from_dict`` of its file form would give it, without reading the parts'
+    forms back (a part's controller is what its spec reads as). A set of parts
+    ``from_dict`` would refuse (names, total order) goes through it, which
+    raises its usual error."""
+    spec = {"type": kind, **{name: part.spec for name, part in parts.items()}}
+    if description is not None:
+        spec["description"] = description
+    if (tuple(parts) != MULTI_SENSOR_TYPES.get(kind)
+            or sum(part.order for part in parts.values()) > MAX_ORDER
+            or not all(type(part) is Controller for part in parts.values())):
+        return from_dict(spec)
+    return MultiSensorController(spec, dict(parts))
+
+
 def _bounded(array: np.ndarray) -> bool:
     """Every entry finite and at most :data:`MAX_MAGNITUDE` in magnitude."""
     if not array.size:

@@ -22,6 +22,7 @@ optuna.logging.set_verbosity(optuna.logging.WARNING)
 STRUCTURES = ("pid+notch+notch+lead+lowpass", "pid+notch", "pid+lowpass", "pid+lead",
               "pid+lead+notch+lowpass", "pid+notch+notch+notch+lowpass+lead+lead+lead",
               "pid+acc", "pid+notch+acc+lowpass+lead", "pid+notch+lead+acc+notch",
+              "pid+notch+notch+lead+lowpass+acc+lowpass",
               "leadlag", "order1", "order4", "order5", "order9", "order13", "pid")
 
 

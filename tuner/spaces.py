@@ -49,8 +49,9 @@ import optuna
 
 from objectives import benchmark as bm
 from objectives.controller import (MAX_MAGNITUDE, Controller, MultiSensorController, from_dict,
-                                   pid_state_space, state_space_controller)
-from objectives.design import DISCRETIZATIONS, Prototype, cascade, realize, realize_state_space, series
+                                   multi_sensor_controller, pid_state_space,
+                                   state_space_controller)
+from objectives.design import DISCRETIZATIONS, Prototype, cascade, realize, realize_state_space
 
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
            "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
@@ -707,6 +708,7 @@ class ToolAccelerationStructure(Structure):
         self.name = f"{motor.name}+{self.SUFFIX}" + "".join(f"+{k}" for k in kinds)
         self.acceleration_order = 1 + self.sections.order
         self.order = motor.order + self.acceleration_order
+        self._motor_spaces: dict[str, dict[str, Any]] = {}
 
     def _motor_space(self, space: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in space.items() if not k.startswith(self.PREFIX)}
@@ -750,19 +752,27 @@ class ToolAccelerationStructure(Structure):
         w0_hz = _parameter(params, "acc_hz", self.name)
         base = Prototype(gain / (2 * math.pi * w0_hz), integrator=False)
         base.add_real(w0_hz, zero=False)   # Ka / (s + w0)
-        parts = self.sections.parts(params, "tustin", self.name)
+        # series(realize(base, ..), *sections.parts(..)) of the realizations, entry for entry.
+        parts = [realize_state_space(base, "tustin"),
+                 *self.sections.realizations(params, "tustin", self.name)]
         names = "".join(f" times {name}" for name, _, _, _ in self.sections.each())
-        return series(realize(base, "tustin", "", form="ss"), *parts,
-                      description=f"Ka/(s + w0){names}, Tustin")
+        A, B, C, D = cascade(parts)
+        return state_space_controller(A, B, C, float(D), f"Ka/(s + w0){names}, Tustin")
 
     def controller(self, params, space=None, form=None):
-        space = self.validate_space(space)
-        motor = self.motor.controller(params, self._motor_space(space), form)
+        key = repr(space)
+        motor_space = self._motor_spaces.get(key)
+        if motor_space is None:   # validated once per distinct space (see PIDSectionsStructure)
+            motor_space = self._motor_space(self.validate_space(space))
+            if len(self._motor_spaces) >= 16:
+                self._motor_spaces.clear()
+            self._motor_spaces[key] = motor_space
+        motor = self.motor.controller(params, motor_space, form)
         acceleration = self.acceleration_part(params)
-        return from_dict({"type": "two_sensor", "motor": motor.spec,
-                          "tool_acceleration": acceleration.spec,
-                          "description": f"{self.name} structure: motor part {self.motor.name}, "
-                                         "tool-acceleration part " + acceleration.spec["description"]})
+        return multi_sensor_controller(
+            "two_sensor", {"motor": motor, "tool_acceleration": acceleration},
+            f"{self.name} structure: motor part {self.motor.name}, "
+            "tool-acceleration part " + acceleration.spec["description"])
 
     def params_of(self, controller, space=None):
         if isinstance(controller, MultiSensorController):

@@ -12,8 +12,10 @@ run left RUNNING.
 
 from __future__ import annotations
 
+import copy
 import datetime
 import json
+import math
 import os
 import random
 import sqlite3
@@ -24,6 +26,7 @@ from collections.abc import Callable, Sequence
 from contextlib import closing
 from pathlib import Path
 from typing import Any
+from json.encoder import encode_basestring_ascii as _encode_string
 from urllib.parse import unquote
 
 import optuna
@@ -147,11 +150,141 @@ class TunerStorage(RDBStorage):
     def __init__(self, *args: Any, **kwargs: Any):
         super().__init__(*args, **kwargs)
         self._checked: dict[tuple[int, str], optuna.distributions.BaseDistribution] = {}
+        #: The fast write's statements for this database (None: not prepared
+        #: yet; False: a dialect it does not know, Optuna's models are used).
+        self._statements: _Statements | bool | None = None
+        #: id(distribution) -> (distribution, its JSON, its attributes), for
+        #: distributions met before.
+        self._distribution_json: dict[int, tuple[Any, str, dict]] = {}
         #: study_id -> the most trials (running, complete or pruned) it may have.
         self.trial_limits: dict[int, int] = {}
         #: The number of the trial this process created last (``add_trial``
         #: returns none; with several workers it is not the local count).
         self.last_number: int | None = None
+
+    def _create_new_trial(self, study_id: int, template_trial: FrozenTrial | None = None
+                          ) -> FrozenTrial:
+        """A trial from ``template_trial`` (``Study.add_trial``) in one
+        transaction of plain SQL statements, one executemany per table.
+
+        What Optuna's own path does, without its ORM objects, its per-parameter
+        queries and its deepcopy of the template: the study's row locked, the
+        trial's row and rows, its number counted as Optuna counts it, the
+        trial limit checked; retried as Optuna retries a deadlock. The rows are
+        Optuna's, read back by any Optuna reader as if Optuna wrote them.
+        Without a template (``ask``), or on a database other than SQLite and
+        PostgreSQL, Optuna's path (with the limit check).
+        """
+        statements = self._fast_statements()
+        if template_trial is None or not statements:
+            return super()._create_new_trial(study_id, template_trial)
+        from optuna.storages._rdb.storage import _create_scoped_session
+
+        max_retries = 5   # as Optuna's _create_new_trial: deadlocks in distributed setups
+        for n_retries in range(1, max_retries + 1):
+            checked: dict[tuple[int, str], optuna.distributions.BaseDistribution] = {}
+            try:
+                with _create_scoped_session(self.scoped_session) as session:
+                    trial_id, number, start = self._write_trial(
+                        session.connection(), statements, study_id, template_trial, checked)
+                break
+            except optuna.exceptions.StorageInternalError:
+                if n_retries == max_retries:
+                    raise
+                time.sleep(random.random() * 2.0)
+        self._checked.update(checked)   # only distributions now stored (or checked)
+        self.last_number = number
+        return _frozen_copy(template_trial, trial_id, number, start)
+
+    def _fast_statements(self) -> _Statements | None:
+        if self._statements is None:
+            dialect = self.engine.dialect
+            known = dialect.name in ("sqlite", "postgresql") and dialect.paramstyle in (
+                "qmark", "format", "pyformat")
+            self._statements = _Statements(dialect) if known else False
+        return self._statements or None
+
+    def _write_trial(self, connection: sqlalchemy.engine.Connection, statements: _Statements,
+                     study_id: int, template: FrozenTrial,
+                     checked: dict[tuple[int, str], optuna.distributions.BaseDistribution]
+                     ) -> tuple[int, int, datetime.datetime | None]:
+        """Write one trial's rows in the caller's transaction; its trial_id,
+        number and start (as Optuna's trial model gives it back)."""
+        from optuna.storages._rdb import models
+
+        run = statements.run
+        # Optuna locks the study's row: trial numbers (and here the limit)
+        # are counted by one writer at a time.
+        if run(connection, "lock", {"b_study": study_id}).first() is None:
+            raise KeyError(models.NOT_FOUND_MSG)
+        # Parameters first: a distribution that changed raises before any write.
+        params = []
+        for name, value in template.params.items():
+            distribution = template.distributions[name]
+            self._check_distribution_fast(connection, statements, study_id, name, distribution,
+                                          checked)
+            params.append((name, distribution.to_internal_repr(value),
+                           self._json_of(distribution)))
+        start_utc = _utc(template.datetime_start)
+        trial_id = statements.insert_trial(connection, {
+            "number": None, "study_id": study_id, "state": template.state,
+            "datetime_start": start_utc, "datetime_complete": _utc(template.datetime_complete)})
+        rows: dict[str, list[tuple]] = {
+            "values": [(trial_id, objective, *models.TrialValueModel.value_to_stored_repr(value))
+                       for objective, value in enumerate(template.values or ())],
+            "params": [(trial_id, *param) for param in params],
+            "user_attrs": [(trial_id, key, _json(value)) for key, value in template.user_attrs.items()],
+            "system_attrs": [(trial_id, key, _json(value))
+                             for key, value in template.system_attrs.items()],
+            "intermediate_values": [
+                (trial_id, step,
+                 *models.TrialIntermediateValueModel.intermediate_value_to_stored_repr(value))
+                for step, value in template.intermediate_values.items()]}
+        for table, values in rows.items():
+            if values:
+                statements.insert_many(connection, table, values)
+        number = run(connection, "count_before", {"b_study": study_id, "b_trial": trial_id}).scalar()
+        run(connection, "set_number", {"b_number": number, "b_trial": trial_id})
+        limit = self.trial_limits.get(study_id)
+        if limit is not None and template.state != TrialState.WAITING:
+            counted = run(connection, "count_others", {
+                "b_study": study_id, "b_trial": trial_id,
+                **statements.states((TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED))
+            }).scalar()
+            if counted >= limit:
+                raise TrialLimitReached(f"the study has its n_trials = {limit} trials")
+        start = None if start_utc is None else (
+            start_utc.replace(tzinfo=datetime.timezone.utc).astimezone().replace(tzinfo=None))
+        return trial_id, number, start
+
+    def _check_distribution_fast(self, connection: sqlalchemy.engine.Connection,
+                                 statements: _Statements, study_id: int, name: str,
+                                 distribution: optuna.distributions.BaseDistribution,
+                                 checked: dict) -> None:
+        """:meth:`_check_distribution` with plain SQL; what it learns goes to
+        ``checked`` (kept once the trial is stored)."""
+        key = (study_id, name)
+        known = self._checked.get(key) or checked.get(key)
+        if known is None:
+            stored = statements.run(connection, "param_distribution",
+                                    {"b_study": study_id, "b_name": name}).first()
+            known = (distribution if stored is None else
+                     optuna.distributions.json_to_distribution(stored[0]))
+            checked[key] = known
+        if known is not distribution:
+            optuna.distributions.check_distribution_compatibility(known, distribution)
+
+    def _json_of(self, distribution: optuna.distributions.BaseDistribution) -> str:
+        """``distribution_to_json(distribution)``, kept per distribution object
+        (which holds its id while kept; its attributes are checked equal)."""
+        cached = self._distribution_json.get(id(distribution))
+        if cached is not None and cached[0] is distribution and cached[2] == distribution.__dict__:
+            return cached[1]
+        text = optuna.distributions.distribution_to_json(distribution)
+        if len(self._distribution_json) > 1024:
+            self._distribution_json.clear()
+        self._distribution_json[id(distribution)] = (distribution, text, dict(distribution.__dict__))
+        return text
 
     def _get_prepared_new_trial(self, study_id: int, template_trial: FrozenTrial | None,
                                 session: sqlalchemy.orm.Session):
@@ -314,6 +447,148 @@ class TunerStorage(RDBStorage):
                 session.execute(insert.on_conflict_do_update(
                     index_elements=[model.trial_id, model.key],
                     set_={"value_json": insert.excluded.value_json}))
+
+
+class _Statements:
+    """The fast trial write's SQL for one database dialect: Optuna's tables,
+    compiled once by SQLAlchemy (so each database gets its own syntax and
+    casts) and run as driver SQL, with the columns' own bind processing
+    (Optuna's enums as their names, as SQLAlchemy stores them)."""
+
+    #: The columns written per table, in row order (the ids come from the database).
+    COLUMNS = {"values": ("trial_id", "objective", "value", "value_type"),
+               "params": ("trial_id", "param_name", "param_value", "distribution_json"),
+               "user_attrs": ("trial_id", "key", "value_json"),
+               "system_attrs": ("trial_id", "key", "value_json"),
+               "intermediate_values": ("trial_id", "step", "intermediate_value",
+                                       "intermediate_value_type")}
+
+    def __init__(self, dialect: sqlalchemy.engine.Dialect):
+        from optuna.storages._rdb import models
+
+        self.dialect = dialect
+        self.positional = dialect.positional
+        tables = {"values": models.TrialValueModel, "params": models.TrialParamModel,
+                  "user_attrs": models.TrialUserAttributeModel,
+                  "system_attrs": models.TrialSystemAttributeModel,
+                  "intermediate_values": models.TrialIntermediateValueModel}
+        self.inserts: dict[str, tuple[str, tuple[str, ...], list]] = {}
+        for name, model in tables.items():
+            table, columns = model.__table__, self.COLUMNS[name]
+            compiled = table.insert().inline().compile(dialect=dialect, column_keys=list(columns))
+            order = tuple(compiled.positiontup) if self.positional else columns
+            assert set(order) == set(columns), (name, order)
+            self.inserts[name] = (str(compiled), columns, self._processors(table, columns))
+        trials, studies = models.TrialModel.__table__, models.StudyModel.__table__
+        self.trial_columns = ("number", "study_id", "state", "datetime_start", "datetime_complete")
+        insert = trials.insert().compile(dialect=dialect, column_keys=list(self.trial_columns))
+        self.trial_sql = str(insert)
+        self.trial_order = tuple(insert.positiontup) if self.positional else None
+        self.trial_processors = dict(zip(self.trial_columns,
+                                         self._processors(trials, self.trial_columns)))
+        self.returning = " RETURNING " in self.trial_sql
+        self.state_processor = self.trial_processors["state"]
+        b = sqlalchemy.bindparam
+        queries = {
+            "lock": sqlalchemy.select(studies.c.study_id)
+                    .where(studies.c.study_id == b("b_study")).with_for_update(),
+            "count_before": sqlalchemy.select(sqlalchemy.func.count(trials.c.trial_id))
+                            .where(trials.c.study_id == b("b_study"), trials.c.trial_id < b("b_trial")),
+            "set_number": trials.update().where(trials.c.trial_id == b("b_trial"))
+                          .values(number=b("b_number")),
+            "count_others": sqlalchemy.select(sqlalchemy.func.count(trials.c.trial_id)).where(
+                trials.c.study_id == b("b_study"),
+                trials.c.state.in_([b("b_s0"), b("b_s1"), b("b_s2")]),
+                trials.c.trial_id != b("b_trial")),
+            "param_distribution": sqlalchemy.select(models.TrialParamModel.__table__.c.distribution_json)
+                                  .select_from(models.TrialParamModel.__table__.join(trials))
+                                  .where(trials.c.study_id == b("b_study"),
+                                         models.TrialParamModel.__table__.c.param_name == b("b_name"))
+                                  .limit(1)}
+        #: name -> (SQL, positional order or None, the compiled defaults: a LIMIT's value)
+        self.queries: dict[str, tuple[str, tuple[str, ...] | None, dict[str, Any]]] = {}
+        for name, query in queries.items():
+            compiled = query.compile(dialect=dialect)
+            self.queries[name] = (str(compiled),
+                                  tuple(compiled.positiontup) if self.positional else None,
+                                  {k: v for k, v in compiled.params.items() if v is not None})
+
+    def _processors(self, table: sqlalchemy.Table, columns: Sequence[str]) -> list:
+        return [table.c[c].type.dialect_impl(self.dialect).bind_processor(self.dialect)
+                for c in columns]
+
+    def _driver_params(self, order: tuple[str, ...] | None, values: dict[str, Any]):
+        return tuple(values[k] for k in order) if order is not None else values
+
+    def run(self, connection: sqlalchemy.engine.Connection, name: str, values: dict[str, Any]):
+        sql, order, defaults = self.queries[name]
+        if defaults:
+            values = {**defaults, **values}
+        return connection.exec_driver_sql(sql, self._driver_params(order, values))
+
+    def states(self, states: Sequence[TrialState]) -> dict[str, Any]:
+        process = self.state_processor or (lambda state: state)
+        return {f"b_s{i}": process(state) for i, state in enumerate(states)}
+
+    def insert_trial(self, connection: sqlalchemy.engine.Connection, values: dict[str, Any]) -> int:
+        processed = {k: (v if p is None else p(v)) for (k, v), p in
+                     zip(values.items(), (self.trial_processors[k] for k in values))}
+        result = connection.exec_driver_sql(self.trial_sql,
+                                            self._driver_params(self.trial_order, processed))
+        if self.returning:
+            return int(result.scalar())
+        return int(result.lastrowid)
+
+    def insert_many(self, connection: sqlalchemy.engine.Connection, table: str,
+                    rows: list[tuple]) -> None:
+        sql, columns, processors = self.inserts[table]
+        if any(processors):
+            rows = [tuple(v if p is None else p(v) for v, p in zip(row, processors)) for row in rows]
+        if not self.positional:
+            rows = [dict(zip(columns, row)) for row in rows]
+        connection.exec_driver_sql(sql, rows)
+
+
+def _utc(moment: datetime.datetime | None) -> datetime.datetime | None:
+    """A datetime as Optuna's trial model stores it: naive UTC."""
+    return None if moment is None else moment.astimezone(datetime.timezone.utc).replace(tzinfo=None)
+
+
+_IMMUTABLE = (str, int, float, bool, type(None))
+
+
+def _json(value: Any) -> str:
+    """``json.dumps(value)``, with the common scalars written directly (the same text)."""
+    kind = type(value)
+    if kind is float:
+        return float.__repr__(value) if math.isfinite(value) else json.dumps(value)
+    if kind is str:
+        return _encode_string(value)
+    if kind is bool:
+        return "true" if value else "false"
+    if kind is int:
+        return int.__repr__(value)
+    return json.dumps(value)
+
+
+def _frozen_copy(template: FrozenTrial, trial_id: int, number: int,
+                 start: datetime.datetime | None) -> FrozenTrial:
+    """The template as Optuna's storage returns it for its cache (its deepcopy
+    with the stored number, start and id): fresh containers, mutable
+    attribute values copied deeply, immutable ones shared."""
+    frozen = copy.copy(template)
+    frozen._params = dict(template._params)
+    frozen._distributions = dict(template._distributions)
+    frozen._values = None if template._values is None else list(template._values)
+    frozen.intermediate_values = dict(template.intermediate_values)
+    frozen._user_attrs = {k: v if type(v) in _IMMUTABLE else copy.deepcopy(v)
+                          for k, v in template._user_attrs.items()}
+    frozen._system_attrs = {k: v if type(v) in _IMMUTABLE else copy.deepcopy(v)
+                            for k, v in template._system_attrs.items()}
+    frozen.number = number
+    frozen.datetime_start = start
+    frozen._trial_id = trial_id
+    return frozen
 
 
 def _lost_creation_race(error: Exception) -> bool:
