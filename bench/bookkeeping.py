@@ -83,6 +83,16 @@ def old_radii(cases, controller):
              for slope in constraints.GEAR_SLOPES} for p, g, d in cases]
 
 
+def closed_loop_stacks(cases, controller) -> list[np.ndarray]:
+    """The closed loops of ``cases`` at every slope, one stack per matrix size."""
+    by_size: dict[int, list[np.ndarray]] = {}
+    for p, g, d in cases:
+        for slope in constraints.GEAR_SLOPES:
+            M = constraints.closed_loop_matrix(p, controller, slope, g, d)
+            by_size.setdefault(len(M), []).append(M)
+    return [np.array(stack) for stack in by_size.values()]
+
+
 def stopped_trial(params, distributions):
     return optuna.trial.create_trial(
         params=params, distributions=distributions, state=optuna.trial.TrialState.PRUNED,
@@ -138,6 +148,10 @@ def main() -> None:
             record("now", "checks 9", timed(lambda: constraints.spectral_radii_many(first, controller)))
             record("before", "checks 69", timed(lambda: old_radii(cases, controller)))
             record("now", "checks 69", timed(lambda: constraints.spectral_radii_many(cases, controller)))
+            # The floor: LAPACK's eigenvalues of the same matrices, already built.
+            for key, chosen in (("eig 9", first), ("eig 69", cases)):
+                stacks = closed_loop_stacks(chosen, controller)
+                record("now", key, timed(lambda: [np.linalg.eigvals(m) for m in stacks]))
             for when, study in studies.items():
                 stopped, completed = (stopped_trial(params, distributions),
                                       completed_trial(params, distributions))
@@ -150,7 +164,9 @@ def main() -> None:
               for when, rows in ms.items()}
     rows = [("(a) controller from parameters", "controller"),
             ("(b) linear checks, 9 before simulation", "checks 9"),
+            ("    of which LAPACK (np.linalg.eigvals)", "eig 9"),
             ("(b) linear checks, all 69 (full trial)", "checks 69"),
+            ("    of which LAPACK (np.linalg.eigvals)", "eig 69"),
             ("(c) write, stopped trial", "write stopped"),
             ("(c) write, completed trial", "write completed")]
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
@@ -160,6 +176,9 @@ def main() -> None:
     for label, key in rows:
         before = median["before"].get(key, math.nan)
         now = median["now"][key]
+        if key.startswith("eig"):
+            print(f"{label:42}{'':9}{now:9.3f}")
+            continue
         print(f"{label:42}{before:9.3f}{now:9.3f}{before / now:7.1f}x")
     for label, keys in (("stopped trial: (a) + 9 checks + write", ("controller", "checks 9",
                                                                    "write stopped")),
