@@ -11,7 +11,9 @@ Both pools are kept for their lifetime and driven through the same
 Measured per call of ``map`` with ``n_jobs`` tasks (one round, one task per
 thread): a no-op (pure dispatch), and the compiled rollout (ctypes, releases
 the GIL) over as many samples as take about 0.2 ms and 2 ms on one thread;
-then a full evaluation of the reference PID (``Evaluator(n_jobs).evaluate``).
+then a full evaluation of the reference PID (``Evaluator(n_jobs).evaluate``, one
+map of its 23 runs) and the search's staged evaluation of it as C2
+(``evaluate_role_until``, not stopped: one map per round of chunks).
 Each case alternates the two pools in pairs (the order swapped every pair) and
 prints the medians, the overhead over the ideal (one task's serial time) and
 the ratio joblib / threads (above 1: joblib slower).
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import math
 import statistics
 import time
 from pathlib import Path
@@ -149,6 +152,23 @@ def main() -> None:
           f"{per_eval['threads'] * 1e3:>9.1f}ms{per_eval['joblib'] / per_eval['threads']:>8.2f}"
           f"   pair ratios {min(pair_ratios):.2f}-{max(pair_ratios):.2f}")
     print(f"evaluations/s: joblib {1 / per_eval['joblib']:.2f}, threads {1 / per_eval['threads']:.2f}")
+
+    # The search's staged evaluation: its runs advance in rounds of chunks, one map per round.
+    calls = []
+    counting = evaluators["threads"].executor
+    plain_map = counting.map
+    counting.map = lambda f, tasks: calls.append(len(tasks)) or plain_map(f, tasks)
+    staged = {name: (lambda e=e: e.evaluate_role_until(controller, "C2", "V_C2",
+                                                       stop_above=math.inf))
+              for name, e in evaluators.items()}
+    staged["threads"]()
+    counting.map = plain_map
+    pairs = max(3, args.pairs // 3)
+    blocks = alternate(staged, pairs)
+    per_trial = {name: statistics.median(t) for name, t in blocks.items()}
+    print(f"{'staged C2 evaluation, not stopped':<34}{per_trial['joblib'] * 1e3:>9.1f}ms"
+          f"{per_trial['threads'] * 1e3:>9.1f}ms{per_trial['joblib'] / per_trial['threads']:>8.2f}"
+          f"   {len(calls)} maps of {min(calls)}-{max(calls)} tasks, {pairs} pairs")
     for e in [*executors.values(), *(e.executor for e in evaluators.values())]:
         e._executor.shutdown()
 
