@@ -291,6 +291,7 @@ class Evaluator:
                                    self.method, order)
         if violation_cost is not None:
             staged.check_linear(order[len(enters):])
+        staged.enter()
         if staged.bound() > stop_above:   # the linear checks alone decide
             return staged.stopped(stop_above, len(specs), profile)
         while staged.current < len(order):
@@ -442,14 +443,22 @@ class _StagedEvaluation:
         run = self.runs.get(id(self.order[self.current]))
         return run is not None and run.passed > self.passed
 
+    def enter(self) -> None:
+        """The schedule reaches the current run: its linear checks count (before
+        any of it is simulated)."""
+        if self.current < len(self.order):
+            spec = self.order[self.current]
+            if id(spec) not in self.linear:
+                if id(spec) not in self.radii:
+                    self.radii[id(spec)] = spectral_radii(spec, self.controller)
+                self.linear[id(spec)] = _radius_violations(spec, self.radii[id(spec)])
+
     def step(self) -> None:
         """The schedule's next checkpoint (the current run simulated past it)."""
-        spec = self.order[self.current]
-        if self.passed == 0 and id(spec) not in self.linear:
-            self.linear[id(spec)] = _radius_violations(spec, self.radii[id(spec)])
         self.passed += 1
         if self.passed == len(CHECKPOINTS):
             self.current, self.passed = self.current + 1, 0
+            self.enter()
 
     def _counted(self) -> list[tuple[_PartialRun, int]]:
         """The runs the schedule has reached, each with the checkpoints passed."""

@@ -1,0 +1,165 @@
+"""The cost of a trial: the engine of commit f6aff78 against this one, side by side.
+
+Runs copies of ``studies/c2_best.toml`` (seed 1, the same file for both
+engines, bounded by wall time only) in alternating pairs: the old engine from
+a git worktree of ``f6aff78``, this one from the checkout. Prints, per engine,
+the medians over the pairs of
+
+* trials per second (finished trials over the span of their start times),
+* simulated run-equivalents per trial (this engine: the trials' own
+  ``simulated_runs``; f6aff78: from each stopped trial's "after N of 23 runs"),
+* ms per trial outside simulation (one thread: wall time per trial minus the
+  simulated run-equivalents times one run's rollout time, measured here),
+* the best feasible V_C2 after the equal wall time,
+
+and the ratios new / old. ``--jobs 2`` (both cores) is the issue's setting
+for trials/s; ms outside simulation is measured with one thread.
+
+    python bench/trial_cost.py [--seconds 60] [--pairs 3] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import optuna
+from optuna.trial import TrialState
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(ROOT))
+
+from search_progress import dump_toml  # noqa: E402
+
+BASELINE = "f6aff78"
+STUDY = "c2_best"
+
+
+@dataclass
+class Outcome:
+    trials: int
+    trials_per_s: float
+    runs_per_trial: float
+    outside_ms: float
+    best: float | None
+
+
+def run_time_s(repeats: int = 21) -> float:
+    """One full-length run of the reference PID on Mnom, compiled (median)."""
+    from objectives.controller import load
+    from objectives.loop import simulate
+    from objectives.models import model_sets
+
+    controller = load(ROOT / "studies" / "reference_pid.json")
+    model = model_sets()["nom"][0]
+    simulate(model.parameter_vector, controller)   # compile, load
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        simulate(model.parameter_vector, controller)
+        times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def simulated_runs(trial: optuna.trial.FrozenTrial) -> float:
+    if "simulated_runs" in trial.user_attrs:
+        return trial.user_attrs["simulated_runs"]
+    reason = trial.user_attrs.get("stopped")   # f6aff78: "stopped after 4 of 23 runs: .."
+    found = re.search(r"after (\d+) of (\d+) runs", reason or "")
+    return float(found.group(1)) if found else 23.0
+
+
+def run(engine: Path, label: str, folder: Path, seconds: float, jobs: int,
+        run_s: float) -> Outcome:
+    source = ROOT / "studies" / f"{STUDY}.toml"
+    raw = tomllib.loads(source.read_text())
+    raw.update(storage=f"sqlite:///{folder / label}.db", timeout=float(seconds), n_jobs=jobs,
+               results=str(folder / label), seed=1)
+    for key in ("n_trials", "budget"):
+        raw.pop(key, None)
+    raw["enqueue"] = [str((source.parent / e).resolve()) for e in raw.get("enqueue", [])]
+    path = folder / f"{label}.toml"
+    path.write_text(dump_toml(raw))
+    env = {**os.environ, "PYTHONPATH": str(engine)}
+    subprocess.run([sys.executable, "-m", "tuner", "run", str(path)], cwd=engine, env=env,
+                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    study = optuna.load_study(study_name=raw["name"], storage=raw["storage"])
+    trials = [t for t in study.get_trials(deepcopy=False,
+                                          states=(TrialState.COMPLETE, TrialState.PRUNED))
+              if t.datetime_start is not None]
+    span = (max(t.datetime_complete for t in trials)
+            - min(t.datetime_start for t in trials)).total_seconds()
+    runs = statistics.fmean(simulated_runs(t) for t in trials)
+    feasible = [t.values[0] for t in trials
+                if t.state == TrialState.COMPLETE and t.user_attrs.get("feasible")]
+    per_trial_s = span / len(trials)
+    return Outcome(len(trials), len(trials) / span, runs,
+                   1e3 * (per_trial_s - runs * run_s), min(feasible, default=None))
+
+
+def medians(rows: list[Outcome]) -> Outcome:
+    best = [r.best for r in rows if r.best is not None]
+    return Outcome(round(statistics.median(r.trials for r in rows)),
+                   statistics.median(r.trials_per_s for r in rows),
+                   statistics.median(r.runs_per_trial for r in rows),
+                   statistics.median(r.outside_ms for r in rows),
+                   statistics.median(best) if best else None)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="wall time of each run")
+    parser.add_argument("--pairs", type=int, default=3, help="alternating pairs per setting")
+    parser.add_argument("--jobs", type=int, default=2, help="threads per evaluation")
+    args = parser.parse_args()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    folder = Path(tempfile.mkdtemp(prefix="trial_cost_"))
+    baseline = folder / "f6aff78"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(baseline),
+                    BASELINE], check=True)
+    try:
+        run_s = run_time_s()
+        engines = {"f6aff78": baseline, "new": ROOT}
+        for name, engine in engines.items():   # each builds its rollout once, not in a timed run
+            run(engine, f"{name}-warm-up", folder, 5.0, 1, run_s)
+        print(f"{STUDY}, seed 1, {args.seconds:g} s per run, {args.pairs} alternating pairs "
+              f"per setting; one run = {run_s * 1e3:.2f} ms (54,000 samples, compiled)")
+        for jobs in sorted({1, args.jobs}):
+            rows: dict[str, list[Outcome]] = {name: [] for name in engines}
+            for pair in range(args.pairs):
+                names = list(engines) if pair % 2 == 0 else list(reversed(engines))
+                for name in names:
+                    rows[name].append(run(engines[name], f"{name}-j{jobs}-{pair}", folder,
+                                          args.seconds, jobs, run_s))
+            old, new = medians(rows["f6aff78"]), medians(rows["new"])
+            print(f"\nn_jobs {jobs} (medians of {args.pairs})")
+            print(f"{'':<34}{'f6aff78':>12}{'new':>12}{'new/old':>10}")
+            for label, a, b, digits in (
+                    ("trials", old.trials, new.trials, 0),
+                    ("trials per second", old.trials_per_s, new.trials_per_s, 1),
+                    ("run-equivalents per trial", old.runs_per_trial, new.runs_per_trial, 2),
+                    ("ms per trial outside simulation", old.outside_ms, new.outside_ms, 2),
+                    ("best V_C2 after equal wall time", old.best, new.best, 3)):
+                ratio = f"{b / a:>10.2f}" if a and b else f"{'-':>10}"
+                print(f"{label:<34}{a:>12.{digits}f}{b:>12.{digits}f}{ratio}"
+                      if a is not None and b is not None else f"{label:<34}{a!s:>12}{b!s:>12}")
+            if jobs == 1:
+                print("(ms outside simulation: wall time per trial minus its simulated "
+                      "run-equivalents x one run; meaningful with one thread)")
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(baseline)],
+                       check=False)
+
+
+if __name__ == "__main__":
+    main()
