@@ -10,7 +10,8 @@ Both pools are kept for their lifetime and driven through the same
 
 Measured per call of ``map`` with ``n_jobs`` tasks (one round, one task per
 thread): a no-op (pure dispatch), and the compiled rollout (ctypes, releases
-the GIL) over as many samples as take about 0.2 ms and 2 ms on one thread;
+the GIL) over 4,300 and 43,000 samples (about 0.2 ms and 2 ms on a quiet core;
+the serial time measured is printed);
 then a full evaluation of the reference PID (``Evaluator(n_jobs).evaluate``, one
 map of its 23 runs) and the search's staged evaluation of it as C2
 (``evaluate_role_until``, not stopped: one map per round of chunks).
@@ -19,6 +20,7 @@ prints the medians, the overhead over the ideal (one task's serial time) and
 the ratio joblib / threads (above 1: joblib slower).
 
     python bench/executors.py [--n-jobs 2] [--pairs 15] [--calls 200] [--evaluations 10]
+                              [--samples 4300 43000]
 """
 
 from __future__ import annotations
@@ -33,7 +35,6 @@ from pathlib import Path
 import joblib
 import numpy as np
 
-from objectives import benchmark as bm
 from objectives.controller import load
 from objectives.evaluate import Evaluator
 from objectives.executor import StridedExecutor
@@ -88,15 +89,6 @@ def rollout_task(controller, samples: int):
     return lambda _: engine.run(params, inputs)
 
 
-def calibrate(controller, seconds: float) -> int:
-    """Samples for which one rollout takes about ``seconds`` on one thread."""
-    samples = bm.N_SAMPLES
-    for _ in range(3):   # the fixed cost per call counts too: refine twice
-        took = statistics.median(_timed(rollout_task(controller, samples), 30))
-        samples = max(100, min(bm.N_SAMPLES, round(samples * seconds / took)))
-    return samples
-
-
 def _timed(function, repeats: int) -> list[float]:
     out = []
     for _ in range(repeats):
@@ -112,6 +104,8 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=15)
     parser.add_argument("--calls", type=int, default=200, help="map calls per timed block")
     parser.add_argument("--evaluations", type=int, default=10, help="evaluations per timed block")
+    parser.add_argument("--samples", type=int, nargs="+", default=[4300, 43000],
+                        help="samples of the rollout tasks (about 0.2 and 2 ms on a quiet core)")
     args = parser.parse_args()
     n = args.n_jobs
     controller = load(ROOT / "studies" / "reference_pid.json")
@@ -120,8 +114,7 @@ def main() -> None:
     print(f"{'case':<34}{'joblib':>11}{'threads':>11}{'ratio':>8}   overhead joblib / threads")
 
     cases = [("no-op", lambda _: None, 0.0)]
-    for target in (0.2e-3, 2e-3):
-        samples = calibrate(controller, target)
+    for samples in args.samples:
         task = rollout_task(controller, samples)
         serial = statistics.median(_timed(task, 50))
         cases.append((f"rollout {samples} samples", task, serial))
