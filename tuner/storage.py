@@ -140,11 +140,15 @@ class TunerStorage(RDBStorage):
     A trial stores ~60 attributes (the V's, 45 measures, ..); one commit each
     took 80 ms a trial on SQLite, more than the trial's evaluation. Here they
     go in one transaction, through the statements ``set_trial_user_attr``
-    runs. A finished trial (``Study.add_trial``) is written in one flush:
-    Optuna's own path queries the study's earlier parameters once per
-    parameter (52 ms for a stopped trial of 11 parameters, four times its
-    evaluation). Both use Optuna's internals (its table models);
-    ``tests/test_dashboard.py`` reads what they write back through Optuna.
+    runs. A finished trial (``Study.add_trial``) is written in one
+    transaction of plain SQL statements on SQLite and PostgreSQL (elsewhere
+    in one ORM flush): Optuna's own path queries the study's earlier
+    parameters once per parameter (52 ms for a stopped trial of 11
+    parameters, four times its evaluation), and its ORM objects and deepcopy
+    of the trial cost more than the write (``bench/trial_writes.py``). All
+    use Optuna's internals (its table models); ``tests/test_dashboard.py``
+    and ``tests/test_storage_writes.py`` read what they write back through
+    Optuna, row for row as Optuna writes them.
     """
 
     def __init__(self, *args: Any, **kwargs: Any):
