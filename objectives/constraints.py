@@ -315,11 +315,12 @@ def _stack_radii(M: np.ndarray) -> np.ndarray:
         radii[:] = 0.0
         return radii
     if np.any(finite):
+        chosen = M if finite.all() else M[finite]
         try:
             with np.errstate(over="ignore", invalid="ignore"):
-                found = np.max(np.abs(np.linalg.eigvals(M[finite])), axis=-1)
+                found = np.max(np.abs(np.linalg.eigvals(chosen)), axis=-1)
         except np.linalg.LinAlgError:   # one matrix failed: each on its own
-            found = np.array([_radius(m) for m in M[finite]])
+            found = np.array([_radius(m) for m in chosen])
         radii[finite] = np.where(np.isfinite(found), found, math.inf)
     return radii
 
