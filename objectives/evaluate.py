@@ -341,6 +341,7 @@ class _PartialRun:
         self.trace: list[np.ndarray] = []
         self.bounded: list[bool] = []
         self.result: RunResult | None = None   # once it has passed the last checkpoint
+        self._known: dict[int, list[constraints.Violation]] = {}   # by checkpoints passed
 
     @property
     def passed(self) -> int:
@@ -367,6 +368,11 @@ class _PartialRun:
         """The violations final after ``passed`` checkpoints, not the linear ones:
         a finished run's all; before, a regular run's T_NOISE and settling
         times of ended windows (if it diverges later, its bound is infinite)."""
+        if passed not in self._known:
+            self._known[passed] = self._known_after(passed)
+        return self._known[passed]
+
+    def _known_after(self, passed: int) -> list[constraints.Violation]:
         if passed == len(CHECKPOINTS):
             return [v for v in self.result.violations if not v.constraint.startswith(
                 _SPECTRAL_RADIUS)]
@@ -412,6 +418,11 @@ class _StagedEvaluation:
         self.radii: dict[int, dict[str, float]] = {}     # by id(spec)
         self.linear: dict[int, list[constraints.Violation]] = {}   # by id(spec), counted
         self.runs: dict[int, _PartialRun] = {}           # by id(spec), started
+        # What the finished runs of the schedule add up to, kept as they finish.
+        self._sets = OBJECTIVE_SETS[objective]
+        self._finished_max: dict[str, np.ndarray] = {}   # per set, the measures' maxima
+        self._known: list[constraints.Violation] = []     # linear, and finished runs'
+        self._diverged: list[str] = []                    # finished regular runs
 
     def check_linear(self, specs: list[RunSpec]) -> None:
         """The runs' spectral radii (in one batch), their violations known from now on."""
@@ -419,6 +430,7 @@ class _StagedEvaluation:
         for spec, radii in zip(specs, constraints.spectral_radii_many(cases, self.controller)):
             self.radii[id(spec)] = radii
             self.linear[id(spec)] = _radius_violations(spec, radii)
+            self._known += self.linear[id(spec)]
 
     def _start(self, spec: RunSpec) -> _PartialRun:
         if id(spec) not in self.radii:
@@ -452,11 +464,21 @@ class _StagedEvaluation:
                 if id(spec) not in self.radii:
                     self.radii[id(spec)] = spectral_radii(spec, self.controller)
                 self.linear[id(spec)] = _radius_violations(spec, self.radii[id(spec)])
+                self._known += self.linear[id(spec)]
 
     def step(self) -> None:
         """The schedule's next checkpoint (the current run simulated past it)."""
         self.passed += 1
         if self.passed == len(CHECKPOINTS):
+            run = self.runs[id(self.order[self.current])]
+            if run.spec.regular and not run.bounded[-1]:
+                self._diverged.append(run.spec.model.name)
+            elif run.spec.scored and run.spec.model.set_name in self._sets:
+                name = run.spec.model.set_name
+                previous = self._finished_max.get(name)
+                self._finished_max[name] = (run.trace[-1] if previous is None
+                                            else np.maximum(previous, run.trace[-1]))
+            self._known += run.known_violations(len(CHECKPOINTS))
             self.current, self.passed = self.current + 1, 0
             self.enter()
 
@@ -485,9 +507,18 @@ class _StagedEvaluation:
 
     def bound(self) -> float:
         """A lower bound of the objective (penalized with ``violation_cost``)."""
-        if self.diverged():
+        run = self.runs.get(id(self.order[self.current])) if self.passed else None
+        if self._diverged or (run is not None and run.spec.regular
+                              and not run.bounded[self.passed - 1]):
             return math.inf
-        bound = _objective_of(self._bound_vectors(), self.objective) * (1.0 - BOUND_MARGIN)
+        sums = {}
+        for name in self._sets:
+            maxima = self._finished_max.get(name)
+            if run is not None and run.spec.scored and run.spec.model.set_name == name:
+                partial = run.trace[self.passed - 1]
+                maxima = partial if maxima is None else np.maximum(maxima, partial)
+            sums[name] = 0.0 if maxima is None else float(np.dot(_WEIGHTS, maxima))
+        bound = _combine(sums, self.objective) * (1.0 - BOUND_MARGIN)
         if self.violation_cost is not None:
             known = self.known_violations()
             if known:
@@ -495,8 +526,10 @@ class _StagedEvaluation:
         return bound
 
     def known_violations(self) -> list[constraints.Violation]:
-        return ([v for found in self.linear.values() for v in found]
-                + [v for run, passed in self._counted() for v in run.known_violations(passed)])
+        """The violations final where the schedule is."""
+        if not self.passed:
+            return self._known
+        return self._known + self.runs[id(self.order[self.current])].known_violations(self.passed)
 
     def stopped(self, stop_above: float, total: int, profile: Profile | None) -> Stopped:
         bound = self.bound()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from objectives import benchmark as bm
@@ -70,9 +72,9 @@ class RunningMeasures:
         self.band_mm = band_mm
         self.done = 0
         n = len(bm.WINDOW_STARTS)
-        self._low = np.full(n, np.inf)
-        self._high = np.full(n, -np.inf)
-        self._settling = np.zeros(bm.SETTLING_WINDOWS)
+        self._low = [math.inf] * n
+        self._high = [-math.inf] * n
+        self._settling = [0.0] * bm.SETTLING_WINDOWS
         self._noise = (np.inf, -np.inf)
         self._torque_max = 0.0
         self._squares = 0.0
@@ -83,32 +85,38 @@ class RunningMeasures:
         first, self.done = self.done, end
         z, u = tool_position[first:end], torque[first:end]
         with np.errstate(invalid="ignore", over="ignore"):
-            z_abs_max, u_abs_max = np.max(np.abs(z)), np.max(np.abs(u))
-            if not (z_abs_max < bm.Z_BOUND and np.isfinite(u_abs_max)):
-                self.bounded = False   # NaN fails both tests
+            z_high, z_low, u_high, u_low = z.max(), z.min(), u.max(), u.min()
+            # NaN fails every comparison; an infinite torque fails the last.
+            if not (z_high < bm.Z_BOUND and -z_low < bm.Z_BOUND and u_high < np.inf
+                    and -u_low < np.inf):
+                self.bounded = False
                 return
-        self._torque_max = max(self._torque_max, float(u_abs_max))
-        self._squares += float(np.dot(u - self.static_torque[first:end],
-                                      u - self.static_torque[first:end]))
+        self._torque_max = max(self._torque_max, float(u_high), float(-u_low))
+        deviation = u - self.static_torque[first:end]
+        self._squares += float(np.dot(deviation, deviation))
         noise_first, noise_end = bm.NOISE_WINDOW
         if first < noise_end and end > noise_first:
             part = u[max(noise_first - first, 0):noise_end - first]
             self._noise = (min(self._noise[0], part.min()), max(self._noise[1], part.max()))
         for i, (start, stop) in enumerate(zip(bm.WINDOW_STARTS, self._WINDOW_ENDS)):
             if first < stop and end > start:
-                part = z[max(start - first, 0):stop - first]
-                self._low[i] = min(self._low[i], part.min())
-                self._high[i] = max(self._high[i], part.max())
+                if start <= first and end <= stop:   # the chunk inside the window
+                    low, high = z_low, z_high
+                else:
+                    part = z[max(start - first, 0):stop - first]
+                    low, high = part.min(), part.max()
+                self._low[i] = min(self._low[i], low)
+                self._high[i] = max(self._high[i], high)
                 if i < bm.SETTLING_WINDOWS and end >= stop:
                     self._settling[i] = settling_time(tool_position[start:stop] * 1e3, self.band_mm)
 
     def bounds(self) -> np.ndarray:
         """The 15 lower bounds, in :data:`~objectives.benchmark.MEASURE_NAMES` order."""
-        started = self._high >= self._low
-        windows = np.where(started, (self._high - self._low) * 1e3, 0.0)
+        windows = [(high - low) * 1e3 if high >= low else 0.0
+                   for low, high in zip(self._low, self._high)]
         noise = self._noise[1] - self._noise[0] if self._noise[1] >= self._noise[0] else 0.0
-        rms = np.sqrt(self._squares / bm.N_SAMPLES)
-        return np.concatenate([windows, self._settling, [noise, self._torque_max, rms]]) \
+        rms = math.sqrt(self._squares / bm.N_SAMPLES)
+        return np.array(windows + self._settling + [noise, self._torque_max, rms]) \
             * (1.0 - BOUND_MARGIN)
 
     def settled(self, window: int) -> bool:
