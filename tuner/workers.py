@@ -89,7 +89,11 @@ def work(loaded: Any, role: str, seed: int | None, index: int, workers: int,
 
 def _warm_up() -> None:
     """A new worker process's first step (loky's initializer): import what a
-    worker needs before its first trial, while the run is still setting up."""
+    worker needs before its first trial, while the run is still setting up.
+    SIGINT stays ignored between searches (see :func:`_spawn`)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         import optuna   # noqa: F401
         import sqlalchemy.dialects.sqlite   # noqa: F401
@@ -104,6 +108,29 @@ def _warm_up() -> None:
         pass
 
 
+def _spawn(workers: int) -> Any:
+    """loky's pool of ``workers`` processes, started now, with SIGINT ignored
+    from their first instruction on: Ctrl-C in the terminal reaches every
+    process of the run, and one still starting up would print a
+    KeyboardInterrupt traceback and die. Only the process that started them
+    decides on Ctrl-C; it asks the workers to stop through the storage (a
+    worker's search handles SIGINT itself all the same, see :func:`work`)."""
+    import signal
+    import threading
+
+    from joblib.externals.loky import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_warm_up)
+    here = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if here else None
+    try:   # (an ignored signal stays ignored in a child, through exec)
+        pool.submit(os.getpid)   # loky spawns its processes at the first task
+    finally:
+        if here:
+            signal.signal(signal.SIGINT, previous)
+    return pool
+
+
 #: Worker processes started by :func:`prestart`, not yet ended by :func:`release`.
 _prestarted: dict[str, Any] = {}
 
@@ -114,11 +141,7 @@ def prestart(workers: int) -> None:
     overlap this process's set-up; :func:`run_workers` uses them."""
     if workers < 2 or _prestarted:
         return
-    from joblib.externals.loky import ProcessPoolExecutor
-
-    pool = ProcessPoolExecutor(max_workers=workers - 1, initializer=_warm_up)
-    pool.submit(os.getpid)   # loky spawns its processes at the first task
-    _prestarted.update(pool=pool, processes=workers - 1)
+    _prestarted.update(pool=_spawn(workers - 1), processes=workers - 1)
 
 
 def release(now: bool = False) -> None:
@@ -143,9 +166,7 @@ class _Executor:
             if _prestarted.get("processes") == workers:
                 self._pool, self._shared = _prestarted["pool"], True
             else:
-                from joblib.externals.loky import ProcessPoolExecutor
-
-                self._pool = ProcessPoolExecutor(max_workers=workers, initializer=_warm_up)
+                self._pool = _spawn(workers)
         else:
             from tuner.errors import InputError
 
