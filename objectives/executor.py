@@ -12,10 +12,11 @@ that pickle.
 
 Not ``joblib.Parallel(n_jobs, prefer="threads")``, though the design names it:
 kept alive as a context manager it reuses its threads, but each call still
-costs about 10 ms more than this pool's 0.1 ms (its result loop polls with
-``time.sleep(0.01)`` while the first task runs), which is more than a round of
-short runs takes; a full evaluation is about 1.2 times slower with it
-(``bench/executors.py``, figures in ``docs/speed.md``).
+costs about 10 ms against this pool's 0.1-0.4 ms (its result loop polls with
+``time.sleep(0.01)`` while the next task runs), more than a round of chunks
+takes: the staged evaluation, one map per round, is 10 times slower with it,
+a full evaluation (one map) 1.0-1.2 times (``bench/executors.py``, figures in
+``docs/speed.md``).
 """
 
 from __future__ import annotations
@@ -63,6 +64,16 @@ class StridedExecutor:
         for first, values in enumerate(done):
             result[first::jobs] = values
         return result
+
+    @property
+    def threads(self) -> bool:
+        """Whether the pool is threads of this process (tasks may share state)."""
+        return self._executor is None or isinstance(self._executor,
+                                                    concurrent.futures.ThreadPoolExecutor)
+
+    def submit(self, function: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
+        """``function(*args)`` on the pool, now (for work done ahead of need)."""
+        return self._pool().submit(function, *args)
 
     def close(self) -> None:
         """Shut down the default thread pool (a given executor is the caller's)."""
