@@ -442,7 +442,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2,
                         help="threads of the last part (0: skip it)")
     args = parser.parse_args()
-    print(f"{args.pairs} alternating pairs of {args.repeats} calls; medians; "
+    print(f"{args.pairs} pairs of {args.repeats} call, each variant back to back with today; medians; "
           "today = objectives.loop.rollout(order).run, one run per call")
     for design in args.designs:
         controller = load(ROOT / design)

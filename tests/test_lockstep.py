@@ -1,6 +1,8 @@
 """bench/lockstep.py: runs advanced in lockstep give today's rollout bit for bit."""
 
 import importlib.util
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +23,9 @@ def lockstep():
     return module
 
 
+@pytest.mark.skipif(bool(os.environ.get("TUNER_NO_COMPILE"))
+                    or shutil.which(os.environ.get("CC") or "cc") is None,
+                    reason="the lockstep rollout is compiled C only")
 @pytest.mark.parametrize("lanes", [3, 4])
 def test_simd_lanes_equal_one_run_at_a_time(lockstep, lanes):
     controller = load(ROOT / "studies" / "reference_pid.json")
