@@ -13,6 +13,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import math
+import threading
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -294,19 +295,23 @@ class Evaluator:
         staged.enter()
         if staged.bound() > stop_above:   # the linear checks alone decide
             return staged.stopped(stop_above, len(specs), profile)
-        while staged.current < len(order):
-            if staged.passed_in_current():
-                staged.step()
-                if staged.current == len(order):
-                    break   # every run done: the full evaluation
-                if staged.bound() > stop_above:
-                    return staged.stopped(stop_above, len(specs), profile)
-                continue
-            ahead = staged.runs_to_advance(self.n_jobs)
-            if len(ahead) == 1:
-                ahead[0].advance()
-            else:
-                self.executor.map(_PartialRun.advance, ahead)
+        # Lanes share this evaluation's state: threads of this process only.
+        lanes = ([self.executor.submit(staged.simulate_ahead) for _ in range(self.n_jobs - 1)]
+                 if self.executor.threads else [])
+        try:
+            while staged.current < len(order):
+                if staged.passed_in_current():
+                    staged.step()
+                    if staged.current == len(order):
+                        break   # every run done: the full evaluation
+                    if staged.bound() > stop_above:
+                        return staged.stopped(stop_above, len(specs), profile)
+                    continue
+                staged.advance_current()
+        finally:
+            staged.cancelled = True
+            for lane in lanes:
+                lane.result()   # within a chunk; re-raises a lane's error
         evaluation = summarize([staged.result(s) for s in specs], staged.simulated)
         value = getattr(evaluation, objective)
         if value is not None:
@@ -341,6 +346,7 @@ class _PartialRun:
         self.trace: list[np.ndarray] = []
         self.bounded: list[bool] = []
         self.result: RunResult | None = None   # once it has passed the last checkpoint
+        self.lock = threading.Lock()           # held while a thread advances it
         self._known: dict[int, list[constraints.Violation]] = {}   # by checkpoints passed
 
     @property
@@ -355,14 +361,15 @@ class _PartialRun:
         self.simulation.advance(end)
         if self.running.bounded:
             self.running.update(self.simulation.tool_position, self.simulation.torque, end)
-        if self.spec.scored:
-            self.trace.append(self.running.bounds())
-        self.bounded.append(self.running.bounded)
-        if self.passed == len(CHECKPOINTS):
+        bounds = self.running.bounds() if self.spec.scored else None
+        if self.passed + 1 == len(CHECKPOINTS):
             self.result = run_result(self.spec, self.controller, self.simulation.response(),
                                      self.radii)
             if self.result.measures is not None and self.spec.scored:
-                self.trace[-1] = _measure_vector(self.result.measures)
+                bounds = _measure_vector(self.result.measures)
+        if self.spec.scored:
+            self.trace.append(bounds)
+        self.bounded.append(self.running.bounded)   # last: another thread reads passed
 
     def known_violations(self, passed: int) -> list[constraints.Violation]:
         """The violations final after ``passed`` checkpoints, not the linear ones:
@@ -418,6 +425,9 @@ class _StagedEvaluation:
         self.radii: dict[int, dict[str, float]] = {}     # by id(spec)
         self.linear: dict[int, list[constraints.Violation]] = {}   # by id(spec), counted
         self.runs: dict[int, _PartialRun] = {}           # by id(spec), started
+        self._lock = threading.Lock()                    # runs started, lanes' claims
+        self._claimed: set[int] = set()                  # by id(spec), in a lane
+        self.cancelled = False                           # the lanes stop
         # What the finished runs of the schedule add up to, kept as they finish.
         self._sets = OBJECTIVE_SETS[objective]
         self._finished_max: dict[str, np.ndarray] = {}   # per set, the measures' maxima
@@ -432,23 +442,40 @@ class _StagedEvaluation:
             self.linear[id(spec)] = _radius_violations(spec, radii)
             self._known += self.linear[id(spec)]
 
-    def _start(self, spec: RunSpec) -> _PartialRun:
-        if id(spec) not in self.radii:
-            self.radii[id(spec)] = spectral_radii(spec, self.controller)
-        run = self.runs[id(spec)] = _PartialRun(spec, self.controller, self.compiled,
-                                                 self.method, self.radii[id(spec)])
-        return run
+    def _run(self, spec: RunSpec) -> _PartialRun:
+        """The run of ``spec``, started if it was not."""
+        with self._lock:
+            run = self.runs.get(id(spec))
+            if run is None:
+                radii = self.radii.get(id(spec)) or spectral_radii(spec, self.controller)
+                self.radii[id(spec)] = radii
+                run = self.runs[id(spec)] = _PartialRun(spec, self.controller, self.compiled,
+                                                         self.method, radii)
+            return run
 
-    def runs_to_advance(self, n_jobs: int) -> list[_PartialRun]:
-        """The current run and up to ``n_jobs - 1`` of the next ones, unfinished."""
-        ahead = []
-        for spec in self.order[self.current:]:
-            run = self.runs.get(id(spec)) or self._start(spec)
-            if run.result is None:
-                ahead.append(run)
-            if len(ahead) == n_jobs:
-                break
-        return ahead
+    def advance_current(self) -> None:
+        """Simulate the schedule's current run to its next checkpoint."""
+        run = self._run(self.order[self.current])
+        with run.lock:
+            if run.passed <= self.passed:   # a lane may just have done it
+                run.advance()
+
+    def simulate_ahead(self) -> None:
+        """A lane: simulate runs after the schedule's current one, each to its
+        end, until the evaluation ends (:attr:`cancelled`)."""
+        while not self.cancelled:
+            with self._lock:
+                ahead = [i for i in range(self.current + 1, len(self.order))
+                         if id(self.order[i]) not in self._claimed]
+                if not ahead:
+                    return
+                index = ahead[0]
+                self._claimed.add(id(self.order[index]))
+            run = self._run(self.order[index])
+            while not self.cancelled and run.result is None and index > self.current:
+                with run.lock:
+                    if run.result is None:
+                        run.advance()
 
     def passed_in_current(self) -> bool:
         """Whether the current run has been simulated past the schedule's checkpoint."""
