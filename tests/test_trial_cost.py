@@ -170,6 +170,13 @@ def test_budget_stops_where_it_says_and_a_resumed_study_continues_its_count(tmp_
     _, spent_all = charges(tmp_path)
     assert spent_all[:len(spent_first)] == spent_first      # nothing re-run
     assert sum(spent_all) >= 120 > sum(spent_all[:-1])
+    # run --budget overrides the file's, counted the same way.
+    override = tuner(tmp_path, "run", study_file, "--budget", "150")
+    assert override.returncode == 0, override.stderr
+    _, spent_more = charges(tmp_path)
+    assert spent_more[:len(spent_all)] == spent_all
+    assert sum(spent_more) >= 150 > sum(spent_more[:-1])
+    assert tuner(tmp_path, "run", study_file, "--budget", "-1").returncode == 2
 
     # The same file from scratch gives the same trials (the work, not the hour).
     (tmp_path / "fresh").mkdir()

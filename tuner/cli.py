@@ -62,6 +62,16 @@ def format_table(result: Evaluation) -> str:
     return "\n".join(lines)
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -132,7 +142,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         from tuner.search import run_study
         from tuner.study import load_study_file
 
-        code = run_study(load_study_file(args.study), workers=args.workers, cluster=args.cluster)
+        loaded = load_study_file(args.study)
+        if args.budget is not None:   # like the file's key, a search's total
+            loaded.study = loaded.study.model_copy(update={"budget": args.budget})
+        code = run_study(loaded, workers=args.workers, cluster=args.cluster)
         finished = True
         return code
     finally:
@@ -258,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--workers", type=_positive_int, metavar="N",
                      help="processes on the study, each with its share of the cores "
                           "(default: the file's workers, 1)")
+    run.add_argument("--budget", type=_positive_float, metavar="RUNS",
+                     help="simulated run-equivalents (27 s of closed loop each) per search, "
+                          "counting the stored trials' (default: the file's budget)")
     run.add_argument("--cluster", metavar="tcp://HOST:8786",
                      help="run the workers on this Dask scheduler's cluster (default: the "
                           "file's cluster; none: this machine)")
