@@ -74,6 +74,7 @@ def work(loaded: Any, role: str, seed: int | None, index: int, workers: int,
         study.sampler = study_sampler(study, loaded, worker_seed(seed, index))
         evaluator = Evaluator(n_jobs=worker_threads(settings.n_jobs, workers))
         if submitted is not None:   # the process's start and imports, or only the queue's
+            # (on a cluster, the difference of two machines' clocks as well)
             log.info("process %d: searching %.1f s after the worker was submitted (%.1f s "
                      "until the task began, %.1f s for storage, study and sampler)", os.getpid(),
                      time.time() - submitted, entered - submitted, time.time() - entered)
