@@ -20,8 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.linalg
-import scipy.signal
 
 from objectives import benchmark as bm
 
@@ -100,6 +98,8 @@ class Controller:
         """
         if self.order == 0:
             return np.array([self.D]), np.array([1.0])
+        import scipy.signal
+
         num, den = scipy.signal.ss2tf(self.A, self.B[:, None], self.C[None, :], self.D)
         return num[0] / den[0], den / den[0]
 
@@ -135,6 +135,8 @@ class MultiSensorController:
         """``(A, B, C, D)``: the parts' block-diagonal realization, ``B`` order x
         sensors, ``D`` one entry per sensor."""
         parts = list(self.parts.values())
+        import scipy.linalg
+
         A = scipy.linalg.block_diag(*(p.A for p in parts)) if self.order else np.zeros((0, 0))
         B = np.zeros((self.order, len(parts)))
         first = 0
@@ -225,6 +227,8 @@ def tf_state_space(num: np.ndarray, den: np.ndarray):
     if length == 1:
         return np.zeros((0, 0)), np.zeros(0), np.zeros(0), num[0] / den[0]
     # Padded to equal length, z^-1 coefficients are positive-power ones too.
+    import scipy.signal
+
     A, B, C, D = scipy.signal.tf2ss(num, den)
     return A, B[:, 0], C[0, :], float(D[0, 0])
 

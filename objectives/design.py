@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, from_dict, state_space_controller
@@ -172,6 +171,8 @@ def _match(designed: np.ndarray, realized: np.ndarray) -> np.ndarray | None:
     if designed.size != realized.size:
         return None
     distance = np.abs(designed[:, None] - realized[None, :])
+    import scipy.optimize
+
     rows, cols = scipy.optimize.linear_sum_assignment(distance)
     tolerance = ROOT_TOLERANCE * np.maximum(1 - np.abs(designed), 1e-4)
     if np.any(distance[rows, cols] > tolerance[rows]):

@@ -25,7 +25,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import cmaes
 import numpy as np
 import optuna
 from optuna.trial import TrialState
@@ -160,6 +159,8 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
 
     def _start(self, mean: np.ndarray) -> None:
         bounds = np.tile([0.0, 1.0], (len(self._names), 1))
+        import cmaes
+
         self._cma = cmaes.CMA(mean=mean, sigma=self._sigma0, bounds=bounds,
                               seed=int(self._rng.integers(1, 2**31 - 2)),
                               population_size=self._population)
