@@ -44,7 +44,7 @@ from tuner.export import best_trial, is_diverged, measure_key, plural, summary
 from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
 from tuner.spaces import suggest
 from tuner.storage import (TrialLimitReached, TunerStorage, fail_orphaned_trials,
-                           read_definitions, storage_backend)
+                           read_definitions, storage_backend, trial_counts)
 from tuner.study import LoadedStudy, StudyFileError
 
 log = logging.getLogger("tuner.run")
@@ -322,7 +322,7 @@ def optimize_in_memory(study: optuna.Study, objective: Objective, sampler: WarmS
     study.stop = lambda: stop.update(requested=True)  # callbacks stop the loop as in optimize
     try:
         done = 0
-        number = len(study.get_trials(deepcopy=False))
+        number = sum(trial_counts(study)[0].values())   # in the database, no trial loaded
         while not stop["requested"] and (n_trials is None or done < n_trials):
             if deadline is not None and time.monotonic() >= deadline:
                 break
@@ -617,8 +617,9 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     storage = storage_backend(study._storage)
     objective = Objective(loaded, role, evaluator, study)
     # n_trials counts the trials evaluated to the end or stopped early.
-    complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
-    stopped = len(study.get_trials(deepcopy=False, states=(TrialState.PRUNED,)))
+    # Counted in the database: through Optuna's cache a first read loads every trial.
+    counts, _ = trial_counts(study)
+    complete, stopped = counts[TrialState.COMPLETE], counts[TrialState.PRUNED]
     done = (plural(complete, "complete trial")
             + (f" and {stopped:,} stopped early or diverged" if stopped else ""))
     remaining = None if settings.n_trials is None else max(settings.n_trials - complete - stopped, 0)
