@@ -37,12 +37,9 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import contextlib
 import ctypes
 import os
-import re
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
@@ -52,6 +49,7 @@ import numpy as np
 import objectives.loop as loop
 from objectives import benchmark as bm
 from objectives.controller import load
+from objectives.kernels import zoh_kernel
 from objectives.executor import StridedExecutor
 from objectives.loop import (DISCRETIZATION_SIZE, N_SEGMENTS, compile_library, discretization,
                              loop_parameters, rollout, benchmark_inputs, segment_function,
@@ -217,47 +215,9 @@ assert SIMD_LANES != SX_LANES
 
 
 def lane_kernel(order: int, lanes: int, name: str,
-                sensors: tuple[Sensor, ...] = MOTOR_ONLY, clones: bool = False) -> str:
-    """C of ``zoh`` over ``lanes`` lanes in one SIMD loop, from CasADi's own code for ``zoh``.
-
-    CasADi generates the single-lane ``zoh``; its body is kept as it is and only
-    re-addressed: the loop over lanes goes around it (``#pragma omp simd``),
-    ``arg[i][j]`` becomes element ``j`` of lane ``l`` in a lane-minor array
-    (``j * lanes + l``; the inputs, shared by all lanes, stay ``j``), the null
-    checks of the arguments go (the driver passes every one), and CasADi's
-    ``fmin``/``fmax`` become its own pre-C99 form ``x<y ? x : y``, which the
-    compiler turns into ``vminpd``/``vmaxpd`` (the same value as C99 ``fmin``
-    unless an argument is NaN in second place or both are zeros of other
-    signs: the second arguments here are the finite torque limits). With
-    ``clones`` the kernel is built for x86-64-v3 (AVX2, FMA) and for the
-    baseline x86-64 (``target_clones``), the clone chosen at load time.
-    """
-    zoh = zoh_function(order, sensors)
-    with tempfile.TemporaryDirectory() as tmp:
-        generator = ca.CodeGenerator("zoh.c", {"with_header": False})
-        generator.add(zoh)
-        generator.generate(tmp + os.sep)
-        code = Path(tmp, "zoh.c").read_text()
-    body = re.search(r"static int casadi_f0\(const casadi_real\*\* arg, casadi_real\*\* res, "
-                     r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n(.*?)\n  return 0;\n\}",
-                     code, re.S).group(1)
-    shared = {1}   # the inputs
-    body = re.sub(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0",
-                  lambda m: (f"a{m[1]}_[{m[2]}]" if int(m[1]) in shared
-                             else f"a{m[1]}_[{m[2]} * L + l]"), body)
-    body = re.sub(r"if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=",
-                  lambda m: f"r{m[1]}_[{m[2]} * L + l]=", body)
-    body = body.replace("casadi_fmin(", "lane_fmin(").replace("casadi_fmax(", "lane_fmax(")
-    if re.search(r"\b(arg|res|w|iw)\[|casadi_\w+\(", body):
-        raise RuntimeError("unexpected CasADi code in zoh: the kernel cannot be re-addressed")
-    n_in, n_out = zoh.n_in(), zoh.n_out()
-    params = ", ".join([f"const double* restrict a{i}_" for i in range(n_in)]
-                       + [f"double* restrict r{i}_" for i in range(n_out)])
-    return (f"static inline double lane_fmin(double x, double y) {{ return x<y ? x : y; }}\n"
-            f"static inline double lane_fmax(double x, double y) {{ return x>y ? x : y; }}\n"
-            + ('__attribute__((target_clones("arch=x86-64-v3", "default")))\n' if clones else "")
-            + f"static void {name}_zoh_lanes({params}) {{\n  enum {{ L = {lanes} }};\n"
-            f"  #pragma omp simd\n  for (long l = 0; l < L; ++l) {{\n{body}\n  }}\n}}\n")
+                sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> str:
+    """C of ``zoh`` over ``lanes`` lanes in one SIMD loop (:func:`objectives.kernels.zoh_kernel`)."""
+    return zoh_kernel(zoh_function(order, sensors), f"{name}_zoh_lanes", lanes)
 
 
 def lanes_function(order: int, lanes: int,
@@ -273,17 +233,6 @@ def lanes_function(order: int, lanes: int,
     O = ca.horzcat(*[c[1] for c in calls]).T
     return ca.Function(f"{zoh.name()}_lanes{lanes}", [S, I, P, B], [X, O],
                        ["state", "inputs", "params", "block"], ["next_state", "outputs"])
-
-
-@contextlib.contextmanager
-def compile_flags(flags: tuple[str, ...]):
-    """``compile_library`` with ``flags`` for the optimisation (the build's own are kept)."""
-    saved = loop._COMPILE_FLAGS
-    loop._COMPILE_FLAGS = (*flags, "-fPIC", "-shared", "-Wl,-Bsymbolic")
-    try:
-        yield
-    finally:
-        loop._COMPILE_FLAGS = saved
 
 
 LABELS = {"one": "one run at a time", "loop": "lane loop", "sx": "SX lanes",
@@ -320,16 +269,14 @@ class Lockstep:
             template = SX_LANES
         elif kind == "simd":
             values["lanes_function"] = f"{name}_zoh_lanes"
-            template = lane_kernel(order, lanes, name, sensors,
-                                   clones=tuple(flags) == CLONES) + SIMD_LANES
+            template = lane_kernel(order, lanes, name, sensors) + SIMD_LANES
         else:
             template = {"loop": LANE_LOOP, "one": ONE_RUN}[kind]
         values["name"] = name
         driver = template
         for key, value in values.items():
             driver = driver.replace("{" + key + "}", str(value))
-        with compile_flags(flags):
-            library = compile_library(name, functions, driver)
+        library = compile_library(name, functions, driver, optimize=flags)
         if library is None:
             raise SystemExit("no C compiler: the lockstep bench needs one")
         self.function = getattr(ctypes.CDLL(str(library)), f"{name}_rollout")

@@ -219,12 +219,10 @@ class Evaluator:
         by_spec = {id(r.spec): r for r in self._run(specs, chosen)}
         return summarize([by_spec[id(s)] for s in specs])
 
-    def _run(self, specs: list[RunSpec], chosen: dict[str, Controller],
-             radii: dict[int, dict[str, float]] | None = None) -> list[RunResult]:
-        radii = radii or {}
+    def _run(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> list[RunResult]:
         results = self.executor.map(
             functools.partial(_run_spec, chosen=chosen, compiled=self.compiled, method=self.method),
-            [(s, radii.get(id(s))) for s in specs])
+            specs)
         # From another process, a result holds a copy of its spec: give it back ours.
         return [r if r.spec is s else replace(r, spec=s) for s, r in zip(specs, results)]
 
@@ -644,12 +642,11 @@ def _combine(v: dict[str, float], objective: str) -> float:
     return v[OBJECTIVE_SETS[objective][0]]
 
 
-def _run_spec(task: tuple[RunSpec, dict[str, float] | None], chosen: dict[str, Controller],
-              compiled: bool, method: str) -> RunResult:
-    """One run of an evaluation, ``task`` = (spec, its spectral radii if known);
-    at module level, so that it pickles for a process executor."""
-    spec, radii = task
-    return run_one(spec, chosen[spec.controller], compiled, method, radii)
+def _run_spec(spec: RunSpec, chosen: dict[str, Controller], compiled: bool,
+              method: str) -> RunResult:
+    """One run of an evaluation; at module level, so that it pickles for a
+    process executor."""
+    return run_one(spec, chosen[spec.controller], compiled, method)
 
 
 def summarize(results: list[RunResult], simulated_runs: float | None = None) -> Evaluation:

@@ -57,6 +57,7 @@ import scipy.linalg
 from objectives import benchmark as bm
 from objectives.controller import Controller, MultiSensorController
 from objectives.disturbances import disturbances
+from objectives.kernels import KERNEL_FLAGS, KernelError, zoh_kernel
 from objectives.plant import (N_PARAMETERS, N_STATES, OUTPUTS, gear_segment, plant_rhs,
                               rhs_function, rk4_step, segment_deflection, tool_position)
 from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
@@ -64,7 +65,7 @@ from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
 log = logging.getLogger(__name__)
 
 DELAY_LINE = 4  # taps: enough for Td = 2 ms
-_COMPILE_FLAGS = ("-O2", "-fPIC", "-shared", "-Wl,-Bsymbolic")
+_COMPILE_FLAGS = ("-fPIC", "-shared", "-Wl,-Bsymbolic")   # after the optimization flags
 METHODS = ("exact", "rk4")
 
 #: Gear segments, from the most negative deflection: slopes kh, km, kl, km, kh.
@@ -375,7 +376,8 @@ def fill_template(file: str, /, **values) -> str:
 
 
 def compile_library(name: str, functions: list[ca.Function], driver: str,
-                    symbols: Sequence[str] | None = None) -> Path | None:
+                    symbols: Sequence[str] | None = None,
+                    optimize: Sequence[str] = ("-O2",)) -> Path | None:
     """Build ``functions`` and a rollout driver into a cached shared library.
 
     ``driver`` is the C source of the library's entry points, ``symbols``
@@ -389,6 +391,7 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
     if os.environ.get("TUNER_NO_COMPILE") or shutil.which(compiler) is None:
         return None
     symbols = tuple(symbols or (f"{name}_rollout",))
+    flags = (*optimize, *_COMPILE_FLAGS)
     with tempfile.TemporaryDirectory() as tmp:
         generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for function in functions:
@@ -398,7 +401,7 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
         source = ("#include <stdlib.h>\n#include <string.h>\n"
                   + Path(tmp, f"{name}.c").read_text()
                   + fill_template("alloc.c", prefix=name, works=works) + driver)
-        digest = hashlib.sha256((source + compiler + " ".join(_COMPILE_FLAGS)).encode()).hexdigest()
+        digest = hashlib.sha256((source + compiler + " ".join(flags)).encode()).hexdigest()
         target = cache_dir() / f"{name}_{digest[:16]}.so"
         checksum = target.with_suffix(".sha256")
         if _verified(target, checksum, symbols):
@@ -412,7 +415,7 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
             target.parent.mkdir(parents=True, exist_ok=True)
             _remove_stale_parts(target.parent)
             partial = Path(tempfile.mkstemp(dir=target.parent, suffix=".so.part")[1])
-            subprocess.run([compiler, *_COMPILE_FLAGS, str(Path(tmp, "rollout.c")), "-o", str(partial)],
+            subprocess.run([compiler, *flags, str(Path(tmp, "rollout.c")), "-o", str(partial)],
                            check=True, capture_output=True, text=True)
             for symbol in symbols:   # a compiler that wrote nothing usable (CC=/bin/true) fails here
                 _load(partial, symbol)
@@ -478,10 +481,25 @@ def _compile_rollout(order: int, method: str,
     else:
         zoh, segment = zoh_function(order, sensors), segment_function(order, sensors)
         name = f"tuner_loop_exact_n{order}{loop_tag(sensors)}"
-        driver = fill_template("rollout_exact.c", exact=name, zoh=zoh.name(),
-                               step=step.name(), segment=segment.name(), nstate=nstate,
-                               ninputs=ninputs, nsegments=N_SEGMENTS, blocksize=_SEGMENT_SIZE)
-        library = compile_library(name, [zoh, step, segment], driver)
+        values = dict(exact=name, step=step.name(), segment=segment.name(), nstate=nstate,
+                      ninputs=ninputs, nsegments=N_SEGMENTS, blocksize=_SEGMENT_SIZE)
+        generated = "if ({zoh}(arg, res, iw, w, 0)) { status = 1; break; }".replace(
+            "{zoh}", zoh.name())
+        library = None
+        try:   # CasADi's zoh re-addressed as a plain kernel: about twice as fast, same values
+            kernel = zoh_kernel(zoh, f"{name}_zoh_kernel")
+            call = (f"{name}_zoh_kernel(state, inputs + {ninputs} * k, params, "
+                    f"table + {_SEGMENT_SIZE} * (long)segment, next, out);")
+            library = compile_library(name, [zoh, step, segment],
+                                      kernel + fill_template("rollout_exact.c", zoh_call=call,
+                                                             **values),
+                                      optimize=KERNEL_FLAGS)
+        except KernelError as exc:
+            log.info("the rollout uses CasADi's zoh function: %s", exc)
+        if library is None:
+            library = compile_library(name, [zoh, step, segment],
+                                      fill_template("rollout_exact.c", zoh_call=generated,
+                                                    **values))
     return None if library is None else (library, f"{name}_rollout")
 
 

@@ -1,7 +1,9 @@
 /* A template for objectives.loop.fill_template (placeholders in braces). Follows
    exact_step_function: zoh with the start segment's block; if the end segment differs,
    redo the sample with the RK4 step. No plant equations here; nstate and ninputs are
-   the step's sizes. Advances n samples from the loop state in `state` (updated in place,
+   the step's sizes; zoh_call, the call of the zoh sample (CasADi's function, or its
+   re-addressed kernel from objectives.kernels, arguments state, the sample's inputs,
+   params, the segment's block, then next and out). Advances n samples from the loop state in `state` (updated in place,
    so that a run can go on in chunks: the gear segment follows from the state). */
 int {exact}_rollout(const double* params, const double* table, const double* inputs, long n,
                     double* state, double* z, double* u, long* n_fallback) {
@@ -18,7 +20,7 @@ int {exact}_rollout(const double* params, const double* table, const double* inp
     arg[0] = state; arg[1] = inputs + {ninputs} * k; arg[2] = params;
     arg[3] = table + {blocksize} * (long)segment;
     res[0] = next; res[1] = out;
-    if ({zoh}(arg, res, iw, w, 0)) { status = 1; break; }
+    {zoh_call}
     if (out[2] == segment) {
       memcpy(state, next, sizeof next);
     } else {  /* a kink was crossed: redo the sample by RK4 */
