@@ -13,12 +13,14 @@ its [space]) pays, besides its simulations and the sampler:
     parameters, 3 attributes, one intermediate value) or a completed one
     (15 parameters, 60 attributes, its value and constraints).
 
-"Before" is the code of f6aff78: the controller by ``tests/legacy_spaces.py``
-(that commit's tuner/spaces.py and objectives/design.py), the checks as one
-``spectral_radius`` call per run and slope (as f6aff78's evaluator called it),
-the write by f6aff78's TunerStorage (``git show``; skipped without git).
-"Now": ``Structure.controller``, ``constraints.spectral_radii_many`` (one call
-for the 9, one for the 69) and today's TunerStorage. Before and now alternate
+"Before" is the code of f6aff78 where it can be loaded beside today's: the
+checks as one ``spectral_radius`` call per run and slope (as f6aff78's
+evaluator called it), the write by f6aff78's TunerStorage (``git show``;
+skipped without git). f6aff78's controller needs its whole package, so its
+figure is the one measured by this bench's first version (commit 1be17c7,
+which carried a copy of that code): 1.309 ms (docs/trial_cost.md). "Now":
+``Structure.controller``, ``constraints.spectral_radii_many`` (one call for
+the 9, one for the 69) and today's TunerStorage. Before and now alternate
 trial by trial on the same random parameters, so the machine's load reaches
 both alike; medians, and the sums per stopped and per fully evaluated trial
 against the 3 ms target.
@@ -43,10 +45,8 @@ import optuna
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))   # legacy_spaces / legacy_design: f6aff78's code
 sys.path.insert(0, str(ROOT / "bench"))
 
-import legacy_spaces  # noqa: E402
 from trial_writes import BEFORE, legacy_module  # noqa: E402
 
 from objectives import constraints  # noqa: E402
@@ -119,7 +119,7 @@ def main() -> None:
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     name, space_settings = c2_best()
-    structure, legacy = get_structure(name), legacy_spaces.get_structure(name)
+    structure = get_structure(name)
     space = structure.validate_space(space_settings)
     distributions = structure.distributions(space)
     samples = random_params(distributions, args.trials, seed=1)
@@ -139,10 +139,6 @@ def main() -> None:
                 f"sqlite:///{folder}/before.db"))
         for params in samples:
             controller = structure.controller(params, space)
-            old = legacy.controller(params, space)
-            # The realizations are the same, bit for bit (tests/test_fast_realization.py).
-            assert controller.A.tobytes() == old.A.tobytes()
-            record("before", "controller", timed(lambda: legacy.controller(params, space)))
             record("now", "controller", timed(lambda: structure.controller(params, space)))
             record("before", "checks 9", timed(lambda: old_radii(first, controller)))
             record("now", "checks 9", timed(lambda: constraints.spectral_radii_many(first, controller)))

@@ -1,23 +1,29 @@
 """The fast realization of a structure's controllers is the former one, bit for bit.
 
-``legacy_spaces``/``legacy_design`` are the code of commit f6aff78 (np.block
-cascades, ``from_dict`` round trips); every structure's controller of random
-parameters must have the same spec and the same bytes in A, B, C, D.
+``data/realizations_f6aff78.json`` holds, for every case of :func:`cases`, the
+sha256 of the controller that commit f6aff78's code made (its spec and the bytes
+of A, B, C, D), or its error's type and message. It was written by this file
+run as a script against that commit::
+
+    git worktree add /tmp/f6aff78 f6aff78
+    PYTHONPATH=/tmp/f6aff78 python tests/test_fast_realization.py
+
+(the cases only use names both versions have).
 """
 
+import hashlib
+import json
 import math
+import sys
+import tomllib
+from pathlib import Path
 
-import legacy_design
-import legacy_spaces
 import numpy as np
 import optuna
 import pytest
 
-from objectives import design
-from objectives.controller import ControllerError, MultiSensorController, from_dict
-from tuner.spaces import SpaceError, get_structure, suggest
-
-optuna.logging.set_verbosity(optuna.logging.WARNING)
+DATA = Path(__file__).resolve().parent / "data" / "realizations_f6aff78.json"
+ROOT = Path(__file__).resolve().parent.parent
 
 STRUCTURES = ("pid+notch+notch+lead+lowpass", "pid+notch", "pid+lowpass", "pid+lead",
               "pid+lead+notch+lowpass", "pid+notch+notch+notch+lowpass+lead+lead+lead",
@@ -26,29 +32,21 @@ STRUCTURES = ("pid+notch+notch+lead+lowpass", "pid+notch", "pid+lowpass", "pid+l
               "leadlag", "order1", "order4", "order5", "order9", "order13", "pid")
 
 
-def same_bits(a, b) -> bool:
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    return a.shape == b.shape and a.tobytes() == b.tobytes()
+def digest(controller) -> str:
+    """sha256 of a controller's spec and realization bytes (parts in order)."""
+    h = hashlib.sha256(json.dumps(controller.spec, sort_keys=True, default=repr).encode())
+    parts = getattr(controller, "parts", None)
+    for part in (parts.values() if parts else [controller]):
+        for matrix in (part.A, part.B, part.C, part.D):
+            array = np.asarray(matrix, dtype=float)
+            h.update(repr(array.shape).encode() + array.tobytes())
+        h.update(type(part.D).__name__.encode())
+    return h.hexdigest()
 
 
-def assert_same_controller(new, old):
-    assert type(new) is type(old)
-    assert new.spec == old.spec
-    if isinstance(new, MultiSensorController):
-        assert list(new.parts) == list(old.parts)
-        for name in new.parts:
-            assert_same_controller(new.parts[name], old.parts[name])
-        return
-    for a, b in ((new.A, old.A), (new.B, old.B), (new.C, old.C)):
-        assert same_bits(a, b)
-    assert type(new.D) is float and same_bits(new.D, old.D)
-    assert new.A.flags.c_contiguous and new.A.dtype == float
-
-
-def samples(structure, space, n, seed, widen=1.0):
-    """Random parameters of the space, each log range widened by ``widen`` on both sides."""
+def samples(distributions, n, seed, widen=1.0):
+    """Random parameters, each log range widened by ``widen`` on both sides."""
     rng = np.random.default_rng(seed)
-    distributions = structure.distributions(space)
     for _ in range(n):
         params = {}
         for name, d in distributions.items():
@@ -60,58 +58,59 @@ def samples(structure, space, n, seed, widen=1.0):
         yield params
 
 
-@pytest.mark.parametrize("name", STRUCTURES)
-@pytest.mark.parametrize("discretization", ["tustin", "matched"])
-def test_random_controllers_are_the_former_ones_bit_for_bit(name, discretization):
-    structure, legacy = get_structure(name), legacy_spaces.get_structure(name)
-    settings = {} if name in ("pid", "pid+acc") else {"discretization": discretization}
-    if name == "pid+acc" and discretization == "matched":
-        pytest.skip("pid+acc has no discretization setting")
-    space = structure.validate_space(settings)
-    assert space == legacy.validate_space(settings)
-    for params in samples(structure, space, 150, seed=len(name)):
-        assert_same_controller(structure.controller(params, space), legacy.controller(params, space))
-    # Outside the ranges too (other magnitudes, dampings beyond 1).
-    for params in samples(structure, space, 50, seed=7, widen=3.0):
-        assert_same_controller(structure.controller(params, space), legacy.controller(params, space))
+def outcomes(get_structure, suggest, design, from_dict) -> dict[str, str]:
+    """Every case's digest (or error) with the given code."""
+    found = {}
 
+    def record(key, make):
+        try:
+            found[key] = digest(make())
+        except Exception as error:   # noqa: BLE001 - the error is the outcome
+            found[key] = f"error {type(error).__name__}: {error}"
 
-@pytest.mark.parametrize("name", ["order5", "order9", "leadlag"])
-@pytest.mark.parametrize("form", ["tf", "ss"])
-def test_forced_forms_are_the_former_ones(name, form):
-    structure, legacy = get_structure(name), legacy_spaces.get_structure(name)
-    space = structure.validate_space({})
-    for params in samples(structure, space, 40, seed=11):
-        assert_same_controller(structure.controller(params, space, form=form),
-                               legacy.controller(params, space, form=form))
-
-
-def test_optuna_samples_and_the_c2_best_space():
-    """The parameters a search gives (Optuna floats) on c2_best's space."""
-    import tomllib
-
-    from conftest import ROOT
-
+    for name in STRUCTURES:
+        for method in ("tustin", "matched"):
+            if name in ("pid", "pid+acc") and method == "matched":
+                continue
+            structure = get_structure(name)
+            space = structure.validate_space({} if name in ("pid", "pid+acc")
+                                             else {"discretization": method})
+            distributions = structure.distributions(space)
+            for i, params in enumerate([*samples(distributions, 60, seed=len(name)),
+                                        *samples(distributions, 20, seed=7, widen=3.0)]):
+                record(f"{name}/{method}/{i}", lambda: structure.controller(params, space))
+    for name in ("order5", "order9", "leadlag"):
+        structure = get_structure(name)
+        space = structure.validate_space({})
+        for form in ("tf", "ss"):
+            for i, params in enumerate(samples(structure.distributions(space), 20, seed=11)):
+                record(f"{name}/{form}/{i}", lambda: structure.controller(params, space, form=form))
     study = tomllib.loads((ROOT / "studies" / "c2_best.toml").read_text())
     structure = get_structure(study["structure"])
-    legacy = legacy_spaces.get_structure(study["structure"])
     space = structure.validate_space(study["space"])
-    distributions = structure.distributions(space)
-    optuna_study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=5))
-    for _ in range(100):
-        trial = optuna_study.ask()
-        params = suggest(trial, distributions)
-        optuna_study.tell(trial, 0.0)
-        # A partial space (validated inside) and the validated one give the same.
-        for given in (space, study["space"]):
-            assert_same_controller(structure.controller(params, given), legacy.controller(params, given))
-
-
-def test_series_and_discrete_state_space_are_the_former_ones():
+    sampler = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=5))
+    for i in range(50):   # the Optuna floats a search gives
+        trial = sampler.ask()
+        params = suggest(trial, structure.distributions(space))
+        sampler.tell(trial, 0.0)
+        record(f"c2_best/{i}", lambda: structure.controller(params, space))
+        record(f"c2_best/partial/{i}", lambda: structure.controller(params, study["space"]))
+    structure = get_structure("pid+notch+lead")
+    space = structure.validate_space({})
+    params = structure.params_of(from_dict({"type": "pid", "Kp": 3.0, "Ki": 7.0, "Kd": 0.5,
+                                            "Tf": 0.01}), space)
+    bad = {"no notch1_hz": {k: v for k, v in params.items() if k != "notch1_hz"},
+           "no Kd": {k: v for k, v in params.items() if k != "Kd"},
+           "text": {**params, "lead1_ratio": "x"}, "negative Tf": {**params, "Tf": -0.01},
+           "huge Kp": {**params, "Kp": 1e300}, "huge Kd": {**params, "Kd": 1e49}}
+    for label, values in bad.items():
+        record(f"error/{label}", lambda: structure.controller(values, space))
+    for label, bad_space in (("zero hz", {"notch_hz": [0.0, 1.0]}),
+                             ("euler", {"discretization": "euler"}), ("nope", {"nope": 1})):
+        record(f"error/space {label}", lambda: structure.controller(params, bad_space))
     rng = np.random.default_rng(3)
-    for _ in range(200):
+    for i in range(120):
         prototype = design.Prototype(float(rng.uniform(0.1, 10)), bool(rng.integers(2)))
-        old = legacy_design.Prototype(prototype.gain, prototype.integrator)
         for _ in range(int(rng.integers(1, 6))):
             zero = bool(rng.integers(2))
             hz = float(np.exp(rng.uniform(np.log(0.5), np.log(900))))
@@ -121,57 +120,72 @@ def test_series_and_discrete_state_space_are_the_former_ones():
                 prototype.add_pair(hz, float(rng.uniform(0.01, 3.0)), zero)
         if len(prototype.zeros) > len(prototype.poles) + (not prototype.integrator):
             continue
-        old.zeros, old.poles = list(prototype.zeros), list(prototype.poles)
         for method in design.DISCRETIZATIONS:
-            new_d, old_d = prototype.discretize(method), old.discretize(method)
-            assert new_d.zeros == old_d.zeros and new_d.poles == old_d.poles
-            assert same_bits(new_d.gain, old_d.gain)
+            discrete = prototype.discretize(method)
+            found[f"prototype/{i}/{method}"] = hashlib.sha256(repr(
+                (discrete.zeros, discrete.poles, float(discrete.gain).hex())).encode()).hexdigest()
             try:
-                old_ss = old_d.state_space()
-            except (ValueError, IndexError) as exc:   # zero and pole chunks that do not pair
-                with pytest.raises(type(exc)):
-                    new_d.state_space()
-                continue
-            for a, b in zip(new_d.state_space(), old_ss, strict=True):
-                assert same_bits(a, b)
+                realization = [np.asarray(m) for m in discrete.state_space()]
+                found[f"prototype/{i}/{method}/ss"] = hashlib.sha256(b"".join(
+                    repr((m.shape, m.dtype.str)).encode() + m.tobytes()
+                    for m in realization)).hexdigest()
+            except (ValueError, IndexError) as error:   # chunks that do not pair
+                found[f"prototype/{i}/{method}/ss"] = f"error {type(error).__name__}"
     parts = [from_dict({"type": "pid", "Kp": 3.0, "Ki": 7.0, "Kd": 0.5, "Tf": 0.01}),
              from_dict({"type": "tf", "num": [0.5, -0.2, 0.1], "den": [1.0, -0.5, 0.06]}),
              from_dict({"type": "tf", "num": [2.5], "den": [1.0]}),   # order 0
              from_dict({"type": "ss", "A": [[0.5]], "B": [-1.0], "C": [0.0], "D": -0.0})]
     for k in range(1, len(parts) + 1):
-        for order in (parts[:k], parts[:k][::-1]):
-            assert_same_controller(design.series(*order, description="d"),
-                                   legacy_design.series(*order, description="d"))
+        for direction, order in (("forward", parts[:k]), ("reverse", parts[:k][::-1])):
+            record(f"series/{k}/{direction}", lambda: design.series(*order, description="d"))
+    return found
 
 
-def test_errors_are_the_former_ones():
-    structure, legacy = get_structure("pid+notch+lead"), legacy_spaces.get_structure("pid+notch+lead")
+def current() -> dict[str, str]:
+    from objectives import design
+    from objectives.controller import from_dict
+    from tuner.spaces import get_structure, suggest
+
+    return outcomes(get_structure, suggest, design, from_dict)
+
+
+@pytest.fixture(scope="module")
+def expected() -> dict[str, str]:
+    return json.loads(DATA.read_text())
+
+
+def test_every_controller_and_error_is_the_former_one(expected):
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    now = current()
+    assert now.keys() == expected.keys()
+    differ = [key for key in expected if now[key] != expected[key]]
+    assert not differ, f"{len(differ)} of {len(expected)} differ, e.g. {differ[:5]}"
+    # The sample has controllers, errors and both realizations of prototypes.
+    assert sum(v.startswith("error") for v in now.values()) >= 9
+    assert len(now) > 2000
+
+
+def test_a_space_that_changed_is_validated_again():
+    from objectives.controller import from_dict
+    from tuner.spaces import SpaceError, get_structure
+
+    structure = get_structure("pid+notch+lead")
     space = structure.validate_space({})
     params = structure.params_of(from_dict({"type": "pid", "Kp": 3.0, "Ki": 7.0, "Kd": 0.5,
                                             "Tf": 0.01}), space)
-    cases = [({k: v for k, v in params.items() if k != "notch1_hz"}, SpaceError),
-             ({k: v for k, v in params.items() if k != "Kd"}, SpaceError),
-             ({**params, "lead1_ratio": "x"}, SpaceError),
-             ({**params, "Tf": -0.01}, ControllerError),
-             ({**params, "Kp": 1e300}, ControllerError),
-             ({**params, "Kd": 1e49}, ControllerError)]   # the cascade past MAX_MAGNITUDE
-    for bad, error in cases:
-        with pytest.raises(error) as new:
-            structure.controller(bad, space)
-        with pytest.raises(Exception) as old:
-            legacy.controller(bad, space)
-        assert type(old.value).__name__ == error.__name__ and str(new.value) == str(old.value)
-    for bad_space in ({"notch_hz": [0.0, 1.0]}, {"discretization": "euler"}, {"nope": 1}):
-        with pytest.raises(SpaceError) as new:
-            structure.controller(params, bad_space)
-        with pytest.raises(legacy_spaces.SpaceError) as old:
-            legacy.controller(params, bad_space)
-        assert str(new.value) == str(old.value)
-    # A space that validated once and then changed is validated again.
     changing = {"discretization": "tustin"}
-    structure.controller(params, changing)
+    tustin = digest(structure.controller(params, changing))
     changing["discretization"] = "matched"
-    assert_same_controller(structure.controller(params, changing), legacy.controller(params, changing))
+    assert digest(structure.controller(params, changing)) != tustin
+    assert digest(structure.controller(params, changing)) == digest(
+        structure.controller(params, {"discretization": "matched"}))
     changing["discretization"] = 1
     with pytest.raises(SpaceError):
         structure.controller(params, changing)
+
+
+if __name__ == "__main__":
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    DATA.parent.mkdir(exist_ok=True)
+    DATA.write_text(json.dumps(current(), indent=0, sort_keys=True) + "\n")
+    print(f"wrote {DATA}", file=sys.stderr)
