@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from search_progress import dump_toml  # noqa: E402
-from trial_cost import BASELINE, simulated_runs  # noqa: E402
+from trial_cost import baseline_worktree, simulated_runs  # noqa: E402
 
 
 def search(engine: Path, label: str, folder: Path, seed: int, limit: dict) -> tuple[int, float, float | None]:
@@ -67,15 +67,9 @@ def main() -> None:
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     folder = Path(tempfile.mkdtemp(prefix="equal_budget_"))
-    baseline = folder / "f6aff78"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(baseline),
-                    BASELINE], check=True)
-    try:
-        with concurrent.futures.ThreadPoolExecutor(args.parallel) as pool:
-            rows = list(pool.map(lambda s: pair(baseline, folder, s, args.trials), args.seeds))
-    finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(baseline)],
-                       check=False)
+    with baseline_worktree(folder) as baseline, \
+            concurrent.futures.ThreadPoolExecutor(args.parallel) as pool:
+        rows = list(pool.map(lambda s: pair(baseline, folder, s, args.trials), args.seeds))
     print(f"c2_best, f6aff78 for {args.trials:,} trials per seed, this engine with the same "
           "simulated run-equivalents as its budget (one thread each)")
     print(f"{'seed':<6}{'budget':>10}{'f6aff78 trials':>16}{'best V_C2':>11}"

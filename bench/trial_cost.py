@@ -21,6 +21,7 @@ for trials/s; ms outside simulation is measured with one thread.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import statistics
@@ -29,6 +30,7 @@ import sys
 import tempfile
 import time
 import tomllib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,6 +54,19 @@ class Outcome:
     runs_per_trial: float
     outside_ms: float
     best: float | None
+
+
+@contextlib.contextmanager
+def baseline_worktree(folder: Path) -> Iterator[Path]:
+    """A git worktree of :data:`BASELINE` in ``folder`` (removed afterwards)."""
+    path = folder / BASELINE
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(path),
+                    BASELINE], check=True)
+    try:
+        yield path
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)],
+                       check=False)
 
 
 def run_time_s(repeats: int = 21) -> float:
@@ -124,10 +139,7 @@ def main() -> None:
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     folder = Path(tempfile.mkdtemp(prefix="trial_cost_"))
-    baseline = folder / "f6aff78"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(baseline),
-                    BASELINE], check=True)
-    try:
+    with baseline_worktree(folder) as baseline:
         run_s = run_time_s()
         engines = {"f6aff78": baseline, "new": ROOT}
         for name, engine in engines.items():   # each builds its rollout once, not in a timed run
@@ -156,9 +168,6 @@ def main() -> None:
             if jobs == 1:
                 print("(ms outside simulation: wall time per trial minus its simulated "
                       "run-equivalents x one run; meaningful with one thread)")
-    finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(baseline)],
-                       check=False)
 
 
 if __name__ == "__main__":

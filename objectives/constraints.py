@@ -130,15 +130,8 @@ def spectral_radius(parameters: tuple[float, ...], controller: Controller | Mult
     so, which makes a zero tool-acceleration part give the motor-only radius
     exactly.
     """
-    radius = 0.0
-    if isinstance(controller, MultiSensorController):
-        acting = {name: part for name, part in controller.parts.items() if not part.silent}
-        if tuple(acting) == ("motor",):
-            for part in controller.parts.values():
-                if part is not acting["motor"] and part.order:
-                    radius = max(radius, _radius(part.A))
-            controller = acting["motor"]
-    return max(radius, _radius(closed_loop_matrix(parameters, controller, slope, gain,
+    radius, acting = _acting(controller)
+    return max(radius, _radius(closed_loop_matrix(parameters, acting, slope, gain,
                                                   delay_samples)))
 
 
