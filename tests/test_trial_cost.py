@@ -207,3 +207,15 @@ def test_the_schedule_is_the_same_with_any_number_of_threads():
         else:
             assert a.to_dict() == b.to_dict() and a.simulated_runs == b.simulated_runs
     assert outcomes == {Stopped, Evaluation}
+
+
+@pytest.mark.slow
+def test_budget_is_shared_by_workers(tmp_path):
+    study_file = budget_study(tmp_path, 80)
+    done = tuner(tmp_path, "run", study_file, "--workers", "2")
+    assert done.returncode == 0, done.stderr
+    study, spent_all = charges(tmp_path)
+    # Every worker stops once the study's total reaches the budget (read from the
+    # storage twice a second, so the others' last trials may go past it).
+    assert 80 <= sum(spent_all) < 80 + 200
+    assert spent(study)[2] == pytest.approx(sum(spent_all))
