@@ -184,7 +184,9 @@ def test_the_chain_rule_runs_through_both_parts(tmp_path, monkeypatch):
         down[i] -= h
         fd = (Linear().value_and_gradient(problem.controller(up))[0]
               - Linear().value_and_gradient(problem.controller(down))[0]) / (2 * h)
-        assert gradient[i] == pytest.approx(fd, rel=1e-6, abs=1e-9), name
+        # Both sides are central differences (steps 1e-6 relative and 1e-5): they
+        # agree to about 1e-6 relative, which rounding alone moves between machines.
+        assert gradient[i] == pytest.approx(fd, rel=1e-5, abs=1e-8), name
     assert gradient[problem.names.index("acc_gain")] != 0
 
 
