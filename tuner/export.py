@@ -6,7 +6,8 @@ Studies are written by :mod:`tuner.search` into an Optuna RDB storage (e.g.
 (role C2). Each study carries a ``"definition"`` user attr (role, structure,
 objectives, ...), and each complete trial the user attrs ``V_nom``, ``V1``,
 ``V2``, ``V``, ``V_C2``, ``feasible``, ``n_violations``, the measures
-``nom_e1`` .. ``M2_T_RMS``, ``controller``, ``role`` and ``source``.
+``nom_e1`` .. ``M2_T_RMS``, ``controller``, ``role`` and ``source``; every
+trial, stopped ones too, ``simulated_runs`` (:mod:`tuner.budget`).
 
 Only *feasible* complete trials (user attr ``feasible``) count as results:
 the best trial, the Pareto set and the exported controllers ignore the others,
