@@ -9,7 +9,7 @@ the medians over the pairs of
 * simulated run-equivalents per trial (this engine: the trials' own
   ``simulated_runs``; f6aff78: from each stopped trial's "after N of 23 runs"),
 * ms per trial outside simulation (one thread: wall time per trial minus the
-  simulated run-equivalents times one run's rollout time, measured here),
+  simulated run-equivalents times one run's rollout time, each engine's own),
 * the best feasible V_C2 after the equal wall time,
 
 and the ratios new / old. ``--jobs 2`` (both cores) is the issue's setting
@@ -69,21 +69,36 @@ def baseline_worktree(folder: Path) -> Iterator[Path]:
                        check=False)
 
 
-def run_time_s(repeats: int = 21) -> float:
-    """One full-length run of the reference PID on Mnom, compiled (median)."""
-    from objectives.controller import load
-    from objectives.loop import simulate
-    from objectives.models import model_sets
+RUN_TIME = """
+import statistics, time, tomllib
+from objectives.controller import load
+from objectives.loop import simulate
+from objectives.models import model_sets
+from tuner.spaces import get_structure
+study = tomllib.loads(open("studies/c2_best.toml").read())
+structure = get_structure(study["structure"])
+space = structure.validate_space(study["space"])
+# The reference PID as a point of c2_best's structure: an order-9 rollout, as its trials'.
+controller = structure.controller(
+    structure.params_of(load("studies/reference_pid.json"), space), space)
+model = model_sets()["nom"][0]
+simulate(model.parameter_vector, controller)   # build, load
+times = []
+for _ in range({repeats}):
+    started = time.perf_counter()
+    simulate(model.parameter_vector, controller)
+    times.append(time.perf_counter() - started)
+print(statistics.median(times))
+"""
 
-    controller = load(ROOT / "studies" / "reference_pid.json")
-    model = model_sets()["nom"][0]
-    simulate(model.parameter_vector, controller)   # compile, load
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        simulate(model.parameter_vector, controller)
-        times.append(time.perf_counter() - started)
-    return statistics.median(times)
+
+def run_time_s(engine: Path, repeats: int = 21) -> float:
+    """One full-length run on Mnom of an order-9 controller of c2_best's structure with
+    ``engine``'s compiled rollout (median), in a process of its own."""
+    done = subprocess.run([sys.executable, "-c", RUN_TIME.format(repeats=repeats)], cwd=engine,
+                          env={**os.environ, "PYTHONPATH": str(engine)}, check=True,
+                          capture_output=True, text=True)
+    return float(done.stdout.strip())
 
 
 def simulated_runs(trial: optuna.trial.FrozenTrial) -> float:
@@ -140,19 +155,20 @@ def main() -> None:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     folder = Path(tempfile.mkdtemp(prefix="trial_cost_"))
     with baseline_worktree(folder) as baseline:
-        run_s = run_time_s()
         engines = {"f6aff78": baseline, "new": ROOT}
         for name, engine in engines.items():   # each builds its rollout once, not in a timed run
-            run(engine, f"{name}-warm-up", folder, 5.0, 1, run_s)
+            run(engine, f"{name}-warm-up", folder, 5.0, 1, 0.0)
+        run_s = {name: run_time_s(engine) for name, engine in engines.items()}
         print(f"{STUDY}, seed 1, {args.seconds:g} s per run, {args.pairs} alternating pairs "
-              f"per setting; one run = {run_s * 1e3:.2f} ms (54,000 samples, compiled)")
+              f"per setting; one run (54,000 samples, compiled): "
+              + ", ".join(f"{name} {t * 1e3:.2f} ms" for name, t in run_s.items()))
         for jobs in sorted({1, args.jobs}):
             rows: dict[str, list[Outcome]] = {name: [] for name in engines}
             for pair in range(args.pairs):
                 names = list(engines) if pair % 2 == 0 else list(reversed(engines))
                 for name in names:
                     rows[name].append(run(engines[name], f"{name}-j{jobs}-{pair}", folder,
-                                          args.seconds, jobs, run_s))
+                                          args.seconds, jobs, run_s[name]))
             old, new = medians(rows["f6aff78"]), medians(rows["new"])
             print(f"\nn_jobs {jobs} (medians of {args.pairs})")
             print(f"{'':<34}{'f6aff78':>12}{'new':>12}{'new/old':>10}")

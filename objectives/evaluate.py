@@ -284,8 +284,9 @@ class Evaluator:
         sets = OBJECTIVE_SETS[objective]
         enters = [s for s in specs if s.scored and s.model.set_name in sets]
         rank = {name: i for i, name in enumerate(first)}
+        entering = {id(s) for s in enters}   # by identity: comparing specs compares models
         order = (sorted(enters, key=lambda s: rank.get(s.model.name, len(rank)))
-                 + [s for s in specs if s not in enters])
+                 + [s for s in specs if id(s) not in entering])
         staged = _StagedEvaluation(controller, objective, violation_cost, self.compiled,
                                    self.method, order)
         if violation_cost is not None:
