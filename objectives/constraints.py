@@ -12,9 +12,10 @@ call per matrix size.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -279,24 +280,24 @@ _PLANT_PARTS: dict[tuple, _PlantPart] = {}
 _CACHE_SIZE = 256
 
 
+def _cached(cache: dict, key: tuple, make: Callable[[], Any]) -> Any:
+    """``cache[key]``, made first if missing (the cache cleared when full)."""
+    value = cache.get(key)
+    if value is None:
+        if len(cache) >= _CACHE_SIZE:
+            cache.clear()
+        value = cache[key] = make()
+    return value
+
+
 def _batch(keys: tuple, sensors: tuple[str, ...], nc: int) -> _Batch:
     identity = (sensors, nc) + tuple((id(p), g, d) for p, g, d in keys)
-    batch = _BATCHES.get(identity)
-    if batch is None:
-        if len(_BATCHES) >= _CACHE_SIZE:
-            _BATCHES.clear()
-        batch = _BATCHES[identity] = _Batch(keys, sensors, nc)
-    return batch
+    return _cached(_BATCHES, identity, lambda: _Batch(keys, sensors, nc))
 
 
 def _plant_part(parameters: tuple[float, ...], sensors: tuple[str, ...], d: int) -> _PlantPart:
-    key = (parameters, sensors, d)
-    part = _PLANT_PARTS.get(key)
-    if part is None:
-        if len(_PLANT_PARTS) >= _CACHE_SIZE:
-            _PLANT_PARTS.clear()
-        part = _PLANT_PARTS[key] = _PlantPart(parameters, sensors, d)
-    return part
+    return _cached(_PLANT_PARTS, (parameters, sensors, d),
+                   lambda: _PlantPart(parameters, sensors, d))
 
 
 def _stack_radii(M: np.ndarray) -> np.ndarray:
