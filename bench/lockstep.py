@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import ctypes
-import os
 import statistics
 import time
 from pathlib import Path

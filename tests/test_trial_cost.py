@@ -13,7 +13,7 @@ from conftest import ROOT
 from objectives import benchmark as bm
 from objectives.controller import load
 from objectives.disturbances import disturbances
-from objectives.evaluate import (CHECKPOINTS, OBJECTIVE_SETS, Evaluation, Evaluator, Penalty,
+from objectives.evaluate import (CHECKPOINTS, Evaluation, Evaluator, Penalty,
                                  Stopped, worst_models)
 from objectives.loop import Response, Simulation, simulate
 from objectives.measures import RunningMeasures, measures
