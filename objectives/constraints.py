@@ -12,7 +12,7 @@ call per matrix size.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from typing import Any
@@ -347,18 +347,34 @@ def check_run(*, model: str, controller: str, case: str, bounded: bool, max_abs_
     elif limit_cycle_um > bm.LIMIT_CYCLE_LIMIT_UM:
         found.append(violation(f"limit cycle <= {bm.LIMIT_CYCLE_LIMIT_UM:g} um", *where,
                                limit_cycle_um, bm.LIMIT_CYCLE_LIMIT_UM))
-    for slope, radius in spectral_radii.items():
-        if not radius < bm.SPECTRAL_RADIUS_LIMIT:
-            found.append(violation(spectral_radius_name(slope), *where,
-                                   radius, bm.SPECTRAL_RADIUS_LIMIT))
+    found += radius_violations(model, controller, case, spectral_radii)
     if bounded and measures is not None:
-        if not measures["T_NOISE"] < bm.T_NOISE_LIMIT:
-            found.append(violation(f"T_NOISE < {bm.T_NOISE_LIMIT:g} Nm", *where,
-                                   measures["T_NOISE"], bm.T_NOISE_LIMIT))
-        if settling_limit_s is not None:
-            for i in range(1, bm.SETTLING_WINDOWS + 1):
-                value = measures[f"Ts{i}"]
-                if not value < settling_limit_s:
-                    found.append(violation(f"Ts{i} < {settling_limit_s:g} s", *where,
-                                           value, settling_limit_s))
+        found += measure_violations(model, controller, case, measures, settling_limit_s)
+    return found
+
+
+def radius_violations(model: str, controller: str, case: str,
+                      spectral_radii: dict[str, float]) -> list[Violation]:
+    """The linear stability violations of one run's spectral radii (by gear slope)."""
+    return [violation(spectral_radius_name(slope), model, controller, case, radius,
+                      bm.SPECTRAL_RADIUS_LIMIT)
+            for slope, radius in spectral_radii.items() if not radius < bm.SPECTRAL_RADIUS_LIMIT]
+
+
+def measure_violations(model: str, controller: str, case: str, measures: Mapping[str, float],
+                       settling_limit_s: float | None = None) -> list[Violation]:
+    """T_NOISE's and (with ``settling_limit_s``) the settling times' violations
+    among ``measures``: a bounded regular run's, or those of its measures
+    that are final so far (a key left out is not checked)."""
+    found = []
+    where = (model, controller, case)
+    if "T_NOISE" in measures and not measures["T_NOISE"] < bm.T_NOISE_LIMIT:
+        found.append(violation(f"T_NOISE < {bm.T_NOISE_LIMIT:g} Nm", *where,
+                               measures["T_NOISE"], bm.T_NOISE_LIMIT))
+    if settling_limit_s is not None:
+        for i in range(1, bm.SETTLING_WINDOWS + 1):
+            value = measures.get(f"Ts{i}")
+            if value is not None and not value < settling_limit_s:
+                found.append(violation(f"Ts{i} < {settling_limit_s:g} s", *where,
+                                       value, settling_limit_s))
     return found

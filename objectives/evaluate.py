@@ -379,30 +379,25 @@ class _PartialRun:
         return self._known[passed]
 
     def _known_after(self, passed: int) -> list[constraints.Violation]:
+        spec = self.spec
         if passed == len(CHECKPOINTS):
-            return [v for v in self.result.violations if not v.constraint.startswith(
-                _SPECTRAL_RADIUS)]
-        if not passed or not self.spec.regular or not self.bounded[passed - 1]:
+            return [v for v in self.result.violations if v.constraint not in _RADIUS_NAMES]
+        if not passed or not spec.regular or not self.bounded[passed - 1]:
             return []
         at = CHECKPOINTS[passed - 1]
-        where = (self.spec.model.name, self.spec.controller, self.spec.case)
-        found = []
-        noise = self.running.exact_noise()
-        if at >= bm.NOISE_WINDOW[1] and noise is not None and not noise < bm.T_NOISE_LIMIT:
-            found.append(constraints.violation(f"T_NOISE < {bm.T_NOISE_LIMIT:g} Nm", *where,
-                                               noise, bm.T_NOISE_LIMIT))
-        if self.spec.settling_checked:
-            limit = bm.SETTLING_LIMIT_S[self.spec.model.set_name]
-            for i in range(bm.SETTLING_WINDOWS):
-                value = self.running.exact_settling(i)
-                ended = at >= bm.WINDOW_STARTS[i] + bm.WINDOW_SAMPLES
-                if ended and value is not None and not value < limit:
-                    found.append(constraints.violation(f"Ts{i + 1} < {limit:g} s", *where,
-                                                       value, limit))
-        return found
+        final = {}
+        if at >= bm.NOISE_WINDOW[1]:
+            final["T_NOISE"] = self.running.exact_noise()
+        for i in range(bm.SETTLING_WINDOWS):
+            if at >= bm.WINDOW_STARTS[i] + bm.WINDOW_SAMPLES:
+                final[f"Ts{i + 1}"] = self.running.exact_settling(i)
+        limit = bm.SETTLING_LIMIT_S[spec.model.set_name] if spec.settling_checked else None
+        return constraints.measure_violations(spec.model.name, spec.controller, spec.case,
+                                              final, limit)
 
 
-_SPECTRAL_RADIUS = constraints.spectral_radius_name("low").split(" (")[0]
+#: The linear checks' constraint names (counted apart, as soon as a run is reached).
+_RADIUS_NAMES = frozenset(constraints.spectral_radius_name(s) for s in constraints.GEAR_SLOPES)
 
 
 class _StagedEvaluation:
@@ -438,7 +433,8 @@ class _StagedEvaluation:
         cases = [(s.model.parameters, s.gain, s.delay_samples) for s in specs]
         for spec, radii in zip(specs, constraints.spectral_radii_many(cases, self.controller)):
             self.radii[id(spec)] = radii
-            self.linear[id(spec)] = _radius_violations(spec, radii)
+            self.linear[id(spec)] = constraints.radius_violations(
+                spec.model.name, spec.controller, spec.case, radii)
             self._known += self.linear[id(spec)]
 
     def _run(self, spec: RunSpec) -> _PartialRun:
@@ -489,7 +485,8 @@ class _StagedEvaluation:
             if id(spec) not in self.linear:
                 if id(spec) not in self.radii:
                     self.radii[id(spec)] = spectral_radii(spec, self.controller)
-                self.linear[id(spec)] = _radius_violations(spec, self.radii[id(spec)])
+                self.linear[id(spec)] = constraints.radius_violations(
+                    spec.model.name, spec.controller, spec.case, self.radii[id(spec)])
                 self._known += self.linear[id(spec)]
 
     def step(self) -> None:
@@ -575,12 +572,6 @@ class _StagedEvaluation:
         """The :class:`Profile` of this (complete) evaluation, whose objective is ``value``."""
         return Profile(self.objective, value, {_spec_key(run.spec): run.trace
                                                for run in self.runs.values() if run.spec.scored})
-
-
-def _radius_violations(spec: RunSpec, radii: dict[str, float]) -> list[constraints.Violation]:
-    return [constraints.violation(constraints.spectral_radius_name(slope), spec.model.name,
-                                  spec.controller, spec.case, radius, bm.SPECTRAL_RADIUS_LIMIT)
-            for slope, radius in radii.items() if not radius < bm.SPECTRAL_RADIUS_LIMIT]
 
 
 _WEIGHTS = np.array(bm.WEIGHTS)
