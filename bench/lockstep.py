@@ -51,6 +51,7 @@ from objectives.controller import load
 from objectives.kernels import zoh_kernel
 from objectives.executor import StridedExecutor
 from objectives.loop import (DISCRETIZATION_SIZE, N_SEGMENTS, compile_library, discretization,
+                             fill_template,
                              loop_parameters, rollout, benchmark_inputs, segment_function,
                              step_function, zoh_function)
 from objectives.models import model_sets
@@ -67,45 +68,19 @@ PLAIN = ("-O2",)
 # baseline, the loader picking the clone for the CPU it runs on.
 CLONES = ("-O3", "-fopenmp-simd", "-ffp-contract=off", "-fno-trapping-math")
 
-# The one-run driver of today (objectives/drivers/rollout_exact.c as of f6aff78), here
-# only to rebuild it with other flags: one run, its state from zero.
+# Today's one-run driver (objectives/drivers/rollout_exact.c calling CasADi's zoh), here
+# only to rebuild it with other flags, behind this bench's calling convention.
 ONE_RUN = r"""
-int {name}_rollout(const double* params, const double* tables, const double* inputs, long n,
-                   long lanes, double* z, double* u, long* n_fallback, int* failed) {
-  const double** arg; double** res; casadi_int* iw; double* w;
-  double state[{nstate}], next[{nstate}], out[3], segment = 0;
-  long fallbacks = 0;
-  int status = {name}_alloc(&arg, &res, &iw, &w);
+int {name}_one(const double* params, const double* tables, const double* inputs, long n,
+               long lanes, double* z, double* u, long* n_fallback, int* failed) {
+  double state[{nstate}];
   (void)lanes;
   memset(state, 0, sizeof state);
-  if (!status) {
-    arg[0] = state; arg[1] = params; res[0] = &segment;
-    status = {segment}(arg, res, iw, w, 0);
-  }
-  for (long k = 0; k < n && !status; ++k) {
-    if (!(segment >= 0 && segment < {nsegments})) { status = 2; break; }
-    arg[0] = state; arg[1] = inputs + {ninputs} * k; arg[2] = params;
-    arg[3] = tables + {blocksize} * (long)segment;
-    res[0] = next; res[1] = out;
-    if ({zoh}(arg, res, iw, w, 0)) { status = 1; break; }
-    if (out[2] == segment) {
-      memcpy(state, next, sizeof state);
-    } else {
-      ++fallbacks;
-      arg[0] = state; arg[1] = inputs + {ninputs} * k; arg[2] = params;
-      res[0] = next; res[1] = out;
-      if ({step}(arg, res, iw, w, 0)) { status = 1; break; }
-      memcpy(state, next, sizeof state);
-      arg[0] = state; arg[1] = params; res[0] = &segment;
-      if ({segment}(arg, res, iw, w, 0)) { status = 1; break; }
-    }
-    z[k] = out[0]; u[k] = out[1];
-  }
-  *n_fallback = fallbacks; *failed = status;
-  free(arg); free(res); free(iw); free(w);
+  *failed = {name}_rollout(params, tables, inputs, n, state, z, u, n_fallback);
   return 0;
 }
 """
+
 
 # Lane loop: lane l's state at states + l * nstate, its params at params + l * nparams,
 # its table at tables + l * ntable; outputs z, u are lanes x n (lane-major).
@@ -269,16 +244,23 @@ class Lockstep:
         elif kind == "simd":
             values["lanes_function"] = f"{name}_zoh_lanes"
             template = lane_kernel(order, lanes, name, sensors) + SIMD_LANES
+        elif kind == "one":
+            template = fill_template(
+                "rollout_exact.c", exact=name, step=step.name(), segment=segment.name(),
+                zoh_call=f"if ({zoh.name()}(arg, res, iw, w, 0)) {{ status = 1; break; }}",
+                nstate=values["nstate"], ninputs=values["ninputs"], nsegments=N_SEGMENTS,
+                blocksize=BLOCK) + ONE_RUN
         else:
-            template = {"loop": LANE_LOOP, "one": ONE_RUN}[kind]
+            template = LANE_LOOP
         values["name"] = name
         driver = template
         for key, value in values.items():
             driver = driver.replace("{" + key + "}", str(value))
-        library = compile_library(name, functions, driver, optimize=flags)
+        symbol = f"{name}_one" if kind == "one" else f"{name}_rollout"
+        library = compile_library(name, functions, driver, symbols=[symbol], optimize=flags)
         if library is None:
             raise SystemExit("no C compiler: the lockstep bench needs one")
-        self.function = getattr(ctypes.CDLL(str(library)), f"{name}_rollout")
+        self.function = getattr(ctypes.CDLL(str(library)), symbol)
         self.function.restype = ctypes.c_int
         self.function.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] * 2 + [ctypes.c_void_p] * 4
         self.lanes, self.kind = lanes, kind
