@@ -236,7 +236,8 @@ class Evaluator:
     def evaluate_role_until(self, controller: Controller, role: str, objective: str,
                             stop_above: float, first: tuple[str, ...] = (),
                             violation_cost: Penalty | None = None,
-                            profile: Profile | None = None) -> Evaluation | Stopped:
+                            profile: Profile | None = None,
+                            lanes: int | None = None) -> Evaluation | Stopped:
         """:meth:`evaluate_role`, stopped as soon as ``objective`` cannot be
         ``<= stop_above``.
 
@@ -276,6 +277,10 @@ class Evaluator:
         profile : Profile or None
             The incumbent's (:attr:`Evaluation.profile`): a stopped design then
             gets a :attr:`Stopped.ranking`.
+        lanes : int, optional
+            Threads that simulate ahead besides the caller's (default
+            ``n_jobs - 1``; 0 for a caller that runs several evaluations at
+            once on its own threads).
 
         A complete result carries its own :attr:`Evaluation.profile`; with
         ``stop_above = inf`` this is a full evaluation that has one.
@@ -295,7 +300,8 @@ class Evaluator:
         if staged.bound() > stop_above:   # the linear checks alone decide
             return staged.stopped(stop_above, len(specs), profile)
         # Lanes share this evaluation's state: threads of this process only.
-        lanes = ([self.executor.submit(staged.simulate_ahead) for _ in range(self.n_jobs - 1)]
+        lanes = self.n_jobs - 1 if lanes is None else lanes
+        lanes = ([self.executor.submit(staged.simulate_ahead) for _ in range(lanes)]
                  if self.executor.threads else [])
         try:
             while staged.current < len(order):
@@ -619,6 +625,19 @@ class Profile:
         if not reference > 0:
             return None
         return self.value * _objective_of({k: bounds[k] for k in progress}, self.objective) / reference
+
+    def __reduce__(self) -> tuple:
+        # One array per run, not one per checkpoint: a search sends its
+        # incumbent's profile with every sample it evaluates in another process.
+        return (_unpack_profile, (self.objective, self.value, self._packed))
+
+    @functools.cached_property
+    def _packed(self) -> dict[tuple, np.ndarray]:
+        return {key: np.array(trace) for key, trace in self.traces.items()}
+
+
+def _unpack_profile(objective: str, value: float, packed: dict[tuple, np.ndarray]) -> Profile:
+    return Profile(objective, value, {key: list(rows) for key, rows in packed.items()})
 
 
 def _measure_vector(values: dict[str, float]) -> np.ndarray:

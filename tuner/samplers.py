@@ -201,6 +201,11 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         """The next point to evaluate (for a loop that runs without Optuna trials)."""
         return self._from_unit(self._cma.ask())
 
+    def asks_left(self) -> int:
+        """Points that may be asked before the next tells: the rest of the
+        generation (its last tell updates the distribution, maybe restarts)."""
+        return self._cma.population_size - len(self._told)
+
     def tell(self, params: dict[str, float], value: float, feasible: bool) -> None:
         """The ranking value of an evaluated point: its objective, the penalized
         one if infeasible, or the lower bound of a trial stopped early."""

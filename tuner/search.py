@@ -19,6 +19,7 @@ retries (Optuna's stale-trial handling with ``RetryFailedTrialCallback``).
 
 from __future__ import annotations
 
+import collections
 import datetime
 import logging
 import math
@@ -29,7 +30,8 @@ import threading
 import time
 from pathlib import Path
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import optuna
 from optuna.study import StudyDirection
@@ -38,6 +40,7 @@ from optuna.trial import FrozenTrial, TrialState
 from objectives.controller import Controller, ControllerError, from_dict
 from objectives.evaluate import (OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Profile, Stopped,
                                  worst_models)
+from tuner.ahead import Ahead
 from tuner.budget import SIMULATED_RUNS, Budget
 from tuner.errors import InputError
 from tuner.export import best_trial, is_diverged, measure_key, plural, summary
@@ -189,21 +192,32 @@ class Objective:
             values.append(value)
         return values, attrs
 
-    def result(self, params: dict[str, float]) -> tuple[list[float] | None, dict, Stopped | None]:
-        """Evaluate one sample: ``(values, attrs, None)``, or ``(None, attrs,
-        stopped)`` when early stopping proved it cannot beat the incumbent."""
+    def against(self) -> Against | None:
+        """What the next trial is evaluated against (None without early
+        stopping): the incumbent, or this CMA-ES run's own higher best
+        (:attr:`threshold`), its worst models and its profile."""
+        if not self.early_stopping:
+            return None
+        if self.incumbent is not None and self.profile is None and self._stored_best:
+            self._profile_stored_best()
+        # Above the incumbent nothing can be the new best; above a higher
+        # threshold the same holds, and fewer trials stop.
+        limit = (math.inf if self.incumbent is None else self.incumbent
+                 if self.threshold is None else max(self.incumbent, self.threshold))
+        return Against(limit, self.first, self.profile)
+
+    def evaluate(self, params: dict[str, float], against: Against | None,
+                 lanes: int | None = None) -> Outcome:
+        """Evaluate one sample against :meth:`against`'s snapshot, changing nothing
+        (so several may run at once on threads; ``lanes``: see
+        :meth:`~objectives.evaluate.Evaluator.evaluate_role_until`)."""
+        started = datetime.datetime.now()
         controller = self.loaded.structure.controller(params, self.loaded.space)
-        if self.early_stopping:
-            if self.incumbent is not None and self.profile is None and self._stored_best:
-                self._profile_stored_best()
+        if against is not None:
             # The incumbent's worst models first: they decide most trials.
-            cost = PENALTY if self.penalize else None
-            # Above the incumbent nothing can be the new best; above a higher
-            # threshold the same holds, and fewer trials stop.
-            limit = (math.inf if self.incumbent is None else self.incumbent
-                     if self.threshold is None else max(self.incumbent, self.threshold))
-            result = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
-                                                        limit, self.first, cost, self.profile)
+            result = self.evaluator.evaluate_role_until(
+                controller, self.role, self.names[0], against.stop_above, against.first,
+                PENALTY if self.penalize else None, against.profile, lanes)
         else:
             result = self.evaluator.evaluate_role(controller, self.role)
         if isinstance(result, Stopped):
@@ -211,19 +225,31 @@ class Objective:
             attrs = {"stopped": result.reason, SIMULATED_RUNS: result.simulated_runs}
             if result.ranking is not None:
                 attrs[RANKED_AS] = result.ranking
-            return None, attrs, result
+            return Outcome(None, attrs, result, None, started, datetime.datetime.now())
         values, attrs = self._values(result, controller)
         if values is None:  # no V: kept as a result, infeasible, with the reason
             diverged = [r.spec.model.name for r in result.runs if r.measures is None and r.spec.scored]
             stopped = Stopped(math.inf, math.inf, len(result.runs), len(result.runs), diverged,
                               simulated_runs=result.simulated_runs)
             attrs["stopped"] = stopped.reason
-            return None, attrs, stopped
-        if result.feasible and (self.incumbent is None or values[0] < self.incumbent):
-            self.incumbent = values[0]
-            self.first = tuple(attrs.get("worst_models", ()))
-            self.profile = result.profile
-        return values, attrs, None
+            return Outcome(None, attrs, stopped, None, started, datetime.datetime.now())
+        profile = result.profile if result.feasible else None
+        return Outcome(values, attrs, None, profile, started, datetime.datetime.now(),
+                       result.feasible)
+
+    def commit(self, outcome: Outcome) -> None:
+        """Take an evaluated trial's outcome in: a better feasible value is the new incumbent."""
+        if outcome.feasible and (self.incumbent is None or outcome.values[0] < self.incumbent):
+            self.incumbent = outcome.values[0]
+            self.first = tuple(outcome.attrs.get("worst_models", ()))
+            self.profile = outcome.profile
+
+    def result(self, params: dict[str, float]) -> tuple[list[float] | None, dict, Stopped | None]:
+        """Evaluate one sample: ``(values, attrs, None)``, or ``(None, attrs,
+        stopped)`` when early stopping proved it cannot beat the incumbent."""
+        outcome = self.evaluate(params, self.against())
+        self.commit(outcome)
+        return outcome.values, outcome.attrs, outcome.stopped
 
     def _profile_stored_best(self) -> None:
         """The stored incumbent's :class:`Profile` (one full evaluation; a
@@ -252,10 +278,15 @@ class Objective:
         _set_attrs(trial, attrs, constraint_attrs(attrs[_CONSTRAINT_ATTR]))
         return values[0] if len(values) == 1 else values
 
-    def finished_trial(self, params: dict[str, float]) -> FrozenTrial:
-        """Evaluate one sample into a finished trial, for :func:`optimize_in_memory`."""
-        started = datetime.datetime.now()
-        values, attrs, stopped = self.result(params)
+    def finished_trial(self, params: dict[str, float], outcome: Outcome | None = None
+                       ) -> FrozenTrial:
+        """One sample as a finished trial, for :func:`optimize_in_memory`: its
+        ``outcome`` (:meth:`evaluate`d against the current :meth:`against`),
+        else evaluated now; either way committed."""
+        if outcome is None:
+            outcome = self.evaluate(params, self.against())
+        self.commit(outcome)
+        values, attrs, stopped = outcome.values, outcome.attrs, outcome.stopped
         common = {"params": params, "distributions": self.distributions}
         if stopped is not None:
             bound = stopped.lower_bound
@@ -267,8 +298,36 @@ class Objective:
             trial = optuna.trial.create_trial(
                 values=values, user_attrs=attrs,
                 system_attrs=constraint_attrs(attrs[_CONSTRAINT_ATTR]), **common)
-        trial.datetime_start, trial.datetime_complete = started, datetime.datetime.now()
+        trial.datetime_start, trial.datetime_complete = outcome.started, outcome.completed
         return trial
+
+
+@dataclass(frozen=True, eq=False)
+class Against:
+    """What a trial is evaluated against (:meth:`Objective.against`)."""
+
+    stop_above: float
+    first: tuple[str, ...]
+    profile: Profile | None
+
+    def same(self, other: Against | None) -> bool:
+        """Whether an evaluation against ``other`` would be this one's, bit for bit."""
+        return (other is not None and other.stop_above == self.stop_above
+                and other.first == self.first and other.profile is self.profile)
+
+
+class Outcome(NamedTuple):
+    """One evaluated sample (:meth:`Objective.evaluate`): objective values or
+    None, trial attributes, the stop (or divergence), and for a complete
+    feasible design its profile."""
+
+    values: list[float] | None
+    attrs: dict
+    stopped: Stopped | None
+    profile: Profile | None
+    started: datetime.datetime
+    completed: datetime.datetime
+    feasible: bool = False
 
 
 def _set_attrs(trial: optuna.Trial, user_attrs: dict, system_attrs: dict) -> None:
@@ -305,7 +364,8 @@ def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaE
 
 
 def optimize_in_memory(study: optuna.Study, objective: Objective, sampler: WarmStartCmaEs,
-                       n_trials: int | None, timeout: float | None, callbacks: list) -> None:
+                       n_trials: int | None, timeout: float | None, callbacks: list,
+                       processes: int = 1) -> None:
     """The CMA-ES loop: sample in memory, store each finished trial in one write.
 
     Optuna's ``optimize`` writes a trial's parameters, attributes and states
@@ -315,26 +375,53 @@ def optimize_in_memory(study: optuna.Study, objective: Objective, sampler: WarmS
     no RUNNING trials, so nothing to recover after a kill, which loses only
     the trial in flight. Stops at ``n_trials``, ``timeout`` or ``study.stop()``
     (a callback's), like ``optimize``.
+
+    With ``processes`` > 1 (and early stopping), the next samples of the
+    same CMA-ES generation are evaluated ahead in that many processes
+    (:class:`tuner.ahead.Ahead`), each against the incumbent as it is when
+    it starts and again if that changes before its turn: the trials, their
+    order and every stored number are the one-process loop's.
     """
     deadline = None if timeout is None else time.monotonic() + timeout
     stop = {"requested": False}
     original_stop = study.stop
     study.stop = lambda: stop.update(requested=True)  # callbacks stop the loop as in optimize
+
+    def against() -> Against | None:   # what the next trial is evaluated against
+        objective.threshold = sampler.threshold
+        return objective.against()
+
+    def sample() -> tuple[dict[str, float], Against | None]:
+        params = sampler.ask()
+        return params, against()
+
+    ahead = Ahead(objective, processes) if processes > 1 and objective.early_stopping else None
     try:
         done = 0
         number = sum(trial_counts(study)[0].values())   # in the database, no trial loaded
         while not stop["requested"] and (n_trials is None or done < n_trials):
             if deadline is not None and time.monotonic() >= deadline:
                 break
-            params = sampler.ask()
-            objective.threshold = sampler.threshold
-            stored = add_finished(study, objective.finished_trial(params), sampler, number)
+            if ahead is None:
+                params = sampler.ask()
+                trial = objective.finished_trial(params, objective.evaluate(params, against()))
+            else:
+                # Within the generation only: its last tell changes what ask samples.
+                ahead.fill(sample, sampler.asks_left() if n_trials is None
+                           else min(sampler.asks_left(), n_trials - done))
+                params, outcome = ahead.take(against())
+                trial = objective.finished_trial(params, outcome)
+            stored = add_finished(study, trial, sampler, number)
             done += 1
             number += 1
+            if ahead is not None:
+                ahead.refresh(against())
             for callback in callbacks:
                 callback(study, stored)
     finally:
         study.stop = original_stop
+        if ahead is not None:
+            ahead.close()   # samples ahead are not stored
 
 
 # --- Samplers ----------------------------------------------------------------------
@@ -651,8 +738,11 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     try:
         try:
             if isinstance(study.sampler, WarmStartCmaEs) and len(names) == 1:
+                # One of several workers keeps to its threads: a worker process on a
+                # cluster may not start processes of its own.
+                processes = (evaluator.n_jobs if evaluator.executor.threads and not quiet else 1)
                 optimize_in_memory(study, objective, study.sampler, remaining, settings.timeout,
-                                   callbacks=callbacks)
+                                   callbacks=callbacks, processes=processes)
             else:
                 study.optimize(objective, n_trials=remaining, timeout=settings.timeout,
                                callbacks=callbacks, gc_after_trial=False)
