@@ -3,6 +3,9 @@ chunked runs bit for bit, staged evaluations against full ones, and a study
 bounded by its budget of simulated run-equivalents."""
 
 import math
+import os
+import re
+import signal
 
 import numpy as np
 import optuna
@@ -133,11 +136,11 @@ def test_charge_has_a_minimum():
     assert charge(0.0) == MIN_CHARGE and charge(2.5) == 2.5
 
 
-def budget_study(folder, budget):
+def budget_study(folder, budget, n_jobs=1):
     path = folder / "spend.toml"
     path.write_text(
         f'name = "spend"\nstorage = "sqlite:///{folder}/spend.db"\ntarget = "c2"\n'
-        f'structure = "pid"\nsampler = "cmaes"\nseed = 2\nbudget = {budget}\nn_jobs = 1\n'
+        f'structure = "pid"\nsampler = "cmaes"\nseed = 2\nbudget = {budget}\nn_jobs = {n_jobs}\n'
         f'enqueue = ["{REFERENCE}"]\n'
         "[space]\nKp = [5.0, 100.0]\nKi = [5.0, 1000.0]\nKd = [0.3, 10.0]\nTf = [0.001, 0.02]\n")
     return path
@@ -207,6 +210,62 @@ def test_the_schedule_is_the_same_with_any_number_of_threads():
         else:
             assert a.to_dict() == b.to_dict() and a.simulated_runs == b.simulated_runs
     assert outcomes == {Stopped, Evaluation}
+
+
+def stored_trials(folder):
+    """Everything a study stored per trial but its times."""
+    study = optuna.load_study(study_name="spend", storage=f"sqlite:///{folder}/spend.db")
+    return [(t.number, t.state, t.values, t.params, t.user_attrs, t.system_attrs,
+             t.intermediate_values) for t in study.get_trials(deepcopy=False)]
+
+
+def test_samples_evaluated_ahead_in_processes_are_the_one_process_trials(tmp_path):
+    """n_jobs 2 evaluates the generation's next samples in two processes, each
+    sent again when the incumbent changes before its turn: the stored study
+    is the one-process study, trial for trial."""
+    rows = {}
+    for jobs in (1, 2):
+        folder = tmp_path / f"jobs{jobs}"
+        folder.mkdir()
+        done = tuner(folder, "run", budget_study(folder, 250, n_jobs=jobs))
+        assert done.returncode == 0, done.stderr
+        rows[jobs] = stored_trials(folder)
+    assert len(rows[1]) > 20 and rows[2] == rows[1]
+    log = (tmp_path / "jobs2" / "results" / "spend" / "run.log").read_text()
+    sent, resent = map(int, re.search(r"evaluated ahead: (\d+) samples sent, (\d+) of them "
+                                      r"again", log).groups())
+    assert resent > 0 and sent >= len(rows[2]) - 1   # all but the enqueued start went ahead
+
+
+def test_evaluating_ahead_goes_on_in_this_process_when_its_workers_die(tmp_path, caplog):
+    from tuner.ahead import Ahead
+    from tuner.search import Objective
+    from tuner.study import load_study_file
+
+    loaded = load_study_file(budget_study(tmp_path, 60))
+    objective = Objective(loaded, "C2", Evaluator(n_jobs=1))
+    start = loaded.structure.params_of(load(REFERENCE), loaded.space)
+    full = objective.evaluate(start, objective.against())
+    objective.commit(full)
+    against = objective.against()
+    rng = np.random.default_rng(4)
+    samples = [{k: v * rng.uniform(0.8, 1.25) for k, v in start.items()} for _ in range(6)]
+    ahead = Ahead(objective, 2)
+    try:
+        queue = list(samples)
+        ahead.fill(lambda: (queue.pop(0), against), 6)
+        params, outcome = ahead.take(against)     # from a worker
+        assert params == samples[0] and outcome.attrs == objective.evaluate(params, against).attrs
+        for process in list(ahead._pool._processes.values()):   # as the OOM killer would
+            os.kill(process.pid, signal.SIGKILL)
+            process.join()
+        for expected in samples[1:]:               # the rest evaluated here, the same
+            params, outcome = ahead.take(against)
+            assert params == expected
+            assert outcome.attrs == objective.evaluate(params, against).attrs
+        assert "evaluating in this process from here on" in caplog.text
+    finally:
+        ahead.close()
 
 
 @pytest.mark.slow

@@ -21,7 +21,7 @@ import pickle
 import signal
 import threading
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import BrokenExecutor, Future
 from typing import Any, Protocol
 
 log = logging.getLogger("tuner.run")
@@ -45,51 +45,79 @@ class Against(Protocol):
         ...
 
 
-#: A worker process's copy of the objective (set by :func:`_receive`).
-_objective: Evaluates | None = None
-#: A worker's last incumbent: its pickle, and what it unpickled to.
-_against: tuple[bytes, Any] = (b"", None)
+#: A worker's last objective and incumbent: their pickles, and what they unpickled to.
+_received: dict[str, tuple[bytes, Any]] = {"objective": (b"", None), "against": (b"", None)}
 
 
-def _receive(objective: Evaluates) -> None:
-    """A worker's first step: keep the objective; Ctrl-C is the parent's to handle."""
-    global _objective
+def _warm_up() -> None:
+    """A worker's first step: import what evaluating takes while the search
+    sets up. Ctrl-C is the parent's to handle."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _objective = objective
+    import tuner.search   # noqa: F401  (objectives.evaluate, the study, spaces)
 
 
-def _evaluate(params: dict[str, float], against: bytes) -> Any:
-    global _against
-    if against != _against[0]:   # the incumbent's profile is some 50 kB: unpickled once
-        _against = (against, pickle.loads(against))
-    return _objective.evaluate(params, _against[1], 0)
+def _unpickled(kind: str, data: bytes) -> Any:
+    """``pickle.loads(data)``, once per new ``data`` (the same bytes come with every sample)."""
+    if data != _received[kind][0]:
+        _received[kind] = (data, pickle.loads(data))
+    return _received[kind][1]
+
+
+def _evaluate(params: dict[str, float], objective: bytes, against: bytes) -> Any:
+    return _unpickled("objective", objective).evaluate(params, _unpickled("against", against), 0)
+
+
+def _start(processes: int) -> Any:
+    """loky's pool of ``processes`` workers, started now, with SIGINT ignored
+    from their first instruction (a SIG_IGN survives exec)."""
+    from joblib.externals.loky import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=processes, initializer=_warm_up)
+    here = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if here else None
+    try:
+        pool.submit(int)   # loky starts its processes at the first task
+    finally:
+        if here:
+            signal.signal(signal.SIGINT, previous)
+    return pool
+
+
+#: Pools :func:`prestart` started, by size, not yet taken by an :class:`Ahead`.
+_prestarted: dict[int, Any] = {}
+
+
+def prestart(processes: int) -> None:
+    """Start the workers of a coming :class:`Ahead` of ``processes`` now, so
+    that their imports overlap the run's set-up (its enqueued controllers'
+    evaluation); :func:`release` ends them if no search took them."""
+    if processes > 1 and processes not in _prestarted:
+        _prestarted[processes] = _start(processes)
+
+
+def release() -> None:
+    """End the pools :func:`prestart` started and no search took."""
+    while _prestarted:
+        _prestarted.popitem()[1].shutdown(wait=False, kill_workers=True)
 
 
 class Ahead:
     """A window of samples evaluated ahead for ``objective`` in ``processes``
-    worker processes (started now).
+    worker processes (:func:`prestart`'s, else started now).
 
-    ``objective`` is copied into each worker once: its
-    :meth:`~Evaluates.evaluate` must depend only on its arguments.
+    ``objective`` is pickled once and sent with every sample (each worker
+    unpickles it once): its :meth:`~Evaluates.evaluate` must depend only on
+    its arguments.
     """
 
     def __init__(self, objective: Evaluates, processes: int):
-        from joblib.externals.loky import ProcessPoolExecutor
-
         self.objective = objective
         self.window = processes * WINDOW_PER_PROCESS
         self._pending: collections.deque[list] = collections.deque()  # [params, against, future]
-        self._pool = ProcessPoolExecutor(max_workers=processes, initializer=_receive,
-                                         initargs=(objective,))
-        here = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if here else None
-        try:   # ignored from their first instruction (SIG_IGN survives exec)
-            self._pool.submit(int)   # loky starts its processes at the first task
-        finally:
-            if here:
-                signal.signal(signal.SIGINT, previous)
-        self._broken = False
+        self._pool = _prestarted.pop(processes, None) or _start(processes)
+        self._objective = pickle.dumps(objective)
         self._pickled: tuple[Against | None, bytes] = (None, b"")   # pickled once, sent often
+        self._broken = False
         self.sent = 0     # evaluations sent to the workers
         self.resent = 0   # of them, again against a new incumbent
 
@@ -141,7 +169,7 @@ class Ahead:
         try:
             if not against.same(self._pickled[0]):
                 self._pickled = (against, pickle.dumps(against))
-            return self._pool.submit(_evaluate, params, self._pickled[1])
+            return self._pool.submit(_evaluate, params, self._objective, self._pickled[1])
         except Exception as exc:   # noqa: BLE001
             if not _is_broken(exc):
                 raise
@@ -150,9 +178,6 @@ class Ahead:
 
 
 def _is_broken(exc: BaseException) -> bool:
-    from concurrent.futures.process import BrokenProcessPool
-
-    from joblib.externals.loky.process_executor import BrokenProcessPool as LokyBroken
-
-    return isinstance(exc, (BrokenProcessPool, LokyBroken, RuntimeError)) and (
-        isinstance(exc, (BrokenProcessPool, LokyBroken)) or "shutdown" in str(exc))
+    """Whether ``exc`` says the workers are gone (killed, or the pool shut down)."""
+    return isinstance(exc, BrokenExecutor) or (isinstance(exc, RuntimeError)
+                                               and "shutdown" in str(exc))

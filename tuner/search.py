@@ -40,7 +40,7 @@ from optuna.trial import FrozenTrial, TrialState
 from objectives.controller import Controller, ControllerError, from_dict
 from objectives.evaluate import (OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Profile, Stopped,
                                  worst_models)
-from tuner.ahead import Ahead
+from tuner import ahead
 from tuner.budget import SIMULATED_RUNS, Budget
 from tuner.errors import InputError
 from tuner.export import best_trial, is_diverged, measure_key, plural, summary
@@ -395,33 +395,34 @@ def optimize_in_memory(study: optuna.Study, objective: Objective, sampler: WarmS
         params = sampler.ask()
         return params, against()
 
-    ahead = Ahead(objective, processes) if processes > 1 and objective.early_stopping else None
+    window = (ahead.Ahead(objective, processes) if processes > 1 and objective.early_stopping
+              else None)
     try:
         done = 0
         number = sum(trial_counts(study)[0].values())   # in the database, no trial loaded
         while not stop["requested"] and (n_trials is None or done < n_trials):
             if deadline is not None and time.monotonic() >= deadline:
                 break
-            if ahead is None:
+            if window is None:
                 params = sampler.ask()
                 trial = objective.finished_trial(params, objective.evaluate(params, against()))
             else:
                 # Within the generation only: its last tell changes what ask samples.
-                ahead.fill(sample, sampler.asks_left() if n_trials is None
-                           else min(sampler.asks_left(), n_trials - done))
-                params, outcome = ahead.take(against())
+                window.fill(sample, sampler.asks_left() if n_trials is None
+                            else min(sampler.asks_left(), n_trials - done))
+                params, outcome = window.take(against())
                 trial = objective.finished_trial(params, outcome)
             stored = add_finished(study, trial, sampler, number)
             done += 1
             number += 1
-            if ahead is not None:
-                ahead.refresh(against())
+            if window is not None:
+                window.refresh(against())
             for callback in callbacks:
                 callback(study, stored)
     finally:
         study.stop = original_stop
-        if ahead is not None:
-            ahead.close()   # samples ahead are not stored
+        if window is not None:
+            window.close()   # samples ahead are not stored
 
 
 # --- Samplers ----------------------------------------------------------------------
@@ -829,6 +830,10 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
     try:
         storage = settings.open_storage()
         evaluator = Evaluator(n_jobs=settings.n_jobs)
+        if (workers == 1 and cluster is None and settings.sampler_name == "cmaes"
+                and settings.early_stopping_on
+                and any(len(settings.objective_names(role)) == 1 for role in settings.roles)):
+            ahead.prestart(evaluator.n_jobs)   # importing while the enqueued start is evaluated
         log.info("run %s: target %s, structure %s, sampler %s, storage %s", settings.name,
                  settings.target, settings.structure, settings.sampler_name, settings.storage_url)
         studies = {}
@@ -866,6 +871,7 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
               "run the same command to continue")
         return 130
     finally:
+        ahead.release()
         for name in ("tuner", "optuna", "objectives"):
             logging.getLogger(name).removeHandler(handler)
         handler.close()

@@ -71,8 +71,9 @@ class Study(BaseModel):
     # tuner.budget): the same file gives the same trials on any machine.
     budget: PositiveFloat | None = Field(default=None, allow_inf_nan=False)
     timeout: PositiveFloat | None = Field(default=None, allow_inf_nan=False)  # seconds, per search
-    n_jobs: PositiveInt | None = None             # threads per evaluation (default: all cores,
-                                                  # shared out among the workers)
+    n_jobs: PositiveInt | None = None             # cores per search (default: all, shared out
+                                                  # among the workers): processes evaluating
+                                                  # CMA-ES samples ahead, else threads per evaluation
     workers: PositiveInt = Field(default=1, le=256)   # processes on the study
     cluster: str | None = Field(default=None, pattern=r"^(tcp|tls|inproc|ucx)://\S+$")  # Dask scheduler
     objectives: list[str] | None = None
@@ -203,6 +204,13 @@ class LoadedStudy:
         self.structure = structure
         self.space = space
         self.enqueued = enqueued
+
+    def __getstate__(self) -> dict:
+        # A structure holds functions made at import; the registry has it by name.
+        return {**self.__dict__, "structure": self.study.structure}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, structure=get_structure(state["structure"]))
 
 
 def _field(loc: tuple) -> str:
