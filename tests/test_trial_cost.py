@@ -256,9 +256,9 @@ def test_evaluating_ahead_goes_on_in_this_process_when_its_workers_die(tmp_path,
         ahead.fill(lambda: (queue.pop(0), against), 6)
         params, outcome = ahead.take(against)     # from a worker
         assert params == samples[0] and outcome.attrs == objective.evaluate(params, against).attrs
-        for process in list(ahead._pool._processes.values()):   # as the OOM killer would
-            os.kill(process.pid, signal.SIGKILL)
-            process.join()
+        for worker in ahead._workers:   # as the OOM killer would
+            os.kill(worker.process.pid, signal.SIGKILL)
+            worker.process.join()
         for expected in samples[1:]:               # the rest evaluated here, the same
             params, outcome = ahead.take(against)
             assert params == expected
