@@ -46,7 +46,7 @@ import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -606,6 +606,27 @@ class Rollout:
             raise RuntimeError(f"the compiled rollout reported an error ({status})")
         return count.value
 
+    def bind(self, params: np.ndarray, table: np.ndarray | None, inputs: np.ndarray,
+             state: np.ndarray, z: np.ndarray, u: np.ndarray) -> Callable[[int, int], int]:
+        """:meth:`advance` of these arrays as ``advance(first, end)``, their
+        addresses taken once (a chunked run calls it a few dozen times)."""
+        if not self.compiled:
+            return lambda first, end: self.advance(params, table, inputs, state, z, u, first, end)
+        function, n_inputs = self._function, self.n_inputs
+        p, t = params.ctypes.data, None if table is None else table.ctypes.data
+        w, x, zs, us = inputs.ctypes.data, state.ctypes.data, z.ctypes.data, u.ctypes.data
+        count = ctypes.c_long(0)
+        counted = ctypes.byref(count)
+
+        def advance(first: int, end: int) -> int:
+            status = function(p, t, w + 8 * n_inputs * first, end - first, x, zs + 8 * first,
+                              us + 8 * first, counted)
+            if status:
+                raise RuntimeError(f"the compiled rollout reported an error ({status})")
+            return count.value
+
+        return advance
+
     def run(self, params: np.ndarray, inputs: np.ndarray, count_fallbacks: bool = False):
         """Simulate; ``inputs`` is ``n x n_inputs`` (w, v, one noise per sensor,
         :func:`benchmark_inputs`). Returns z [m], u [Nm].
@@ -648,13 +669,14 @@ class Simulation:
         self.tool_position = np.empty(self.n_samples)
         self.torque = np.empty(self.n_samples)
         self.done = 0
+        self._advance = self._rollout.bind(self._params, self._table, self._inputs, self._state,
+                                           self.tool_position, self.torque)
 
     def advance(self, end: int) -> None:
         """Simulate samples ``done..end``."""
         end = min(end, self.n_samples)
         if end > self.done:
-            self._rollout.advance(self._params, self._table, self._inputs, self._state,
-                                  self.tool_position, self.torque, self.done, end)
+            self._advance(self.done, end)
             self.done = end
 
     def response(self) -> Response:

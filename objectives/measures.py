@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -84,31 +85,32 @@ class RunningMeasures:
         """Take samples ``done..end`` of the run's arrays (``z`` [m], ``u`` [Nm])."""
         first, self.done = self.done, end
         z, u = tool_position[first:end], torque[first:end]
-        with np.errstate(invalid="ignore", over="ignore"):
-            z_high, z_low, u_high, u_low = z.max(), z.min(), u.max(), u.min()
-            # NaN fails every comparison; an infinite torque fails the last.
-            if not (z_high < bm.Z_BOUND and -z_low < bm.Z_BOUND and u_high < np.inf
-                    and -u_low < np.inf):
-                self.bounded = False
-                return
+        # max and min propagate NaN without a warning, and NaN fails every
+        # comparison; an infinite torque fails the last two.
+        z_high, z_low, u_high, u_low = z.max(), z.min(), u.max(), u.min()
+        if not (z_high < bm.Z_BOUND and -z_low < bm.Z_BOUND and u_high < np.inf
+                and -u_low < np.inf):
+            self.bounded = False
+            return
         self._torque_max = max(self._torque_max, float(u_high), float(-u_low))
         deviation = u - self.static_torque[first:end]
         self._squares += float(np.dot(deviation, deviation))
-        noise_first, noise_end = bm.NOISE_WINDOW
-        if first < noise_end and end > noise_first:
-            part = u[max(noise_first - first, 0):noise_end - first]
+        noise, windows = _overlaps(first, end)
+        if noise is not None:
+            part = u[noise[0]:noise[1]]
             self._noise = (min(self._noise[0], part.min()), max(self._noise[1], part.max()))
-        for i, (start, stop) in enumerate(zip(bm.WINDOW_STARTS, self._WINDOW_ENDS)):
-            if first < stop and end > start:
-                if start <= first and end <= stop:   # the chunk inside the window
-                    low, high = z_low, z_high
-                else:
-                    part = z[max(start - first, 0):stop - first]
-                    low, high = part.min(), part.max()
-                self._low[i] = min(self._low[i], low)
-                self._high[i] = max(self._high[i], high)
-                if i < bm.SETTLING_WINDOWS and end >= stop:
-                    self._settling[i] = settling_time(tool_position[start:stop] * 1e3, self.band_mm)
+        for i, inside, low_index, high_index, settles in windows:
+            if inside:   # the chunk inside the window
+                low, high = z_low, z_high
+            else:
+                part = z[low_index:high_index]
+                low, high = part.min(), part.max()
+            self._low[i] = min(self._low[i], low)
+            self._high[i] = max(self._high[i], high)
+            if settles:
+                start = bm.WINDOW_STARTS[i]
+                self._settling[i] = settling_time(
+                    tool_position[start:start + bm.WINDOW_SAMPLES] * 1e3, self.band_mm)
 
     def bounds(self) -> np.ndarray:
         """The 15 lower bounds, in :data:`~objectives.benchmark.MEASURE_NAMES` order."""
@@ -130,3 +132,21 @@ class RunningMeasures:
     def exact_settling(self, window: int) -> float | None:
         """Ts of settling window ``window`` (0-based) once it has ended, else None."""
         return float(self._settling[window]) if self.settled(window) else None
+
+
+@functools.lru_cache(maxsize=1024)
+def _overlaps(first: int, end: int) -> tuple[tuple[int, int] | None, tuple[tuple, ...]]:
+    """What samples ``first..end`` of a run overlap, as slices of the chunk: the
+    noise window's, or None; per measure window it meets ``(window, whole chunk
+    inside, low, high, its settling window ends here)``. A staged run's chunks
+    go from checkpoint to checkpoint, so these few are worked out once."""
+    noise_first, noise_end = bm.NOISE_WINDOW
+    noise = ((max(noise_first - first, 0), noise_end - first)
+             if first < noise_end and end > noise_first else None)
+    windows = []
+    for i, start in enumerate(bm.WINDOW_STARTS):
+        stop = start + bm.WINDOW_SAMPLES
+        if first < stop and end > start:
+            windows.append((i, start <= first and end <= stop, max(start - first, 0), stop - first,
+                            i < bm.SETTLING_WINDOWS and end >= stop))
+    return noise, tuple(windows)
