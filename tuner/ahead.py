@@ -76,7 +76,10 @@ def _serve(connection: multiprocessing.connection.Connection) -> None:
             answer = (True, held["objective"].evaluate(payload, held["against"], 0))
         except Exception as exc:   # noqa: BLE001 - re-raised in the parent, as in one process
             answer = (False, exc)
-        connection.send(answer)
+        try:
+            connection.send(answer)
+        except OSError:   # the parent closed its end (the search ended meanwhile)
+            return
 
 
 class _Worker:
