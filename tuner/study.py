@@ -73,7 +73,8 @@ class Study(BaseModel):
     timeout: PositiveFloat | None = Field(default=None, allow_inf_nan=False)  # seconds, per search
     n_jobs: PositiveInt | None = None             # cores per search (default: all, shared out
                                                   # among the workers): processes evaluating
-                                                  # CMA-ES samples ahead, else threads per evaluation
+                                                  # CMA-ES samples ahead (at most 4), else
+                                                  # threads per evaluation
     workers: PositiveInt = Field(default=1, le=256)   # processes on the study
     cluster: str | None = Field(default=None, pattern=r"^(tcp|tls|inproc|ucx)://\S+$")  # Dask scheduler
     objectives: list[str] | None = None
