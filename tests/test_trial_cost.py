@@ -268,6 +268,31 @@ def test_evaluating_ahead_goes_on_in_this_process_when_its_workers_die(tmp_path,
         ahead.close()
 
 
+def test_evaluating_ahead_without_processes_evaluates_here(tmp_path, caplog, monkeypatch):
+    """Where no process can be started (a process limit, a sandbox), the search
+    goes on in this process with the same outcomes."""
+    from tuner import ahead
+    from tuner.search import Objective
+    from tuner.study import load_study_file
+
+    def refused():
+        raise BlockingIOError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(ahead, "_Worker", refused)
+    loaded = load_study_file(budget_study(tmp_path, 60))
+    objective = Objective(loaded, "C2", Evaluator(n_jobs=1))
+    start = loaded.structure.params_of(load(REFERENCE), loaded.space)
+    against = objective.against()
+    window = ahead.Ahead(objective, 2)
+    try:
+        window.fill(lambda: (dict(start), against), 2)
+        params, outcome = window.take(against)
+        assert params == start and outcome.values == objective.evaluate(start, against).values
+        assert "evaluating in this process" in caplog.text and window.sent == 0
+    finally:
+        window.close()
+
+
 @pytest.mark.slow
 def test_budget_is_shared_by_workers(tmp_path):
     study_file = budget_study(tmp_path, 80)

@@ -133,8 +133,11 @@ def prestart(processes: int) -> None:
     """Start the workers of a coming :class:`Ahead` of ``processes`` now, so
     that their imports overlap the run's set-up (its enqueued controllers'
     evaluation); :func:`release` ends them if no search took them."""
-    while len(_prestarted) < min(processes, MAX_PROCESSES) and processes > 1:
-        _prestarted.append(_Worker())
+    try:
+        while len(_prestarted) < min(processes, MAX_PROCESSES) and processes > 1:
+            _prestarted.append(_Worker())
+    except OSError as exc:   # the search starts them again, or goes on without them
+        log.warning("could not start the processes that evaluate ahead: %s", exc)
 
 
 def release() -> None:
@@ -156,11 +159,18 @@ class Ahead:
         processes = min(processes, MAX_PROCESSES)
         self.objective = objective
         self.window = processes * WINDOW_PER_PROCESS
-        self._workers = [_prestarted.pop() if _prestarted else _Worker() for _ in range(processes)]
+        self._workers: list[_Worker] = []
+        self._broken = False
+        try:
+            for _ in range(processes):
+                self._workers.append(_prestarted.pop() if _prestarted else _Worker())
+        except OSError as exc:   # no processes here (limits, a sandbox): the same trials in this one
+            log.warning("could not start the processes that evaluate ahead (%s); evaluating "
+                        "in this process", exc)
+            self._broken = True
         self._objective = pickle.dumps(objective)
         self._pending: collections.deque[_Sample] = collections.deque()
         self._pickled: tuple[Against | None, bytes] = (None, b"")   # pickled once per incumbent
-        self._broken = False
         self.sent = 0     # evaluations sent to the workers
         self.resent = 0   # of them, again against a new incumbent
 
