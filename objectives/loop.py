@@ -596,15 +596,7 @@ class Rollout:
         if not self.compiled:
             return self._advance_vm(params, table, inputs[first:end], state,
                                     z[first:end], u[first:end])
-        count = ctypes.c_long(0)
-        status = self._function(params.ctypes.data,
-                                None if table is None else table.ctypes.data,
-                                inputs.ctypes.data + 8 * self.n_inputs * first, end - first,
-                                state.ctypes.data, z.ctypes.data + 8 * first,
-                                u.ctypes.data + 8 * first, ctypes.byref(count))
-        if status:
-            raise RuntimeError(f"the compiled rollout reported an error ({status})")
-        return count.value
+        return self.bind(params, table, inputs, state, z, u)(first, end)
 
     def bind(self, params: np.ndarray, table: np.ndarray | None, inputs: np.ndarray,
              state: np.ndarray, z: np.ndarray, u: np.ndarray) -> Callable[[int, int], int]:

@@ -174,9 +174,6 @@ class Ahead:
         self.sent = 0     # evaluations sent to the workers
         self.resent = 0   # of them, again against a new incumbent
 
-    def __len__(self) -> int:
-        return len(self._pending)
-
     def fill(self, sample: Callable[[], tuple[dict[str, float], Against]], limit: int) -> None:
         """Add samples (``sample()``: the next one and what it is evaluated
         against) until ``min(limit, window)`` are in the window."""
@@ -195,9 +192,7 @@ class Ahead:
                     self._receive()
                     self._dispatch()
             except _Lost as exc:
-                log.warning("the processes evaluating ahead stopped (%s); evaluating in this "
-                            "process from here on", exc)
-                self._broken = True
+                self._lose(exc)
         self._pending.popleft()
         if oldest.done and oldest.against.same(against):
             if not oldest.outcome[0]:
@@ -224,6 +219,12 @@ class Ahead:
         log.info("evaluated ahead: %d samples sent, %d of them again against a new incumbent",
                  self.sent, self.resent)
 
+    def _lose(self, why: BaseException) -> None:
+        """The workers cannot go on: the rest is evaluated in this process."""
+        log.warning("the processes evaluating ahead stopped (%s); evaluating in this "
+                    "process from here on", why)
+        self._broken = True
+
     def _pickle(self, against: Against) -> bytes:
         if not against.same(self._pickled[0]):
             self._pickled = (against, pickle.dumps(against))
@@ -244,9 +245,7 @@ class Ahead:
                 worker.hold("against", entry.pickled)
                 worker.connection.send(("evaluate", entry.params))
             except OSError as exc:
-                self._broken = True
-                log.warning("the processes evaluating ahead stopped (%s); evaluating in this "
-                            "process from here on", exc)
+                self._lose(exc)
                 return
             worker.tasks.append(entry)
             entry.worker = worker
