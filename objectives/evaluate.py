@@ -25,7 +25,7 @@ from objectives.controller import Controller
 from objectives.cost import c2_share, total_cost, weighted_sum, worst_case
 from objectives.disturbances import disturbances
 from objectives.executor import StridedExecutor
-from objectives.loop import Response, Simulation, simulate
+from objectives.loop import LANES, Response, Simulation, simulate_many
 from objectives.measures import BOUND_MARGIN, RunningMeasures, is_bounded, limit_cycle_um, measures
 from objectives.models import SET_NAMES, Model, model_sets
 
@@ -153,15 +153,6 @@ def spectral_radii(spec: RunSpec, controller: Controller) -> dict[str, float]:
                                       spec.delay_samples)
 
 
-def run_one(spec: RunSpec, controller: Controller, compiled: bool = True,
-            method: str = "exact", radii: dict[str, float] | None = None) -> RunResult:
-    """Simulate one run and check its constraints (``radii``: its
-    :func:`spectral_radii`, if already computed)."""
-    response = simulate(spec.model.parameter_vector, controller, spec.gain, spec.delay_samples,
-                        compiled=compiled, method=method)
-    return run_result(spec, controller, response, radii)
-
-
 def run_result(spec: RunSpec, controller: Controller, response: Response,
                radii: dict[str, float] | None = None) -> RunResult:
     """The measures and constraints of one run's whole response."""
@@ -200,14 +191,23 @@ class Evaluator:
     executor : concurrent.futures.Executor, optional
         Where the shares run (see :mod:`objectives.executor`); default: a
         pool of ``n_jobs`` threads kept for the evaluator's lifetime.
+    lanes : int
+        Runs of a full evaluation advanced side by side in one call
+        (:class:`~objectives.loop.LaneRollout`; the same numbers, bit for bit,
+        about twice the runs per second); 1: one run at a time. Only the
+        compiled exact method has lanes. Evaluations stopped early
+        (:meth:`evaluate_role_until`) go one run at a time.
     """
 
     def __init__(self, n_jobs: int | None = None, compiled: bool = True, method: str = "exact",
-                 executor: concurrent.futures.Executor | None = None):
+                 executor: concurrent.futures.Executor | None = None, lanes: int = LANES):
+        if lanes not in (1, LANES):
+            raise ValueError(f"lanes must be 1 or {LANES}, got {lanes}")
         self.executor = StridedExecutor(n_jobs, executor)
         self.n_jobs = self.executor.n_jobs
         self.compiled = compiled
         self.method = method
+        self.lanes = lanes if compiled and method == "exact" else 1
 
     def evaluate(self, c2: Controller, c1: Controller | None = None) -> Evaluation:
         """Evaluate the design; ``c1`` defaults to ``c2``."""
@@ -220,11 +220,17 @@ class Evaluator:
         return summarize([by_spec[id(s)] for s in specs])
 
     def _run(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> list[RunResult]:
-        results = self.executor.map(
-            functools.partial(_run_spec, chosen=chosen, compiled=self.compiled, method=self.method),
-            specs)
+        # Each controller's runs in groups that the lockstep rollout advances side by side.
+        groups = []
+        for label in dict.fromkeys(s.controller for s in specs):
+            own = [s for s in specs if s.controller == label]
+            groups += [own[first:first + self.lanes] for first in range(0, len(own), self.lanes)]
+        done = self.executor.map(
+            functools.partial(_run_group, chosen=chosen, compiled=self.compiled,
+                              method=self.method), groups)
         # From another process, a result holds a copy of its spec: give it back ours.
-        return [r if r.spec is s else replace(r, spec=s) for s, r in zip(specs, results)]
+        return [r if r.spec is s else replace(r, spec=s)
+                for group, results in zip(groups, done) for s, r in zip(group, results)]
 
     def evaluate_role(self, controller: Controller, role: str) -> Evaluation:
         """Evaluate one controller alone as C1 or C2 (:func:`role_specs`).
@@ -653,11 +659,15 @@ def _combine(v: dict[str, float], objective: str) -> float:
     return v[OBJECTIVE_SETS[objective][0]]
 
 
-def _run_spec(spec: RunSpec, chosen: dict[str, Controller], compiled: bool,
-              method: str) -> RunResult:
-    """One run of an evaluation; at module level, so that it pickles for a
-    process executor."""
-    return run_one(spec, chosen[spec.controller], compiled, method)
+def _run_group(specs: list[RunSpec], chosen: dict[str, Controller], compiled: bool,
+               method: str) -> list[RunResult]:
+    """Runs of one controller in an evaluation, side by side where they can
+    (:func:`~objectives.loop.simulate_many`); at module level, so that it
+    pickles for a process executor."""
+    controller = chosen[specs[0].controller]
+    responses = simulate_many([(s.model.parameter_vector, s.gain, s.delay_samples) for s in specs],
+                              controller, compiled, method)
+    return [run_result(s, controller, r) for s, r in zip(specs, responses)]
 
 
 def summarize(results: list[RunResult], simulated_runs: float | None = None) -> Evaluation:

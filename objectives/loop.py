@@ -638,6 +638,125 @@ class Rollout:
         return (z, u, fallbacks) if count_fallbacks else (z, u)
 
 
+#: Runs a :class:`LaneRollout` advances together: 4 lanes give about twice the one-lane
+#: kernel's runs per second, 8 no more (``bench/lockstep.py``, ``docs/speed.md``).
+LANES = 4
+
+
+def _compile_lanes(order: int, sensors: tuple[Sensor, ...], lanes: int) -> tuple[Path, str] | None:
+    """The cached library and exported symbol of a loop's ``lanes``-run lockstep rollout;
+    None without a compiler, or if CasADi's zoh cannot be re-addressed as a kernel."""
+    zoh, segment = zoh_function(order, sensors), segment_function(order, sensors)
+    step = step_function(order, sensors=sensors)
+    name = f"tuner_loop_lanes{lanes}_n{order}{loop_tag(sensors)}"
+    try:
+        kernel = zoh_kernel(zoh, f"{name}_zoh_kernel", lanes)
+    except KernelError as exc:
+        log.info("no lockstep rollout, runs go one at a time: %s", exc)
+        return None
+    driver = kernel + fill_template(
+        "rollout_lanes.c", name=name, kernel=f"{name}_zoh_kernel", step=step.name(),
+        segment=segment.name(), lanes=lanes, nstate=zoh.size1_in(0), ninputs=zoh.size1_in(1),
+        nparams=zoh.size1_in(2), ntable=DISCRETIZATION_SIZE, blocksize=_SEGMENT_SIZE,
+        nsegments=N_SEGMENTS)
+    library = compile_library(name, [step, segment], driver, optimize=KERNEL_FLAGS)
+    return None if library is None else (library, f"{name}_rollout")
+
+
+class LaneRollout:
+    """:attr:`lanes` runs of one controller order and loop, advanced in lockstep.
+
+    The exact method's samples (:func:`exact_step_function`) of all lanes go
+    through one SIMD kernel of CasADi's zoh (:mod:`objectives.kernels`); a lane
+    that crosses a gear kink is redone alone by the RK4 step. Each lane's
+    numbers are :meth:`Rollout.run`'s bit for bit. Compiled C only: build it
+    with :func:`lane_rollout`, which gives None where it cannot be built.
+    """
+
+    def __init__(self, order: int, sensors: tuple[Sensor, ...], lanes: int,
+                 library: Path, symbol: str):
+        self.order, self.sensors, self.lanes = order, sensors, lanes
+        self.n_state = step_function(order, sensors=sensors).size1_in(0)
+        function = _load(library, symbol)
+        function.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] + [ctypes.c_void_p] * 3 + [
+            ctypes.c_long, ctypes.c_void_p]
+        function.restype = ctypes.c_int
+        self._function = function
+
+    def run(self, params: Sequence[np.ndarray], inputs: np.ndarray
+            ) -> list[tuple[np.ndarray, np.ndarray, int]]:
+        """Simulate up to :attr:`lanes` runs side by side: ``(z [m], u [Nm], RK4
+        fallbacks)`` of each, as :meth:`Rollout.run` (``count_fallbacks``) gives them.
+
+        ``params``: each run's :func:`loop_parameters` vector; ``inputs``, shared
+        by all, ``n x n_inputs`` (:func:`run_inputs`). Fewer runs than lanes
+        fill the free lanes with copies of the first (wasted work).
+        """
+        if not 1 <= len(params) <= self.lanes:
+            raise ValueError(f"1..{self.lanes} runs per call, got {len(params)}")
+        runs = [np.ascontiguousarray(p, dtype=float) for p in params]
+        lanes = np.ascontiguousarray(np.stack(runs + [runs[0]] * (self.lanes - len(runs))))
+        tables = np.ascontiguousarray(np.stack([discretization(p[:N_PARAMETERS]) for p in lanes]))
+        inputs = np.ascontiguousarray(inputs, dtype=float)
+        n = inputs.shape[0]
+        z, u = np.empty((self.lanes, n)), np.empty((self.lanes, n))
+        states = np.zeros(self.n_state * self.lanes)
+        fallbacks = np.zeros(self.lanes, dtype=np.int_)
+        status = self._function(lanes.ctypes.data, tables.ctypes.data, inputs.ctypes.data, n,
+                                states.ctypes.data, z.ctypes.data, u.ctypes.data, n,
+                                fallbacks.ctypes.data)
+        if status:
+            raise RuntimeError(f"the compiled lockstep rollout reported an error ({status})")
+        return [(z[l], u[l], int(fallbacks[l])) for l in range(len(runs))]
+
+
+_LANE_ROLLOUTS: dict[tuple[int, tuple[Sensor, ...], int], LaneRollout | None] = {}
+
+
+def lane_rollout(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY,
+                 lanes: int = LANES) -> LaneRollout | None:
+    """The (cached) :class:`LaneRollout` of a loop, None where it cannot be built
+    (no C compiler, or generated code of another form)."""
+    with _ROLLOUTS_LOCK:
+        key = (order, sensors, lanes)
+        if key not in _LANE_ROLLOUTS:
+            built = _compile_lanes(order, sensors, lanes)
+            lanes_rollout = None
+            if built is not None:
+                try:
+                    lanes_rollout = LaneRollout(order, sensors, lanes, *built)
+                except (OSError, AttributeError) as exc:
+                    log.warning("loading the lockstep rollout failed, runs go one at a time: %s",
+                                exc)
+            _LANE_ROLLOUTS[key] = lanes_rollout
+        return _LANE_ROLLOUTS[key]
+
+
+def simulate_many(cases: Sequence[tuple[np.ndarray, float, int]],
+                  controller: Controller | MultiSensorController, compiled: bool = True,
+                  method: str = "exact") -> list[Response]:
+    """:func:`simulate` of one controller on several ``(model_parameters, gain,
+    delay_samples)``, in groups of :data:`LANES` side by side where the lockstep
+    rollout exists (same responses, bit for bit), else one at a time."""
+    sensors = loop_of(controller.sensors)
+    lanes = (lane_rollout(controller.order, sensors)
+             if compiled and method == "exact" and len(cases) > 1 else None)
+    if lanes is None:
+        return [simulate(m, controller, g, d, compiled=compiled, method=method)
+                for m, g, d in cases]
+    params = [loop_parameters(m, controller, g, d) for m, g, d in cases]
+    inputs = run_inputs(sensors)
+    responses = []
+    for first in range(0, len(params), lanes.lanes):
+        group = params[first:first + lanes.lanes]
+        if len(group) == 1:   # a lone run is cheaper in the one-run driver
+            z, u = rollout(controller.order, compiled, method, sensors).run(group[0], inputs)
+            responses.append(Response(z, u))
+        else:
+            responses += [Response(z, u) for z, u, _ in lanes.run(group, inputs)]
+    return responses
+
+
 class Simulation:
     """One closed-loop run of the benchmark sequence that advances in chunks.
 
@@ -723,7 +842,8 @@ def simulate(model_parameters: np.ndarray, controller: Controller | MultiSensorC
     return Response(z, u)
 
 
-__all__ = ["DISCRETIZATION_SIZE", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout", "Simulation",
+__all__ = ["DISCRETIZATION_SIZE", "LANES", "LaneRollout", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout", "Simulation",
            "benchmark_inputs", "cache_dir", "discretization", "exact_step_function",
            "gear_segment", "loop_parameters", "loop_symbols", "plant_rhs", "rollout", "run_inputs",
-           "segment_function", "simulate", "step_function", "zoh_function"]
+           "lane_rollout", "segment_function", "simulate", "simulate_many", "step_function",
+           "zoh_function"]
