@@ -237,7 +237,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _run_description() -> str:
-    from tuner.samplers import sampler_help
+    from tuner.sampler_kinds import sampler_help
     from tuner.spaces import structure_help
 
     return ("Run the Optuna search of a study file. Running it again continues the "

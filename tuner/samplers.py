@@ -1,80 +1,28 @@
-"""The samplers a study file can name, as one table.
+"""The samplers of :data:`tuner.sampler_kinds.SAMPLERS`, made.
 
-Each entry makes an Optuna sampler from the study's settings and a warm
-start (the parameters of the best stored or enqueued trial). The study
-file's allowed names, the CLI help and the error messages derive from
-:data:`SAMPLERS`.
-
-Why these defaults (measured on the shipped studies, see README *Search
-progress*): CMA-ES started at the reference PID, embedded in the structure,
-with a small step and restarts at the best finds the designs next to it
-fastest (on the PID); on the 15 parameters of ``c2_best`` a population four
-times cmaes' default and restarts from the start as new runs end lower (a
-study file sets ``sigma0``, ``population`` and ``restart``); TPE is kept for
-structures that do not contain the PID, GP for short studies (its cost per
-trial grows with the trials), NSGA-II for Pareto studies.
+Each entry of the table makes an Optuna sampler from the study's settings
+and a warm start (the parameters of the best stored or enqueued trial):
+:func:`make_sampler`. The table itself (names, descriptions, what each
+sampler takes) is :mod:`tuner.sampler_kinds`, which needs no Optuna; it is
+imported here too.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 import math
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-__all__ = ["RESTARTS", "SamplerKind", "SAMPLERS", "make_sampler", "sampler_help"]
+from tuner.sampler_kinds import RESTARTS, SAMPLERS, SamplerKind, sampler_help
 
-
-@dataclass(frozen=True)
-class SamplerKind:
-    """One sampler a study file can name.
-
-    Attributes
-    ----------
-    name : str
-        The study file's ``sampler`` value.
-    description : str
-        One line for help texts.
-    penalized : bool
-        Whether it sees a penalized objective for infeasible trials because
-        it takes no trial constraint (``Trial.set_constraint``).
-    multi_objective : bool
-        Whether it handles several objectives.
-    learns_from_pruned : bool
-        Whether it ranks trials stopped early by their lower bound; early
-        stopping is on by default only for these (TPE, measured, learns
-        nothing from stopped trials and stalls).
-    factory : callable
-        ``factory(distributions, seed, x0, sigma0, population, restart) -> BaseSampler``;
-        ``x0`` is the warm start (parameter name -> value) or None;
-        ``sigma0``, ``population`` and ``restart`` are CMA-ES's settings.
-    """
-
-    name: str
-    description: str
-    penalized: bool
-    multi_objective: bool
-    learns_from_pruned: bool
-    factory: Callable[[dict, int | None, dict[str, Any] | None, float | None, int | None, str],
-                      optuna.samplers.BaseSampler]
-    requires: str | None = None    # a module it needs beyond the core packages
-
-    def missing(self) -> str | None:
-        """The module it needs and cannot import, or None."""
-        if self.requires is None or importlib.util.find_spec(self.requires) is not None:
-            return None
-        return self.requires
-
-
-#: Where a stalled CMA-ES restarts (:class:`WarmStartCmaEs`).
-RESTARTS = ("best", "start")
+__all__ = ["FACTORIES", "RESTARTS", "SamplerKind", "SAMPLERS", "WarmStartCmaEs", "make_sampler",
+           "sampler_help"]
 
 
 class WarmStartCmaEs(optuna.samplers.BaseSampler):
@@ -273,26 +221,21 @@ def _gp(distributions, seed, x0, sigma0, population, restart):
         return optuna.samplers.GPSampler(seed=seed, warn_independent_sampling=False)
 
 
-SAMPLERS: dict[str, SamplerKind] = {kind.name: kind for kind in (
-    SamplerKind("cmaes", "CMA-ES, warm-started at the best stored or enqueued trial, "
-                         "step sigma0 a fraction of each range, restarted when it stalls (restart: "
-                         "at the best or from the start)", True, False, True, _cmaes),
-    SamplerKind("tpe", "multivariate TPE with the constant liar", False, True, False,
-                lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.TPESampler(
-                    seed=seed, multivariate=True, constant_liar=True)),
-    SamplerKind("gp", "Gaussian-process Bayesian optimization, slow past ~1000 trials, "
-                      "needs PyTorch (pip install '.[gp]')",
-                False, True, False, _gp, requires="torch"),
-    SamplerKind("nsga2", "NSGA-II, for Pareto studies", False, True, False,
-                lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.NSGAIISampler(seed=seed)),
-    SamplerKind("random", "uniform random search, a baseline", False, True, False,
-                lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.RandomSampler(seed=seed)),
-)}
-
-
-def sampler_help() -> str:
-    """``name (what it is)`` for every sampler, one line."""
-    return "; ".join(f"{k.name}: {k.description}" for k in SAMPLERS.values())
+#: How each sampler of :data:`SAMPLERS` is made: ``factory(distributions, seed,
+#: x0, sigma0, population, restart) -> BaseSampler``; ``x0`` is the warm start
+#: (parameter name -> value) or None; ``sigma0``, ``population`` and
+#: ``restart`` are CMA-ES's settings.
+FACTORIES: dict[str, Callable[[dict, int | None, dict[str, Any] | None, float | None, int | None, str],
+                              optuna.samplers.BaseSampler]] = {
+    "cmaes": _cmaes,
+    "tpe": lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.TPESampler(
+        seed=seed, multivariate=True, constant_liar=True),
+    "gp": _gp,
+    "nsga2": lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.NSGAIISampler(seed=seed),
+    "random": lambda distributions, seed, x0, sigma0, population, restart: optuna.samplers.RandomSampler(seed=seed),
+}
+if set(FACTORIES) != set(SAMPLERS):
+    raise ImportError(f"tuner.samplers makes {sorted(FACTORIES)}, the table names {sorted(SAMPLERS)}")
 
 
 def make_sampler(name: str, distributions: dict[str, optuna.distributions.BaseDistribution],
@@ -301,4 +244,4 @@ def make_sampler(name: str, distributions: dict[str, optuna.distributions.BaseDi
                  ) -> optuna.samplers.BaseSampler:
     """The sampler called ``name`` (see :data:`SAMPLERS`) for a search over
     ``distributions``, warm-started at ``x0`` where it takes a start."""
-    return SAMPLERS[name].factory(distributions, seed, x0, sigma0, population, restart)
+    return FACTORIES[name](distributions, seed, x0, sigma0, population, restart)

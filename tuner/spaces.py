@@ -43,9 +43,7 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
-
-import optuna
+from typing import TYPE_CHECKING, Any
 
 from objectives import benchmark as bm
 from objectives.controller import (MAX_MAGNITUDE, Controller, MultiSensorController, from_dict,
@@ -56,6 +54,12 @@ from objectives.design import DISCRETIZATIONS, Prototype, cascade, realize, real
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
            "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
            "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure", "suggest"]
+
+if TYPE_CHECKING:
+    import optuna
+
+# Optuna is imported where a space becomes distributions or samples (a search),
+# not to check a study file's space (show, run --help).
 
 MAX_ORDER = 13
 #: Frequencies of the prototype must stay below this [Hz] (1000 Hz at Ts = 0.5 ms).
@@ -135,8 +139,14 @@ def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> str:
     return value
 
 
+def _float_distribution(low: float, high: float, log: bool = False) -> optuna.distributions.FloatDistribution:
+    from optuna.distributions import FloatDistribution
+
+    return FloatDistribution(low, high, log=log)
+
+
 def _log_float(bounds: list[float]) -> optuna.distributions.FloatDistribution:
-    return optuna.distributions.FloatDistribution(bounds[0], bounds[1], log=True)
+    return _float_distribution(bounds[0], bounds[1], log=True)
 
 
 def _parameter(params: dict[str, float], name: str, structure: str) -> float:
@@ -652,7 +662,7 @@ class OrderStructure(_TransferFunctionStructure):
                 result[name] = _log_float(space["gain"])
             elif name.endswith("_damping"):
                 low, high = space["damping"]
-                result[name] = optuna.distributions.FloatDistribution(low, high)
+                result[name] = _float_distribution(low, high)
             else:
                 result[name] = _log_float(space["frequency_hz"])
         return result
@@ -740,7 +750,7 @@ class ToolAccelerationStructure(Structure):
     def distributions(self, space=None):
         space = self.validate_space(space)
         result = dict(self.motor.distributions(self._motor_space(space)))
-        result["acc_gain"] = optuna.distributions.FloatDistribution(*space["acc_gain"])
+        result["acc_gain"] = _float_distribution(*space["acc_gain"])
         result["acc_hz"] = _log_float(space["acc_hz"])
         result.update(self.sections.distributions(space))
         return result
@@ -839,6 +849,8 @@ def suggest(trial: optuna.trial.BaseTrial,
 
     Returns ``{name: value}`` in the order of ``distributions``.
     """
+    import optuna
+
     params = {}
     for name, distribution in distributions.items():
         if isinstance(distribution, optuna.distributions.FloatDistribution):

@@ -1,13 +1,13 @@
-"""The study storage: the one place that knows which database is behind a URL.
+"""The study storage: the database behind a URL, opened.
 
 Any Optuna RDB URL (SQLite, PostgreSQL, MySQL); SQLite files get WAL
 journaling, a busy timeout and ``synchronous=NORMAL``, so a dashboard reads
 the live file and a trial's writes cost little. :class:`TunerStorage` writes
 a trial's many rows at once, creates a study with its definition in one
 transaction, and refuses trials past a study's ``n_trials`` (exact with many
-workers). Also here: a storage URL's checks before anything is written,
-reading stored definitions without writing, and failing the trials a killed
-run left RUNNING.
+workers). Also here: reading stored definitions without writing, and
+failing the trials a killed run left RUNNING. A storage URL's checks before
+anything is written are :mod:`tuner.storage_url`'s (imported here too).
 """
 
 from __future__ import annotations
@@ -16,10 +16,8 @@ import copy
 import datetime
 import json
 import math
-import os
 import random
 import sqlite3
-import tempfile
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -27,7 +25,6 @@ from contextlib import closing
 from pathlib import Path
 from typing import Any
 from json.encoder import encode_basestring_ascii as _encode_string
-from urllib.parse import unquote
 
 import optuna
 import sqlalchemy
@@ -36,61 +33,13 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, TrialState
 
+# The URL checks, which need no database package, are tuner.storage_url's; here
+# for the modules that open storages.
+from tuner.storage_url import SQLITE_TIMEOUT_S, resolve_sqlite_url, sqlite_path, storage_problem
+
 __all__ = ["TrialLimitReached", "TunerStorage", "fail_orphaned_trials", "has_optuna_tables",
            "open_storage", "read_definitions", "resolve_sqlite_url", "sqlite_path",
            "storage_backend", "storage_problem", "trial_counts", "trials_in_states"]
-
-_SQLITE_TIMEOUT_S = 60
-
-
-# --- URLs ----------------------------------------------------------------------------
-
-def sqlite_path(url: str) -> Path | None:
-    """The file of a ``sqlite:///`` URL (None for other databases or in-memory)."""
-    if not url.startswith("sqlite:///"):
-        return None
-    name = unquote(url[len("sqlite:///"):].split("?")[0])
-    return None if name in ("", ":memory:") else Path(name)
-
-
-def resolve_sqlite_url(folder: Path, url: str) -> str:
-    """A ``sqlite:///relative/path`` URL made absolute against ``folder``; other URLs as they are."""
-    database = sqlite_path(url)
-    if database is None or database.is_absolute():
-        return url
-    query = url[len("sqlite:///"):].partition("?")[2]
-    return f"sqlite:///{(folder / database).resolve().as_posix()}" + (f"?{query}" if query else "")
-
-
-def storage_problem(url: str) -> str | None:
-    """Why a run could not store its study at ``url``, found without writing; None if it can."""
-    if "://" not in url:
-        return f"{url!r} is not a database URL (e.g. sqlite:///results/NAME.db)"
-    database = sqlite_path(url)
-    if database is None:
-        if url.startswith("sqlite:"):
-            return ("an in-memory SQLite database keeps nothing after the run; name a file, "
-                    "e.g. sqlite:///results/NAME.db")
-        return None
-    folder = database.parent
-    existing = folder
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK) or not _can_create(existing):
-        return f"cannot write {folder} (check the path and its permissions)"
-    if database.exists() and (not database.is_file() or not os.access(database, os.R_OK | os.W_OK)):
-        return f"cannot write {database}"
-    return None
-
-
-def _can_create(folder: Path) -> bool:
-    """Whether a file can be created in ``folder``: permissions do not tell for
-    /proc, /sys or a read-only mount, so try (the file is removed at once)."""
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            return True
-    except OSError:
-        return False
 
 
 # --- Opening -----------------------------------------------------------------------
@@ -609,7 +558,7 @@ def _retrying_lost_races(action: Callable[[], Any]) -> Any:
     """``action()``, tried again while it loses a creation race to another
     process, for up to the busy timeout; any other database error (a wrong
     password, a full disk) is raised at once."""
-    deadline = time.monotonic() + _SQLITE_TIMEOUT_S
+    deadline = time.monotonic() + SQLITE_TIMEOUT_S
     while True:
         try:
             return action()
@@ -621,7 +570,7 @@ def _retrying_lost_races(action: Callable[[], Any]) -> Any:
 
 def _set_wal(database: Path) -> None:
     """Put the SQLite file in WAL mode (once per file; it keeps it)."""
-    with closing(sqlite3.connect(database, timeout=_SQLITE_TIMEOUT_S)) as connection:
+    with closing(sqlite3.connect(database, timeout=SQLITE_TIMEOUT_S)) as connection:
         if connection.execute("PRAGMA journal_mode").fetchone()[0] != "wal":
             connection.execute("PRAGMA journal_mode=WAL")
 
@@ -650,7 +599,7 @@ def open_storage(url: str, heartbeat_interval: int | None = None,
         # (the dashboard) no longer block the writer. The busy timeout makes
         # a writer wait for a lock instead of failing at once.
         _retrying_lost_races(lambda: _set_wal(database))
-        engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}}
+        engine_kwargs = {"connect_args": {"timeout": SQLITE_TIMEOUT_S}}
     # Another process (a second run, a dashboard) may create the tables or
     # their version rows at the same moment: then they exist, try again.
     storage = _retrying_lost_races(
@@ -681,7 +630,7 @@ def read_definitions(url: str, study_names: Sequence[str]) -> dict[str, dict | N
     if database is not None and not database.exists():
         return result
     studies, attrs = models.StudyModel, models.StudyUserAttributeModel
-    engine_kwargs = {"connect_args": {"timeout": _SQLITE_TIMEOUT_S}} if database else {}
+    engine_kwargs = {"connect_args": {"timeout": SQLITE_TIMEOUT_S}} if database else {}
     engine = sqlalchemy.create_engine(url, **engine_kwargs)
     try:
         if not has_optuna_tables(engine):

@@ -9,16 +9,22 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError, field_validator, model_validator
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerFileError, load
 from tuner.errors import InputError
-from tuner.samplers import RESTARTS, SAMPLERS, sampler_help
+from tuner.sampler_kinds import RESTARTS, SAMPLERS, sampler_help
 from tuner.spaces import SpaceError, Structure, get_structure
-from tuner.storage import TunerStorage, open_storage, resolve_sqlite_url, storage_problem
+from tuner.storage_url import resolve_sqlite_url, storage_problem
+
+if TYPE_CHECKING:
+    from tuner.storage import TunerStorage
+
+# Reading a study file imports no database package (show, run --help): Optuna
+# and SQLAlchemy are imported by the storage, when it is opened.
 
 TARGETS = ("c1", "c2", "both")
 #: CMA-ES's default step, as a fraction of each parameter's (log) range; chosen
@@ -185,6 +191,8 @@ class Study(BaseModel):
 
     def open_storage(self) -> TunerStorage:
         """The study's storage (created if missing), with its heartbeat settings."""
+        from tuner.storage import open_storage
+
         return open_storage(self.storage_url, self.heartbeat_interval, self.grace_period_s)
 
     def definition(self, role: str, space: dict) -> dict[str, Any]:
