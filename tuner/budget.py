@@ -14,14 +14,14 @@ unstable designs still ends.
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
-import optuna
-import sqlalchemy
-import sqlalchemy.orm
-from optuna.storages._rdb import models
-from optuna.trial import FrozenTrial, TrialState
+if TYPE_CHECKING:
+    import optuna
+    from optuna.trial import FrozenTrial
 
-from tuner.storage import storage_backend
+# The constants need no database package (show reads SQLite without one);
+# spent() and Budget, which work on Optuna studies, import it where they do.
 
 #: User attribute: simulated run-equivalents of a trial (simulated seconds / 27 s).
 SIMULATED_RUNS = "simulated_runs"
@@ -37,6 +37,12 @@ def charge(simulated_runs: float) -> float:
 def spent(study: optuna.Study) -> tuple[int, float, float]:
     """``(trials, simulated, charged)`` over the study's trials that store
     :data:`SIMULATED_RUNS`, summed in the database (no trial is loaded)."""
+    import sqlalchemy
+    import sqlalchemy.orm
+    from optuna.storages._rdb import models
+
+    from tuner.storage import storage_backend
+
     backend = storage_backend(study._storage)
     trials, attrs = models.TrialModel, models.TrialUserAttributeModel
     value = sqlalchemy.cast(attrs.value_json, sqlalchemy.Float)
@@ -72,7 +78,7 @@ class Budget:
         return max(self.budget - self.charged, 0.0)
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
-        if trial.state in (TrialState.COMPLETE, TrialState.PRUNED) \
+        if trial.state.name in ("COMPLETE", "PRUNED") \
                 and SIMULATED_RUNS in trial.user_attrs:
             self.charged += charge(trial.user_attrs[SIMULATED_RUNS])
         if self.shared and time.monotonic() - self._looked >= self.INTERVAL_S:

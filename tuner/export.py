@@ -11,7 +11,14 @@ trial, stopped ones too, ``simulated_runs`` (:mod:`tuner.budget`).
 
 Only *feasible* complete trials (user attr ``feasible``) count as results:
 the best trial, the Pareto set and the exported controllers ignore the others,
-however low their objective values are.
+however low their objective values are (:mod:`tuner.records` says what the
+stored attributes mean, for Optuna's trials and the records alike).
+
+:func:`summary` (``show``) formats records only: an SQLite file's are read
+without Optuna (:func:`tuner.records.read_sqlite`), any other storage's
+through it (:func:`tuner.records.from_optuna`). This module imports Optuna
+and pandas only in the functions that work on their objects, so ``show``
+loads neither.
 """
 
 from __future__ import annotations
@@ -21,35 +28,33 @@ import datetime
 import json
 import math
 import textwrap
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import optuna
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerError, MultiSensorController, from_dict, save
 # User attribute: simulated run-equivalents of a trial, simulated seconds / 27 s
 # (defined once, in tuner.budget, which the search charges by it; named here for
 # the tables and summaries).
-from tuner.budget import SIMULATED_RUNS, spent
-from tuner.errors import InputError
-from tuner.storage import sqlite_path, trial_counts, trials_in_states
+from tuner.budget import SIMULATED_RUNS
+# is_diverged and ExportError: also imported from here (tuner.search, the tests).
+from tuner.records import (ROLES, ExportError, StoredStudy, UnknownSchema, as_float, best_of,
+                           cannot_open, criteria_from, definition_of, from_optuna, is_diverged,
+                           is_feasible, missing_study, no_storage, non_dominated,
+                           objective_names_from, pareto_count, read_sqlite, study_role)
+from tuner.storage_url import sqlite_path
 from tuner.study import study_names
 
 if TYPE_CHECKING:
+    import optuna
     import pandas as pd
 
-ROLES = ("C1", "C2")
 MEASURE_SETS = ("nom", "M1", "M2")
 #: The benchmark numbers stored with every trial, as trials-frame columns.
 V_COLUMNS = ("V_nom", "V1", "V2", "V", "V_C2")
-#: Pareto criteria of a single-objective study, per role (all minimized).
-SINGLE_OBJECTIVE_CRITERIA = {"C2": ("V_nom", "V1", "V2")}
-
-
-class ExportError(InputError):
-    """A study that cannot be read or exported; the message is one line."""
 
 
 # --- Studies -------------------------------------------------------------------
@@ -78,16 +83,10 @@ def load_studies(storage: str, name: str, target: str) -> dict[str, optuna.Study
         For an unknown target, a missing database file (it is not created) or
         a study that the storage does not hold.
     """
-    try:
-        names = study_names(name, target)
-    except ValueError as exc:
-        raise ExportError(str(exc)) from None
-    hint = "run the study first (python -m tuner run <study file>)"
-    path = sqlite_path(storage)
-    if path is not None and not path.exists():
-        raise ExportError(f"no study storage {storage} (file {path} does not exist); {hint}")
+    import optuna
+
     studies = {}
-    for role, study_name in names.items():
+    for role, study_name in _study_names(storage, name, target).items():
         try:
             studies[role] = optuna.load_study(study_name=study_name, storage=storage)
         except KeyError:
@@ -95,57 +94,57 @@ def load_studies(storage: str, name: str, target: str) -> dict[str, optuna.Study
                 found = optuna.get_all_study_names(storage)
             except Exception:  # the storage itself is unusable; the message below says enough
                 found = []
-            listing = f" (it holds: {', '.join(found)})" if found else " (it holds no studies)"
-            raise ExportError(f"no study named {study_name!r} in {storage}{listing}; {hint}") from None
+            raise ExportError(missing_study(study_name, storage, found)) from None
         except Exception as exc:  # bad URL, unreadable or foreign database, ...
-            problem = " ".join(str(exc).split()) or type(exc).__name__
-            raise ExportError(f"cannot open study {study_name!r} in {storage}: {problem}") from None
+            raise ExportError(cannot_open(study_name, storage, exc)) from None
     return studies
 
 
-def _definition(study: optuna.Study) -> dict[str, Any]:
-    definition = study.user_attrs.get("definition")
-    return definition if isinstance(definition, dict) else {}
+def read_studies(storage: str, name: str, target: str) -> dict[str, StoredStudy]:
+    """The records of the study (or the two studies) of a definition, by role,
+    in the order C1, C2: an SQLite file's read without Optuna, any other
+    storage's (or an SQLite file of another Optuna schema) through it.
+
+    Raises
+    ------
+    ExportError
+        As :func:`load_studies`, with the same messages.
+    """
+    names = _study_names(storage, name, target)
+    if sqlite_path(storage) is not None:
+        try:
+            return read_sqlite(storage, names)
+        except UnknownSchema:
+            pass   # Optuna reads it, or says why not
+    return {role: from_optuna(study) for role, study in load_studies(storage, name, target).items()}
+
+
+def _study_names(storage: str, name: str, target: str) -> dict[str, str]:
+    """The study name per role, after the checks both readers make first: a
+    known target, an SQLite file that exists (looking creates none)."""
+    try:
+        names = study_names(name, target)
+    except ValueError as exc:
+        raise ExportError(str(exc)) from None
+    path = sqlite_path(storage)
+    if path is not None and not path.exists():
+        raise ExportError(no_storage(storage, path))
+    return names
 
 
 def objective_names(study: optuna.Study) -> list[str]:
-    """Names of the study's objectives, in ``trial.values`` order.
-
-    From the definition's ``objectives``; else Optuna's metric names; else
-    ``objective_0``, ``objective_1``, ...
-    """
-    names = _definition(study).get("objectives")
-    if isinstance(names, list) and len(names) == len(study.directions):
-        return [str(n) for n in names]
-    if study.metric_names is not None:
-        return list(study.metric_names)
-    return [f"objective_{i}" for i in range(len(study.directions))]
-
-
-def study_role(study: optuna.Study) -> str | None:
-    """``"C1"`` or ``"C2"``: from the definition, else from the first trial's ``role``."""
-    role = _definition(study).get("role")
-    if role in ROLES:
-        return role
-    for trial in study.get_trials(deepcopy=False):
-        if trial.user_attrs.get("role") in ROLES:
-            return trial.user_attrs["role"]
-    return None
+    """Names of the study's objectives, in ``trial.values`` order
+    (:func:`tuner.records.objective_names_from`)."""
+    return objective_names_from(definition_of(study.user_attrs), len(study.directions),
+                                study.metric_names)
 
 
 def _complete_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
-    return trials_in_states(study, (optuna.trial.TrialState.COMPLETE,))
+    from optuna.trial import TrialState
 
+    from tuner.storage import trials_in_states
 
-def _is_feasible(trial: optuna.trial.FrozenTrial) -> bool:
-    return trial.user_attrs.get("feasible") is True
-
-
-def _float(value: Any) -> float:
-    """A stored number as float, NaN for ``None`` or anything not a number."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return math.nan
-    return float(value)
+    return trials_in_states(study, (TrialState.COMPLETE,))
 
 
 # --- Tables --------------------------------------------------------------------
@@ -159,11 +158,6 @@ def measure_key(set_name: str, measure: str) -> str:
 def measure_columns() -> list[str]:
     """The flattened measure columns, ``nom_e1`` .. ``M2_T_RMS``."""
     return [measure_key(s, m) for s in MEASURE_SETS for m in bm.MEASURE_NAMES]
-
-
-def is_diverged(trial: optuna.trial.FrozenTrial) -> bool:
-    """A pruned trial whose design diverged (no V), not one stopped early."""
-    return str(trial.user_attrs.get("stopped", "")).startswith("diverged")
 
 
 def trials_frame(study: optuna.Study) -> pd.DataFrame:
@@ -206,20 +200,20 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
             "datetime_start": trial.datetime_start,
             "duration_s": duration,
             "source": attrs.get("source"),
-            "feasible": _is_feasible(trial),
+            "feasible": is_feasible(trial),
             "n_violations": attrs.get("n_violations"),
         }
         values = trial.values or []
         for i, objective in enumerate(objectives):
-            row[f"value_{objective}"] = _float(values[i]) if i < len(values) else math.nan
+            row[f"value_{objective}"] = as_float(values[i]) if i < len(values) else math.nan
         for key in V_COLUMNS:
-            row[key] = _float(attrs.get(key))
+            row[key] = as_float(attrs.get(key))
         for p in params:
             row[f"param_{p}"] = trial.params.get(p, math.nan)
         nested = attrs.get("measures") or {}   # studies stored before the flat attributes
         for s in MEASURE_SETS:
             for m in bm.MEASURE_NAMES:
-                row[measure_key(s, m)] = _float(attrs.get(measure_key(s, m),
+                row[measure_key(s, m)] = as_float(attrs.get(measure_key(s, m),
                                                           (nested.get(s) or {}).get(m)))
         controller = attrs.get("controller")
         row["controller"] = json.dumps(controller) if controller is not None else None
@@ -230,7 +224,8 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
 
 
 def pareto_criteria(study: optuna.Study) -> tuple[list[str], list[float]]:
-    """The trials-frame columns the Pareto set is taken over, and their signs.
+    """The trials-frame columns the Pareto set is taken over, and their signs
+    (:func:`tuner.records.criteria_from`).
 
     Returns
     -------
@@ -240,57 +235,16 @@ def pareto_criteria(study: optuna.Study) -> tuple[list[str], list[float]]:
         itself (so the set is the best trial and its ties). The sign is +1
         for a minimized column, -1 for a maximized one.
     """
-    objectives = objective_names(study)
-    signs = [1.0 if d == optuna.study.StudyDirection.MINIMIZE else -1.0 for d in study.directions]
-    if len(objectives) == 1 and study_role(study) in SINGLE_OBJECTIVE_CRITERIA:
-        criteria = list(SINGLE_OBJECTIVE_CRITERIA[study_role(study)])
-        return criteria, [1.0] * len(criteria)
-    return [f"value_{o}" for o in objectives], signs
-
-
-def non_dominated(points: np.ndarray) -> np.ndarray:
-    """Mask of the rows of ``points`` that no other row dominates (all minimized).
-
-    Row ``j`` dominates row ``i`` if it is ``<=`` in every column and ``<`` in
-    at least one; equal rows do not dominate each other, so ties are all kept.
-
-    Parameters
-    ----------
-    points : numpy.ndarray
-        Shape ``(n, k)``, finite.
-
-    Returns
-    -------
-    numpy.ndarray
-        Boolean, shape ``(n,)``.
-    """
-    points = np.asarray(points, dtype=float)
-    keep = np.ones(len(points), dtype=bool)
-    for i, point in enumerate(points):
-        no_worse = np.all(points <= point, axis=1)
-        better = np.any(points < point, axis=1)
-        keep[i] = not np.any(no_worse & better)
-    return keep
+    return criteria_from(objective_names(study), [d.name for d in study.directions],
+                         study_role(study))
 
 
 def pareto_size(study: optuna.Study, complete: list[optuna.trial.FrozenTrial] | None = None) -> int:
     """How many trials :func:`pareto_frame` holds, without building the
     trials frame (``complete``: the study's complete trials, if already read)."""
     criteria, signs = pareto_criteria(study)
-    objectives = {f"value_{o}": i for i, o in enumerate(objective_names(study))}
-    points = []
-    for trial in _complete_trials(study) if complete is None else complete:
-        if not _is_feasible(trial):
-            continue
-        values = trial.values or []
-        point = [_float(values[objectives[c]]) if c in objectives and objectives[c] < len(values)
-                 else math.nan if c in objectives else _float(trial.user_attrs.get(c))
-                 for c in criteria]
-        if not any(math.isnan(v) for v in point):
-            points.append(point)
-    if not points:
-        return 0
-    return int(non_dominated(np.array(points) * np.array(signs)).sum())
+    return pareto_count(_complete_trials(study) if complete is None else complete,
+                        objective_names(study), criteria, signs)
 
 
 def pareto_frame(study: optuna.Study) -> pd.DataFrame:
@@ -314,14 +268,8 @@ def best_trial(study: optuna.Study, complete: list[optuna.trial.FrozenTrial] | N
     Infeasible trials are ignored whatever their values; ties go to the lowest
     trial number. ``complete``: the study's complete trials, if already read.
     """
-    sign = 1.0 if study.directions[0] == optuna.study.StudyDirection.MINIMIZE else -1.0
-    best, best_value = None, math.inf
-    complete = _complete_trials(study) if complete is None else complete
-    for trial in sorted(complete, key=lambda t: t.number):
-        value = _float(trial.values[0]) if trial.values else math.nan
-        if _is_feasible(trial) and math.isfinite(value) and sign * value < best_value:
-            best, best_value = trial, sign * value
-    return best
+    return best_of(_complete_trials(study) if complete is None else complete,
+                   study.directions[0].name)
 
 
 # --- Export --------------------------------------------------------------------
@@ -344,8 +292,8 @@ def _best_controller(study: optuna.Study,
 
 def total_v(c1_trial: optuna.trial.FrozenTrial, c2_trial: optuna.trial.FrozenTrial) -> float:
     """Benchmark V of a C1/C2 pair: ``0.6 V_nom(C1) + V_C2(C2)`` (NaN if one is missing)."""
-    return bm.BETA_NOM * _float(c1_trial.user_attrs.get("V_nom")) \
-        + _float(c2_trial.user_attrs.get("V_C2"))
+    return bm.BETA_NOM * as_float(c1_trial.user_attrs.get("V_nom")) \
+        + as_float(c2_trial.user_attrs.get("V_C2"))
 
 
 def _repr_list(values: np.ndarray) -> str:
@@ -386,7 +334,7 @@ def coefficients_text(name: str, target: str, storage: str,
                   f"study: {study.study_name}",
                   f"trial: {trial.number}",
                   f"source: {trial.user_attrs.get('source')}"]
-        lines += [f"{key}: {_float(trial.user_attrs.get(key))!r}" for key in V_COLUMNS]
+        lines += [f"{key}: {as_float(trial.user_attrs.get(key))!r}" for key in V_COLUMNS]
         lines += [f"controller: {json.dumps(controller.to_dict())}",
                   f"Ts = {bm.SAMPLE_TIME!r}"]
         if not isinstance(controller, MultiSensorController):
@@ -496,7 +444,7 @@ def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
 
 
 def _number(value: Any, digits: int = 4) -> str:
-    value = _float(value)
+    value = as_float(value)
     return "-" if math.isnan(value) else f"{value:.{digits}f}"
 
 
@@ -511,7 +459,7 @@ STOPPED_BY = {"n_trials": "reached n_trials", "timeout": "reached its timeout",
               "interrupt": "stopped by Ctrl-C", "finished": "its sampler finished"}
 
 
-def _last_run(study: optuna.Study) -> str | None:
+def _last_run(study: StoredStudy) -> str | None:
     last = study.user_attrs.get("last_run")
     if not isinstance(last, dict):
         return None
@@ -521,26 +469,17 @@ def _last_run(study: optuna.Study) -> str | None:
             f"in {float(last.get('seconds', 0)):.0f} s")
 
 
-def _simulation(study: optuna.Study) -> str | None:
+def _simulation(study: StoredStudy) -> str | None:
     """The mean simulated run-equivalents per trial over the trials that
     store them (:data:`SIMULATED_RUNS`), summed in the database; None if none does."""
-    trials, simulated, _ = spent(study)
+    trials, simulated = study.simulated_trials, study.simulated_runs
     if not trials:
         return None
     return (f"{simulated / trials:.2f} run-equivalents per trial (mean over "
             f"{plural(trials, 'trial')}; {simulated:,.0f} in all)")
 
 
-def _start_trial(study: optuna.Study, complete: list[optuna.trial.FrozenTrial] | None = None
-                 ) -> optuna.trial.FrozenTrial | None:
-    """The first enqueued trial that finished with a value (the search's start)."""
-    for trial in _complete_trials(study) if complete is None else complete:
-        if str(trial.user_attrs.get("source", "")).startswith("enqueued"):
-            return trial
-    return None
-
-
-def _params_text(params: dict[str, float]) -> str:
+def _params_text(params: Mapping[str, float]) -> str:
     return ", ".join(f"{k} = {v:.4g}" for k, v in params.items())
 
 
@@ -553,38 +492,45 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
     the best feasible trial with its improvement over the start, its V's,
     parameters and controller, and the Pareto size; for target ``both`` the
     total V of the best pair; then where the run log is and what to do next
-    (with ``study_file``).
+    (with ``study_file``). The studies are read as records
+    (:func:`read_studies`: an SQLite file without Optuna) and formatted by
+    :func:`summary_text`.
 
     Raises
     ------
     ExportError
         A missing study.
     """
-    studies = load_studies(storage, name, target)
+    return summary_text(read_studies(storage, name, target), storage, name, target,
+                        study_file, results_dir)
+
+
+def summary_text(studies: Mapping[str, StoredStudy], storage: str, name: str, target: str,
+                 study_file: str | Path | None = None,
+                 results_dir: str | Path | None = None) -> str:
+    """:func:`summary`'s text of the ``studies`` (by role) of a definition."""
     lines = [f"{name} (target {target}) in {storage}"]
     best = {}
     out = Path(results_dir) if results_dir is not None else None
     for role, study in studies.items():
-        definition = _definition(study)
+        definition = study.definition
         # Counted in the database: a study of 60,000 trials took a minute to load.
-        count, diverged = trial_counts(study)
-        complete = count[optuna.trial.TrialState.COMPLETE]
-        trials = _complete_trials(study)   # read once: every figure below is over them
-        n_feasible = sum(_is_feasible(t) for t in trials)
+        count, diverged = study.counts, study.diverged
+        complete = count["COMPLETE"]
+        trials = study.complete   # every figure below is over them
+        n_feasible = sum(is_feasible(t) for t in trials)
         parts = [f"{complete:,} evaluated in full ({n_feasible:,} feasible"
                  + (f", {100 * n_feasible / complete:.0f} %)" if complete else ")")]
-        pruned = count[optuna.trial.TrialState.PRUNED]
+        pruned = count["PRUNED"]
         if pruned - diverged:
             parts.append(f"{pruned - diverged:,} stopped early")
         if diverged:
             parts.append(f"{diverged:,} diverged (no V)")
-        for label, state in (("failed", optuna.trial.TrialState.FAIL),
-                             ("running", optuna.trial.TrialState.RUNNING),
-                             ("waiting", optuna.trial.TrialState.WAITING)):
+        for label, state in (("failed", "FAIL"), ("running", "RUNNING"), ("waiting", "WAITING")):
             if count[state]:
                 parts.append(f"{count[state]:,} {label}")
-        objectives = objective_names(study)
-        lines += ["", f"{role} study {study.study_name}: structure "
+        objectives = study.objectives
+        lines += ["", f"{role} study {study.name}: structure "
                   f"{definition.get('structure', '?')}, objective{'s' if len(objectives) > 1 else ''} "
                   f"{', '.join(objectives)}",
                   f"  {'trials':<11}{plural(sum(count.values()), 'trial')}: {', '.join(parts)}"]
@@ -594,19 +540,19 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
         last = _last_run(study)
         if last:
             lines.append(f"  {'last run':<11}{last}")
-        start = _start_trial(study, trials)
+        start = study.start
         if start is not None:
-            feasible = "feasible" if _is_feasible(start) else "infeasible"
+            feasible = "feasible" if is_feasible(start) else "infeasible"
             lines.append(f"  {'start':<11}{objectives[0]} = {_number(start.values[0], 3)} "
                          f"(trial {start.number}, {start.user_attrs.get('source')}, {feasible})")
-        trial = best_trial(study, trials)
+        trial = study.best
         if trial is None:
             lines.append(f"  {'best':<11}no feasible trial yet")
             continue
         best[role] = trial
         values = ", ".join(f"{o} = {_number(v, 3)}" for o, v in zip(objectives, trial.values))
         gain = ""
-        if start is not None and _is_feasible(start) and len(objectives) == 1 \
+        if start is not None and is_feasible(start) and len(objectives) == 1 \
                 and trial.number != start.number and start.values[0]:
             gain = f", {100 * (1 - trial.values[0] / start.values[0]):.2f} % below the start"
         keys = ("V_nom", "V1", "V2", "V", "V_C2") if role == "C2" else ("V_nom",)
@@ -626,9 +572,9 @@ def summary(storage: str, name: str, target: str, study_file: str | Path | None 
             lines.append(f"  {'controller':<11}{spec.get('type')} of order {order}")
         except ControllerError:
             pass
-        criteria = pareto_criteria(study)[0]
+        criteria = study.criteria[0]
         if len(criteria) > 1:   # with one criterion the best is all there is
-            lines.append(f"  {'pareto':<11}{plural(pareto_size(study, trials), 'feasible design')} "
+            lines.append(f"  {'pareto':<11}{plural(study.pareto_size, 'feasible design')} "
                          f"not dominated in {', '.join(c.removeprefix('value_') for c in criteria)}")
     if len(studies) == 2:
         if set(best) == set(ROLES):
