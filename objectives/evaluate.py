@@ -13,6 +13,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import math
+import os
 import threading
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -25,9 +26,11 @@ from objectives.controller import Controller
 from objectives.cost import c2_share, total_cost, weighted_sum, worst_case
 from objectives.disturbances import disturbances
 from objectives.executor import StridedExecutor
-from objectives.loop import LANES, Response, Simulation, simulate_many
+from objectives.loop import (LANES, LaneRun, LaneSimulation, Response, Simulation, lane_rollout,
+                             simulate_many)
 from objectives.measures import BOUND_MARGIN, RunningMeasures, is_bounded, limit_cycle_um, measures
 from objectives.models import SET_NAMES, Model, model_sets
+from objectives.sensors import loop_of
 
 
 @dataclass(frozen=True)
@@ -191,16 +194,18 @@ class Evaluator:
     executor : concurrent.futures.Executor, optional
         Where the shares run (see :mod:`objectives.executor`); default: a
         pool of ``n_jobs`` threads kept for the evaluator's lifetime.
-    lanes : int
-        Runs of a full evaluation advanced side by side in one call
-        (:class:`~objectives.loop.LaneRollout`; the same numbers, bit for bit,
-        about twice the runs per second); 1: one run at a time. Only the
-        compiled exact method has lanes. Evaluations stopped early
-        (:meth:`evaluate_role_until`) go one run at a time.
+    lanes : {4, 1}, optional
+        Runs advanced side by side in one call (:class:`~objectives.loop.LaneRollout`;
+        the same numbers, bit for bit): a full evaluation's in groups of 4, a
+        staged one's (:meth:`evaluate_role_until`) as its ``ahead`` says; 1: one
+        run at a time. Default: ``$TUNER_LANES`` if set, else 4. Only the
+        compiled exact method has lanes.
     """
 
     def __init__(self, n_jobs: int | None = None, compiled: bool = True, method: str = "exact",
-                 executor: concurrent.futures.Executor | None = None, lanes: int = LANES):
+                 executor: concurrent.futures.Executor | None = None, lanes: int | None = None):
+        if lanes is None:
+            lanes = _lanes_from_environment()
         if lanes not in (1, LANES):
             raise ValueError(f"lanes must be 1 or {LANES}, got {lanes}")
         self.executor = StridedExecutor(n_jobs, executor)
@@ -243,7 +248,7 @@ class Evaluator:
                             stop_above: float, first: tuple[str, ...] = (),
                             violation_cost: Penalty | None = None,
                             profile: Profile | None = None,
-                            lanes: int | None = None) -> Evaluation | Stopped:
+                            ahead: int | None = None) -> Evaluation | Stopped:
         """:meth:`evaluate_role`, stopped as soon as ``objective`` cannot be
         ``<= stop_above``.
 
@@ -283,10 +288,13 @@ class Evaluator:
         profile : Profile or None
             The incumbent's (:attr:`Evaluation.profile`): a stopped design then
             gets a :attr:`Stopped.ranking`.
-        lanes : int, optional
+        ahead : int, optional
             Threads that simulate ahead besides the caller's (default
             ``n_jobs - 1``; 0 for a caller that runs several evaluations at
-            once on its own threads).
+            once on its own threads). With none, and :attr:`lanes`, the runs
+            of the order go in groups of lanes: advancing the schedule's
+            run to a checkpoint advances its group's next runs with it, at
+            about the cost of two runs, ahead of time as threads would.
 
         A complete result carries its own :attr:`Evaluation.profile`; with
         ``stop_above = inf`` this is a full evaluation that has one.
@@ -298,17 +306,18 @@ class Evaluator:
         entering = {id(s) for s in enters}   # by identity: comparing specs compares models
         order = (sorted(enters, key=lambda s: rank.get(s.model.name, len(rank)))
                  + [s for s in specs if id(s) not in entering])
+        ahead = self.n_jobs - 1 if ahead is None else ahead
+        if not self.executor.threads:
+            ahead = 0   # ahead shares this evaluation's state: threads of this process only
+        grouped = self.lanes > 1 and not ahead
         staged = _StagedEvaluation(controller, objective, violation_cost, self.compiled,
-                                   self.method, order)
+                                   self.method, order, grouped)
         if violation_cost is not None:
             staged.check_linear(order[len(enters):])
         staged.enter()
         if staged.bound() > stop_above:   # the linear checks alone decide
             return staged.stopped(stop_above, len(specs), profile)
-        # Lanes share this evaluation's state: threads of this process only.
-        lanes = self.n_jobs - 1 if lanes is None else lanes
-        lanes = ([self.executor.submit(staged.simulate_ahead) for _ in range(lanes)]
-                 if self.executor.threads else [])
+        helpers = [self.executor.submit(staged.simulate_ahead) for _ in range(ahead)]
         try:
             while staged.current < len(order):
                 if staged.passed_in_current():
@@ -321,8 +330,8 @@ class Evaluator:
                 staged.advance_current()
         finally:
             staged.cancelled = True
-            for lane in lanes:
-                lane.result()   # within a chunk; re-raises a lane's error
+            for helper in helpers:
+                helper.result()   # within a chunk; re-raises a lane's error
         evaluation = summarize([staged.result(s) for s in specs], staged.simulated)
         value = getattr(evaluation, objective)
         if value is not None:
@@ -343,13 +352,12 @@ class _PartialRun:
     """One run of a staged evaluation: its simulation so far, the running
     bounds of its measures and their history at each checkpoint passed."""
 
-    def __init__(self, spec: RunSpec, controller: Controller, compiled: bool, method: str,
+    def __init__(self, spec: RunSpec, controller: Controller, simulation: Simulation | LaneRun,
                  radii: dict[str, float]):
         self.spec = spec
         self.controller = controller
         self.radii = radii
-        self.simulation = Simulation(spec.model.parameter_vector, controller, spec.gain,
-                                     spec.delay_samples, compiled, method)
+        self.simulation = simulation
         band = bm.SETTLING_BAND_MM[spec.model.set_name]
         self.running = RunningMeasures(disturbances().static_torque, band)
         #: The measures' bounds after each checkpoint passed (scored runs), then
@@ -420,7 +428,7 @@ class _StagedEvaluation:
     the schedule reaches them."""
 
     def __init__(self, controller: Controller, objective: str, violation_cost: Penalty | None,
-                 compiled: bool, method: str, order: list[RunSpec]):
+                 compiled: bool, method: str, order: list[RunSpec], grouped: bool = False):
         self.controller = controller
         self.objective = objective
         self.violation_cost = violation_cost
@@ -439,6 +447,11 @@ class _StagedEvaluation:
         self._finished_max: dict[str, np.ndarray] = {}   # per set, the measures' maxima
         self._known: list[constraints.Violation] = []     # linear, and finished runs'
         self._diverged: list[str] = []                    # finished regular runs
+        # With lanes: the order's runs in groups, by the index of their first run.
+        self._lanes = (lane_rollout(controller.order, loop_of(controller.sensors))
+                       if grouped and compiled and method == "exact" else None)
+        self._index = {id(s): i for i, s in enumerate(order)}
+        self._groups: dict[int, LaneSimulation] = {}
 
     def check_linear(self, specs: list[RunSpec]) -> None:
         """The runs' spectral radii (in one batch), their violations known from now on."""
@@ -456,9 +469,24 @@ class _StagedEvaluation:
             if run is None:
                 radii = self.radii.get(id(spec)) or spectral_radii(spec, self.controller)
                 self.radii[id(spec)] = radii
-                run = self.runs[id(spec)] = _PartialRun(spec, self.controller, self.compiled,
-                                                         self.method, radii)
+                run = self.runs[id(spec)] = _PartialRun(spec, self.controller,
+                                                         self._simulation(spec), radii)
             return run
+
+    def _simulation(self, spec: RunSpec) -> Simulation | LaneRun:
+        """The run's simulation: its lane in its group's, or its own."""
+        if self._lanes is None:
+            return Simulation(spec.model.parameter_vector, self.controller, spec.gain,
+                              spec.delay_samples, self.compiled, self.method)
+        index = self._index[id(spec)]
+        first = index - index % self._lanes.lanes
+        group = self._groups.get(first)
+        if group is None:
+            group = self._groups[first] = LaneSimulation(
+                self._lanes, [(s.model.parameter_vector, s.gain, s.delay_samples)
+                              for s in self.order[first:first + self._lanes.lanes]],
+                self.controller)
+        return group.run(index - first)
 
     def advance_current(self) -> None:
         """Simulate the schedule's current run to its next checkpoint."""
@@ -589,6 +617,16 @@ class _StagedEvaluation:
 _WEIGHTS = np.array(bm.WEIGHTS)
 
 
+def _lanes_from_environment() -> int:
+    """``$TUNER_LANES`` (1 or 4), default 4."""
+    text = os.environ.get("TUNER_LANES", "").strip()
+    if not text:
+        return LANES
+    if text not in ("1", str(LANES)):
+        raise ValueError(f"TUNER_LANES must be 1 (one run at a time) or {LANES}, got {text!r}")
+    return int(text)
+
+
 def _spec_key(spec: RunSpec) -> tuple:
     """A run's identity across evaluations (``(set, model, controller, gain, delay)``)."""
     return (spec.model.set_name, spec.model.name, spec.controller, spec.gain, spec.delay_samples)
@@ -667,7 +705,9 @@ def _run_group(specs: list[RunSpec], chosen: dict[str, Controller], compiled: bo
     controller = chosen[specs[0].controller]
     responses = simulate_many([(s.model.parameter_vector, s.gain, s.delay_samples) for s in specs],
                               controller, compiled, method)
-    return [run_result(s, controller, r) for s, r in zip(specs, responses)]
+    radii = constraints.spectral_radii_many(
+        [(s.model.parameters, s.gain, s.delay_samples) for s in specs], controller)
+    return [run_result(s, controller, r, x) for s, r, x in zip(specs, responses, radii)]
 
 
 def summarize(results: list[RunResult], simulated_runs: float | None = None) -> Evaluation:

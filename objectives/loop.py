@@ -709,6 +709,92 @@ class LaneRollout:
             raise RuntimeError(f"the compiled lockstep rollout reported an error ({status})")
         return [(z[l], u[l], int(fallbacks[l])) for l in range(len(runs))]
 
+    def bind(self, params: np.ndarray, tables: np.ndarray, inputs: np.ndarray, states: np.ndarray,
+             z: np.ndarray, u: np.ndarray) -> Callable[[int, int], None]:
+        """``advance(first, end)``: every lane over samples ``first..end``, in place.
+
+        ``params`` and ``tables`` are :attr:`lanes` rows (C-contiguous),
+        ``states`` the lanes' loop states (lane-minor, :attr:`n_state` x
+        :attr:`lanes`), ``z`` and ``u`` :attr:`lanes` x n; as
+        :meth:`Rollout.bind`, chunks give one call's numbers bit for bit.
+        """
+        function, n_inputs, stride = self._function, inputs.shape[1], z.shape[1]
+        p, t, w, x = params.ctypes.data, tables.ctypes.data, inputs.ctypes.data, states.ctypes.data
+        zs, us = z.ctypes.data, u.ctypes.data
+        fallbacks = np.zeros(self.lanes, dtype=np.int_)
+        counted = fallbacks.ctypes.data
+
+        def advance(first: int, end: int) -> None:
+            status = function(p, t, w + 8 * n_inputs * first, end - first, x, zs + 8 * first,
+                              us + 8 * first, stride, counted)
+            if status:
+                raise RuntimeError(f"the compiled lockstep rollout reported an error ({status})")
+
+        return advance
+
+
+class LaneSimulation:
+    """Up to :data:`LANES` closed-loop runs of one controller, advanced in lockstep in chunks.
+
+    The lanes' counterpart of :class:`Simulation`: ``advance(end)`` simulates
+    every run up to sample ``end``; :meth:`run` is one run's view, with
+    :class:`Simulation`'s interface. Each run's numbers are :class:`Simulation`'s
+    bit for bit. Fewer runs than lanes leave lanes that repeat the first run.
+    """
+
+    def __init__(self, lanes: LaneRollout, cases: Sequence[tuple[np.ndarray, float, int]],
+                 controller: Controller | MultiSensorController):
+        if not 1 <= len(cases) <= lanes.lanes:
+            raise ValueError(f"1..{lanes.lanes} runs, got {len(cases)}")
+        runs = [loop_parameters(m, controller, g, d) for m, g, d in cases]
+        runs += [runs[0]] * (lanes.lanes - len(runs))
+        self._params = np.ascontiguousarray(np.stack(runs), dtype=float)
+        self._tables = np.ascontiguousarray(
+            np.stack([discretization(p[:N_PARAMETERS]) for p in self._params]))
+        self._inputs = run_inputs(lanes.sensors)
+        self.n_samples = self._inputs.shape[0]
+        self.tool_position = np.empty((lanes.lanes, self.n_samples))
+        self.torque = np.empty((lanes.lanes, self.n_samples))
+        self._states = np.zeros(lanes.n_state * lanes.lanes)
+        self.done = 0
+        self.lock = threading.Lock()
+        self._advance = lanes.bind(self._params, self._tables, self._inputs, self._states,
+                                   self.tool_position, self.torque)
+
+    def advance(self, end: int) -> None:
+        """Simulate every run over samples ``done..end``."""
+        with self.lock:
+            end = min(end, self.n_samples)
+            if end > self.done:
+                self._advance(self.done, end)
+                self.done = end
+
+    def run(self, lane: int) -> LaneRun:
+        """Run ``lane`` of the group, as a :class:`Simulation`."""
+        return LaneRun(self, lane)
+
+
+class LaneRun:
+    """One run of a :class:`LaneSimulation`, with :class:`Simulation`'s interface;
+    advancing it advances its whole group."""
+
+    def __init__(self, group: LaneSimulation, lane: int):
+        self._group = group
+        self.n_samples = group.n_samples
+        self.tool_position = group.tool_position[lane]
+        self.torque = group.torque[lane]
+
+    @property
+    def done(self) -> int:
+        return self._group.done
+
+    def advance(self, end: int) -> None:
+        self._group.advance(end)
+
+    def response(self) -> Response:
+        self.advance(self.n_samples)
+        return Response(self.tool_position, self.torque)
+
 
 _LANE_ROLLOUTS: dict[tuple[int, tuple[Sensor, ...], int], LaneRollout | None] = {}
 
@@ -842,7 +928,7 @@ def simulate(model_parameters: np.ndarray, controller: Controller | MultiSensorC
     return Response(z, u)
 
 
-__all__ = ["DISCRETIZATION_SIZE", "LANES", "LaneRollout", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout", "Simulation",
+__all__ = ["DISCRETIZATION_SIZE", "LANES", "LaneRollout", "LaneRun", "LaneSimulation", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout", "Simulation",
            "benchmark_inputs", "cache_dir", "discretization", "exact_step_function",
            "gear_segment", "loop_parameters", "loop_symbols", "plant_rhs", "rollout", "run_inputs",
            "lane_rollout", "segment_function", "simulate", "simulate_many", "step_function",

@@ -13,6 +13,7 @@ from objectives.evaluate import Evaluator, run_result, run_specs, summarize
 from objectives.loop import LANES, lane_rollout, loop_parameters, rollout, run_inputs, simulate
 from objectives.models import model_sets
 from objectives.sensors import loop_of
+from test_early_stopping import neighbours   # random designs around the reference PID
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = {"reference PID": ROOT / "studies" / "reference_pid.json",
@@ -73,3 +74,29 @@ def test_lanes_are_one_or_the_built_width():
     with pytest.raises(ValueError, match="lanes must be 1 or"):
         Evaluator(n_jobs=1, lanes=3)
     assert Evaluator(n_jobs=1, method="rk4").lanes == 1
+
+
+@compiled_only
+@pytest.mark.parametrize("ahead", [0, 1])
+def test_a_staged_evaluation_in_lanes_stops_where_one_at_a_time_stops(ahead):
+    """In groups of lanes (no thread ahead), with a thread ahead, or one run at a time:
+    the same schedule, so every stop, bound, ranking and simulated count, and every
+    completed evaluation, identical."""
+    reference = load(DESIGNS["reference PID"])
+    lanes, one = Evaluator(n_jobs=2), Evaluator(n_jobs=2, lanes=1)
+    full = one.evaluate_role(reference, "C2")
+    first = ("M2[4]", "M1[7]")
+    outcomes = set()
+    for controller in [reference] + neighbours(10, seed=3):
+        for stop_above in (full.V_C2 - 2.0, full.V_C2 + 3.0):
+            a = lanes.evaluate_role_until(controller, "C2", "V_C2", stop_above, first,
+                                          profile=full.profile, ahead=ahead)
+            b = one.evaluate_role_until(controller, "C2", "V_C2", stop_above, first,
+                                        profile=full.profile, ahead=0)
+            assert type(a) is type(b)
+            if hasattr(a, "to_dict"):
+                assert a.to_dict() == b.to_dict() and a.simulated_runs == b.simulated_runs
+            else:
+                assert a == b
+            outcomes.add(type(a).__name__)
+    assert outcomes == {"Stopped", "Evaluation"}

@@ -45,7 +45,7 @@ MAX_PROCESSES = 4
 class Evaluates(Protocol):
     """What the workers hold a copy of (:class:`tuner.search.Objective`)."""
 
-    def evaluate(self, params: dict[str, float], against: Any, lanes: int | None = None) -> Any:
+    def evaluate(self, params: dict[str, float], against: Any, ahead: int | None = None) -> Any:
         ...
 
 

@@ -1,6 +1,7 @@
 """Speed benchmark: full evaluations per second, side by side in one run.
 
-Rows: the evaluator on all cores, on one core, CasADi's VM without a
+Rows: the evaluator on all cores and on one core (its runs four side by side in
+lanes, then one at a time), the RK4 method, CasADi's VM without a
 compiler and the naive per-sample ``solve_ivp`` loop (both extrapolated from
 a short slice, as a full evaluation would take minutes). Medians of repeated
 timings; ratios are against the naive loop.
@@ -16,7 +17,7 @@ from objectives import benchmark as bm
 from objectives.adaptive import simulate_adaptive
 from objectives.controller import Controller, from_dict
 from objectives.evaluate import Evaluator, run_specs
-from objectives.loop import benchmark_inputs, loop_parameters, rollout
+from objectives.loop import LANES, benchmark_inputs, loop_parameters, rollout
 from objectives.models import NOMINAL
 
 
@@ -49,12 +50,14 @@ def run_benchmark(repeats: int = 7, naive_samples: int = 200) -> dict[str, float
 
     rates: dict[str, float] = {}
     cores = os.cpu_count()
-    settings = ((f"exact ZOH, {cores} threads (default)", cores, "exact"),
-                ("exact ZOH, 1 thread", 1, "exact"),
-                (f"RK4 2 substeps, {cores} threads", cores, "rk4"),
-                ("RK4 2 substeps, 1 thread", 1, "rk4"))
-    for label, n_jobs, method in settings:
-        evaluator = Evaluator(n_jobs=n_jobs, method=method)
+    settings = ((f"exact ZOH, {cores} threads (default)", cores, "exact", LANES),
+                ("exact ZOH, 1 thread", 1, "exact", LANES),
+                (f"exact ZOH, one run at a time, {cores} thr.", cores, "exact", 1),
+                ("exact ZOH, one run at a time, 1 thread", 1, "exact", 1),
+                (f"RK4 2 substeps, {cores} threads", cores, "rk4", 1),
+                ("RK4 2 substeps, 1 thread", 1, "rk4", 1))
+    for label, n_jobs, method, lanes in settings:
+        evaluator = Evaluator(n_jobs=n_jobs, method=method, lanes=lanes)
         evaluator.evaluate(controller)  # warm-up: compile or load, caches
         rates[label] = 1.0 / _median_seconds(lambda: evaluator.evaluate(controller), repeats)
 

@@ -7,6 +7,7 @@ code 2; infeasible or diverging designs are results, printed like any other.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -357,6 +358,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    lanes = os.environ.get("TUNER_LANES", "").strip()
+    if lanes not in ("", "1", "4"):   # read by objectives.evaluate.Evaluator
+        print(f"{parser.prog} {args.command}: error: TUNER_LANES={lanes!r}: use 4 (runs side by "
+              "side, the default) or 1 (one run at a time)", file=sys.stderr)
+        return EXIT_INPUT_ERROR
     try:
         return args.handler(args)
     except InputError as exc:

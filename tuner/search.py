@@ -207,9 +207,9 @@ class Objective:
         return Against(limit, self.first, self.profile)
 
     def evaluate(self, params: dict[str, float], against: Against | None,
-                 lanes: int | None = None) -> Outcome:
+                 ahead: int | None = None) -> Outcome:
         """Evaluate one sample against :meth:`against`'s snapshot, changing nothing
-        (so several may run at once on threads; ``lanes``: see
+        (so several may run at once on threads; ``ahead``: see
         :meth:`~objectives.evaluate.Evaluator.evaluate_role_until`)."""
         started = datetime.datetime.now()
         controller = self.loaded.structure.controller(params, self.loaded.space)
@@ -217,7 +217,7 @@ class Objective:
             # The incumbent's worst models first: they decide most trials.
             result = self.evaluator.evaluate_role_until(
                 controller, self.role, self.names[0], against.stop_above, against.first,
-                PENALTY if self.penalize else None, against.profile, lanes)
+                PENALTY if self.penalize else None, against.profile, ahead)
         else:
             result = self.evaluator.evaluate_role(controller, self.role)
         if isinstance(result, Stopped):
