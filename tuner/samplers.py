@@ -1,10 +1,11 @@
-"""The samplers of :data:`tuner.sampler_kinds.SAMPLERS`, made.
+"""Making the samplers a study file names: :func:`make_sampler`.
 
-Each entry of the table makes an Optuna sampler from the study's settings
-and a warm start (the parameters of the best stored or enqueued trial):
-:func:`make_sampler`. The table itself (names, descriptions, what each
-sampler takes) is :mod:`tuner.sampler_kinds`, which needs no Optuna; it is
-imported here too.
+Each sampler of the table :data:`tuner.sampler_kinds.SAMPLERS` is made here
+(:data:`FACTORIES`) as an Optuna sampler, from the study's settings and a
+warm start (the parameters of the best stored or enqueued trial); CMA-ES is
+this module's :class:`WarmStartCmaEs`. The table itself (names,
+descriptions, what each sampler takes) needs no Optuna, so that reading a
+study file does not import it; it is imported here too.
 """
 
 from __future__ import annotations
