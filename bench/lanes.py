@@ -15,27 +15,16 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from pathlib import Path
 
 from objectives.controller import load
 from objectives.evaluate import Evaluator
 from objectives.loop import LANES
+from lockstep import paired   # bench/: alternating pairs, the order swapped every pair
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = ("studies/reference_pid.json", "results/designs/c2_best/controller.json",
            "results/designs/acc_best/controller.json")
-
-
-def paired(first, second, pairs: int) -> tuple[list[float], list[float]]:
-    """Seconds of ``first()`` and ``second()`` back to back, the order swapped every pair."""
-    times: tuple[list[float], list[float]] = ([], [])
-    for i in range(pairs):
-        for which in ((0, 1) if i % 2 == 0 else (1, 0)):
-            start = time.perf_counter()
-            (first, second)[which]()
-            times[which].append(time.perf_counter() - start)
-    return times
 
 
 def main() -> None:
