@@ -197,7 +197,8 @@ class Evaluator:
     lanes : {4, 1}, optional
         Runs advanced side by side in one call (:class:`~objectives.loop.LaneRollout`;
         the same numbers, bit for bit): a full evaluation's in groups of 4, a
-        staged one's (:meth:`evaluate_role_until`) as its ``ahead`` says; 1: one
+        staged one's (:meth:`evaluate_role_until`) with one thread as its
+        ``ahead`` says; 1: one
         run at a time. Default: ``$TUNER_LANES`` if set, else 4. Only the
         compiled exact method has lanes.
     """
@@ -291,10 +292,11 @@ class Evaluator:
         ahead : int, optional
             Threads that simulate ahead besides the caller's (default
             ``n_jobs - 1``; 0 for a caller that runs several evaluations at
-            once on its own threads). With none, and :attr:`lanes`, the runs
-            of the order go in groups of lanes: advancing the schedule's
-            run to a checkpoint advances its group's next runs with it, at
-            about the cost of two runs, ahead of time as threads would.
+            once on its own threads). With none, one thread (``n_jobs``
+            1) and :attr:`lanes`, the runs of the order go in groups of lanes:
+            advancing the schedule's run to a checkpoint advances its group's
+            next runs with it, at about the cost of two runs, ahead of time as
+            threads would.
 
         A complete result carries its own :attr:`Evaluation.profile`; with
         ``stop_above = inf`` this is a full evaluation that has one.
@@ -309,7 +311,8 @@ class Evaluator:
         ahead = self.n_jobs - 1 if ahead is None else ahead
         if not self.executor.threads:
             ahead = 0   # ahead shares this evaluation's state: threads of this process only
-        grouped = self.lanes > 1 and not ahead
+        # Measured faster in a one-thread search only (docs/speed.md), so only there.
+        grouped = self.lanes > 1 and not ahead and self.n_jobs == 1
         staged = _StagedEvaluation(controller, objective, violation_cost, self.compiled,
                                    self.method, order, grouped)
         if violation_cost is not None:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import objectives.evaluate as evaluate_module
 from objectives.controller import load
 from objectives.evaluate import Evaluator, run_result, run_specs, summarize
 from objectives.loop import LANES, lane_rollout, loop_parameters, rollout, run_inputs, simulate
@@ -77,13 +78,22 @@ def test_lanes_are_one_or_the_built_width():
 
 
 @compiled_only
-@pytest.mark.parametrize("ahead", [0, 1])
-def test_a_staged_evaluation_in_lanes_stops_where_one_at_a_time_stops(ahead):
-    """In groups of lanes (no thread ahead), with a thread ahead, or one run at a time:
-    the same schedule, so every stop, bound, ranking and simulated count, and every
-    completed evaluation, identical."""
+@pytest.mark.parametrize("n_jobs, ahead", [(1, 0), (2, 1), (2, 0)])
+def test_a_staged_evaluation_in_lanes_stops_where_one_at_a_time_stops(n_jobs, ahead,
+                                                                     monkeypatch):
+    """In groups of lanes (one thread, none ahead), with a thread ahead, or one run at a
+    time: the same schedule, so every stop, bound, ranking and simulated count, and
+    every completed evaluation, identical."""
+    groups = []
+
+    class CountedGroups(evaluate_module.LaneSimulation):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            groups.append(self)
+
+    monkeypatch.setattr(evaluate_module, "LaneSimulation", CountedGroups)
     reference = load(DESIGNS["reference PID"])
-    lanes, one = Evaluator(n_jobs=2), Evaluator(n_jobs=2, lanes=1)
+    lanes, one = Evaluator(n_jobs=n_jobs), Evaluator(n_jobs=n_jobs, lanes=1)
     full = one.evaluate_role(reference, "C2")
     first = ("M2[4]", "M1[7]")
     outcomes = set()
@@ -100,3 +110,4 @@ def test_a_staged_evaluation_in_lanes_stops_where_one_at_a_time_stops(ahead):
                 assert a == b
             outcomes.add(type(a).__name__)
     assert outcomes == {"Stopped", "Evaluation"}
+    assert bool(groups) == (n_jobs == 1)   # groups only in a one-thread evaluator
