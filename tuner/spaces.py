@@ -167,8 +167,8 @@ class Structure:
     from one sample of the parameters to a :class:`Controller`.
 
     Subclasses set :attr:`name` and :attr:`order` and implement
-    :meth:`default_space`, :meth:`_check_value`, :meth:`distributions` and
-    :meth:`controller`.
+    :meth:`default_space`, :meth:`parameter_keys`, :meth:`_check_value`,
+    :meth:`distributions` and :meth:`controller`.
     """
 
     #: Structure name, as in :data:`STRUCTURE_NAMES`.
@@ -183,20 +183,36 @@ class Structure:
         """The default ranges and options, as a plain dict (a fresh copy)."""
         raise NotImplementedError
 
+    def parameter_keys(self, space: dict[str, Any]) -> dict[str, str]:
+        """Parameter name -> the shared space key whose range it takes by default.
+
+        Every parameter's own name is a space key too, which overrides the
+        shared one for that parameter alone (``notch2_hz`` over ``notch_hz``);
+        ``Kp`` of ``pid`` is both. ``space`` holds the checked options
+        (``integrator`` decides the parameters of ``order<n>``).
+        """
+        raise NotImplementedError
+
     def validate_space(self, space: dict[str, Any] | None = None) -> dict[str, Any]:
         """Merge ``space`` over :meth:`default_space` and check it.
 
         Parameters
         ----------
         space : dict or None
-            Space settings; keys not given keep their defaults.
+            Space settings; keys not given keep their defaults. Besides the
+            keys of :meth:`default_space` (shared by every parameter of a
+            kind), any parameter's name (:meth:`parameter_keys`) sets that
+            parameter's own range.
 
         Returns
         -------
         dict
-            The full normalized space: ranges as ``[low, high]`` lists of
-            floats, options as bool / str. JSON-serializable, and a valid
-            input to this method again.
+            The full normalized space: every key of :meth:`default_space`
+            and the parameters' own keys that were given, ranges as
+            ``[low, high]`` lists of floats, options as bool / str.
+            JSON-serializable, and a valid input to this method again. A space
+            without parameters' own keys normalizes as before they existed, so
+            the definitions of studies stored then still match.
 
         Raises
         ------
@@ -211,13 +227,26 @@ class Structure:
             raise SpaceError("space", f"the search space for '{self.name}' must be a table "
                                       f"of settings, got {_show(space)}")
         merged = self.default_space()
-        unknown = [key for key in space if key not in merged]
-        if unknown:
-            key = unknown[0]
-            raise SpaceError(str(key), f"unknown key '{key}' in the search space for "
-                                       f"'{self.name}' (allowed: {', '.join(merged)})")
-        merged.update(space)
-        return {key: self._check_value(key, value) for key, value in merged.items()}
+        merged.update({key: value for key, value in space.items() if key in merged})
+        normalized = {key: self._check_value(key, value) for key, value in merged.items()}
+        own = self.parameter_keys(normalized)
+        for key, value in space.items():
+            if key in merged:
+                continue
+            if key not in own:
+                allowed = [*merged, *(name for name in own if name not in merged)]
+                raise SpaceError(str(key), f"unknown key '{key}' in the search space for "
+                                           f"'{self.name}' (allowed: {', '.join(allowed)})")
+            normalized[key] = self._check_value(key, value)
+        self._check_space(normalized)
+        return normalized
+
+    def _check_space(self, space: dict[str, Any]) -> None:
+        """Checks across keys of a normalized space (none by default)."""
+
+    def _range(self, space: dict[str, Any], name: str) -> list[float]:
+        """The range of parameter ``name``: its own key, else the shared one."""
+        return space[name] if name in space else space[self.parameter_keys(space)[name]]
 
     def _check_value(self, key: str, value: Any) -> Any:
         """One space value, checked and normalized."""
@@ -269,6 +298,9 @@ class PIDStructure(Structure):
     def default_space(self) -> dict[str, Any]:
         return {"Kp": [2.0, 200.0], "Ki": [1.0, 2000.0], "Kd": [0.1, 20.0], "Tf": [5e-4, 0.05]}
 
+    def parameter_keys(self, space):
+        return {key: key for key in self.PARAMETERS}
+
     def _check_value(self, key: str, value: Any) -> Any:
         return _check_range(key, value, positive=True)
 
@@ -304,10 +336,14 @@ class SectionKind:
     """One kind of extra section of a ``pid+...`` structure.
 
     ``parameters`` are the suffixes of its Optuna parameters (``notch1_hz``,
-    ..), each drawn from the space key ``<kind>_<range>``; ``identity`` gives,
-    for one section, the parameter values at which it equals 1, from the
-    space and the section's place ``i`` of ``k`` (identity frequencies are
+    ..), each drawn by default from the shared space key ``<kind>_<range>``
+    (``notch_hz``, ``notch_damping``) and else from the parameter's own key
+    (``notch1_hz``). ``identity`` gives, for one section, the parameter values
+    at which it equals 1, from its ranges by parameter suffix and its place
+    ``i`` of ``k`` among the sections of its kind (identity frequencies are
     spread log-evenly so the sections of a warm start are not alike).
+    ``tied`` are the suffixes that are equal at the identity (a notch's two
+    dampings): their ranges must overlap, and ``identity`` gets their overlap.
     """
 
     name: str
@@ -316,7 +352,8 @@ class SectionKind:
     default_space: dict[str, list[float]]
     formula: str
     prototype: Callable[[dict[str, float]], Prototype]
-    identity: Callable[[dict[str, Any], int, int], dict[str, float]]
+    identity: Callable[[dict[str, list[float]], int, int], dict[str, float]]
+    tied: tuple[str, ...] = ()
 
 
 def _spread(bounds: list[float], i: int, k: int) -> float:
@@ -327,6 +364,12 @@ def _spread(bounds: list[float], i: int, k: int) -> float:
 
 def _middle(bounds: list[float]) -> float:
     return math.sqrt(bounds[0] * bounds[1])
+
+
+def _overlap(ranges: list[list[float]]) -> list[float] | None:
+    """The range common to all ``ranges``, or None if they do not overlap."""
+    low, high = max(r[0] for r in ranges), min(r[1] for r in ranges)
+    return [low, high] if low <= high else None
 
 
 def _one_inside(bounds: list[float], key: str) -> float:
@@ -366,9 +409,10 @@ SECTION_KINDS: dict[str, SectionKind] = {kind.name: kind for kind in (
         "(s^2/w^2 + 2 zeta_zero s/w + 1)/(s^2/w^2 + 2 zeta_pole s/w + 1): a notch "
         "(zeta_zero < zeta_pole) or a resonance peak (zeta_zero > zeta_pole)",
         _notch,
-        lambda space, i, k: {"hz": _spread(space["notch_hz"], i, k),
-                             "zeta_zero": _middle(space["notch_damping"]),
-                             "zeta_pole": _middle(space["notch_damping"])}),
+        lambda ranges, i, k: {"hz": _spread(ranges["hz"], i, k),
+                              "zeta_zero": _middle(ranges["zeta_zero"]),
+                              "zeta_pole": _middle(ranges["zeta_pole"])},
+        tied=("zeta_zero", "zeta_pole")),
     SectionKind(
         "lowpass", 2, (("hz", "hz"), ("ratio", "ratio"), ("zeta", "damping")),
         {"lowpass_hz": [20.0, 900.0], "lowpass_ratio": [0.3, 30.0],
@@ -376,16 +420,14 @@ SECTION_KINDS: dict[str, SectionKind] = {kind.name: kind for kind in (
         "(s^2/(r w)^2 + 2 zeta s/(r w) + 1)/(s^2/w^2 + 2 zeta s/w + 1): a second-order "
         "roll-off above w of depth r^2 (r > 1) or a boost (r < 1)",
         _lowpass,
-        lambda space, i, k: {"hz": _spread(space["lowpass_hz"], i, k),
-                             "ratio": _one_inside(space["lowpass_ratio"], "lowpass_ratio"),
-                             "zeta": _middle(space["lowpass_damping"])}),
+        lambda ranges, i, k: {"hz": _spread(ranges["hz"], i, k), "ratio": 1.0,
+                              "zeta": _middle(ranges["zeta"])}),
     SectionKind(
         "lead", 1, (("hz", "hz"), ("ratio", "ratio")),
         {"lead_hz": [1.0, 900.0], "lead_ratio": [0.05, 20.0]},
         "(s/(r w) + 1)/(s/w + 1): a lead (r < 1) or a lag (r > 1)",
         _lead,
-        lambda space, i, k: {"hz": _spread(space["lead_hz"], i, k),
-                             "ratio": _one_inside(space["lead_ratio"], "lead_ratio")}),
+        lambda ranges, i, k: {"hz": _spread(ranges["hz"], i, k), "ratio": 1.0}),
 )}
 
 
@@ -393,10 +435,12 @@ class Sections:
     """Extra sections in cascade, as one structure part: their parameters, space and parts.
 
     Sections are numbered per kind: ``notch1_hz``, .., ``notch2_hz``, ..,
-    ``lowpass1_hz``; their space keys are per kind (``notch_hz``,
-    ``lowpass_ratio``, ..). ``prefix`` goes before every parameter and space
-    key (``"acc_"``: ``acc_lowpass1_hz``, ``acc_lowpass_hz``). Every parameter
-    is log-uniform, and each section has an identity point inside its space.
+    ``lowpass1_hz``. The shared space keys are per kind (``notch_hz``,
+    ``lowpass_ratio``, ..) and every parameter's name is a space key of its
+    own that overrides the shared one (``notch2_hz``). ``prefix`` goes before
+    every parameter and space key (``"acc_"``: ``acc_lowpass1_hz``,
+    ``acc_lowpass_hz``). Every parameter is log-uniform, and each section has
+    an identity point inside its ranges.
     """
 
     def __init__(self, kinds: tuple[str, ...], prefix: str = ""):
@@ -410,6 +454,10 @@ class Sections:
         self._layout = tuple((kind, tuple((suffix, f"{prefix}{name}_{suffix}")
                                           for suffix, _ in kind.parameters))
                              for name, kind, _, _ in self.each())
+        #: Parameter name -> the shared space key it defaults to, in parameter order.
+        self.shared_keys = {f"{prefix}{name}_{suffix}": f"{prefix}{kind.name}_{key}"
+                               for name, kind, _, _ in self.each()
+                               for suffix, key in kind.parameters}
 
     def each(self) -> list[tuple[str, SectionKind, int, int]]:
         """``(name, kind, i, k)`` per section, ``name`` without the prefix:
@@ -434,9 +482,27 @@ class Sections:
             _one_inside(bounds, key)  # the section's identity point
         return bounds
 
+    def ranges(self, space: dict[str, Any]) -> list[dict[str, list[float]]]:
+        """Per section, the range of each parameter by suffix: its own key's
+        if the space has it, else the shared key's."""
+        return [{suffix: space.get(name, space[self.shared_keys[name]]) for suffix, name in names}
+                for _, names in self._layout]
+
+    def check_space(self, space: dict[str, Any]) -> None:
+        """Each section's tied ranges overlap, so it has its identity point."""
+        for (kind, names), ranges in zip(self._layout, self.ranges(space)):
+            if kind.tied and _overlap([ranges[suffix] for suffix in kind.tied]) is None:
+                keys = dict(names)
+                shown = " and ".join(f"'{keys[suffix]}' {_show(ranges[suffix])}" for suffix in kind.tied)
+                raise SpaceError(keys[kind.tied[0]],
+                                 f"{shown} must overlap: the section equals 1 where they are "
+                                 "equal, which makes every PID a point of the structure "
+                                 f"(widen one, e.g. both [0.01, 1.0])")
+
     def distributions(self, space: dict[str, Any]) -> dict[str, optuna.distributions.FloatDistribution]:
-        return {f"{self.prefix}{name}_{suffix}": _log_float(space[f"{self.prefix}{kind.name}_{key}"])
-                for name, kind, _, _ in self.each() for suffix, key in kind.parameters}
+        return {name: _log_float(ranges[suffix])
+                for (_, names), ranges in zip(self._layout, self.ranges(space))
+                for suffix, name in names}
 
     def parts(self, params: dict[str, float], discretization: str,
               structure: str) -> list[Controller]:
@@ -456,11 +522,16 @@ class Sections:
                 for kind, names in self._layout]
 
     def identity(self, space: dict[str, Any]) -> dict[str, float]:
-        """The parameters at which every section equals 1."""
-        unprefixed = {key[len(self.prefix):]: value for key, value in space.items()
-                      if key.startswith(self.prefix)}
-        return {f"{self.prefix}{name}_{suffix}": value for name, kind, i, k in self.each()
-                for suffix, value in kind.identity(unprefixed, i, k).items()}
+        """The parameters at which every section equals 1, inside their ranges
+        (a validated ``space``)."""
+        result = {}
+        for (name, kind, i, k), ranges in zip(self.each(), self.ranges(space)):
+            if kind.tied:
+                common = _overlap([ranges[suffix] for suffix in kind.tied])
+                ranges = {**ranges, **{suffix: common for suffix in kind.tied}}
+            result.update({f"{self.prefix}{name}_{suffix}": value
+                           for suffix, value in kind.identity(ranges, i, k).items()})
+        return result
 
 
 class PIDSectionsStructure(Structure):
@@ -503,10 +574,16 @@ class PIDSectionsStructure(Structure):
         space["discretization"] = "tustin"
         return space
 
+    def parameter_keys(self, space):
+        return {**PIDStructure().parameter_keys(space), **self._sections.shared_keys}
+
     def _check_value(self, key, value):
         if key == "discretization":
             return _check_choice(key, value, DISCRETIZATIONS)
         return self._sections.check_value(key, value)
+
+    def _check_space(self, space):
+        self._sections.check_space(space)
 
     def distributions(self, space=None):
         space = self.validate_space(space)
@@ -551,11 +628,12 @@ class _TransferFunctionStructure(Structure):
     """Shared checks for the time-constant-form structures."""
 
     def _check_value(self, key, value):
+        # The shared keys and the parameters' own (pole1_hz, zero1_damping, ..).
         if key == "gain":
             return _check_range(key, value, positive=True)
-        if key == "frequency_hz":
+        if key.endswith("_hz"):
             return _check_range(key, value, positive=True, high_below=NYQUIST_HZ, unit=" Hz")
-        if key == "damping":
+        if key.endswith("damping"):
             # Damping is linear, but must stay > 0 so the poles are strictly stable.
             bounds = _check_range(key, value, positive=False)
             if bounds[0] <= 0:
@@ -593,10 +671,12 @@ class LeadLagStructure(_TransferFunctionStructure):
     def default_space(self):
         return {"gain": [0.5, 500.0], "frequency_hz": [0.5, 400.0], "discretization": "tustin"}
 
+    def parameter_keys(self, space):
+        return {"gain": "gain", **{key: "frequency_hz" for key in self.FREQUENCIES}}
+
     def distributions(self, space=None):
         space = self.validate_space(space)
-        return {"gain": _log_float(space["gain"]),
-                **{key: _log_float(space["frequency_hz"]) for key in self.FREQUENCIES}}
+        return {key: _log_float(self._range(space, key)) for key in self.parameter_keys(space)}
 
     def formula(self, space):
         return "K (1 + w_i/s) (s/w_z + 1)/(s/w_p + 1)"
@@ -654,17 +734,17 @@ class OrderStructure(_TransferFunctionStructure):
                 names.append(f"{kind}_real_hz")
         return names
 
+    def parameter_keys(self, space):
+        return {name: "gain" if name == "gain" else "damping" if name.endswith("_damping")
+                else "frequency_hz" for name in self.parameter_names(space["integrator"])}
+
     def distributions(self, space=None):
         space = self.validate_space(space)
         result = {}
-        for name in self.parameter_names(space["integrator"]):
-            if name == "gain":
-                result[name] = _log_float(space["gain"])
-            elif name.endswith("_damping"):
-                low, high = space["damping"]
-                result[name] = _float_distribution(low, high)
-            else:
-                result[name] = _log_float(space["frequency_hz"])
+        for name, key in self.parameter_keys(space).items():
+            bounds = self._range(space, name)
+            # The dampings are linear, the rest log-uniform.
+            result[name] = _float_distribution(*bounds) if key == "damping" else _log_float(bounds)
         return result
 
     def formula(self, space):
@@ -729,6 +809,10 @@ class ToolAccelerationStructure(Structure):
         space.update(self.sections.default_space())
         return space
 
+    def parameter_keys(self, space):
+        return {**self.motor.parameter_keys(self._motor_space(space)),
+                "acc_gain": "acc_gain", "acc_hz": "acc_hz", **self.sections.shared_keys}
+
     def validate_space(self, space=None):
         merged = super().validate_space(space)
         return {**self.motor.validate_space(self._motor_space(merged)),
@@ -745,7 +829,11 @@ class ToolAccelerationStructure(Structure):
             return _check_range(key, value, positive=True, high_below=NYQUIST_HZ, unit=" Hz")
         if key.startswith(self.PREFIX):   # a section's key (only those are in the space)
             return self.sections.check_value(key, value)
-        return value   # the motor structure's, checked by its validate_space
+        # The motor structure's; its validate_space checks it across keys too.
+        return self.motor._check_value(key, value)
+
+    def _check_space(self, space):
+        self.sections.check_space(space)
 
     def distributions(self, space=None):
         space = self.validate_space(space)
