@@ -146,7 +146,7 @@ def test_export_single(multi, storage, tmp_path):
     out = tmp_path / "out" / "multi"
     paths = export(storage, "multi", "c2", out)
     assert [p.name for p in paths] == ["best_controller.json", "pareto.csv", "trials.csv",
-                                       "coefficients.txt"]
+                                       "coefficients.txt", "forms.json", "deploy.md", "checks.csv", "controller.py", "controller.m"]
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in paths)
 
     stored = from_dict(pid(Kp=20.0))
@@ -189,7 +189,8 @@ def test_export_both(storage, tmp_path):
     paths = export(storage, "pair", "both", out)
     assert [p.name for p in paths] == [
         "best_controller_c1.json", "best_controller_c2.json",
-        "pareto_c1.csv", "pareto_c2.csv", "trials_c1.csv", "trials_c2.csv", "coefficients.txt"]
+        "pareto_c1.csv", "pareto_c2.csv", "trials_c1.csv", "trials_c2.csv", "coefficients.txt",
+        "forms.json", "deploy.md", "checks.csv", "controller.py", "controller.m"]
     for role, spec in (("c1", c1_controller), ("c2", tf)):
         loaded = load(out / f"best_controller_{role}.json").spec
         description = loaded.pop("description")
@@ -292,7 +293,7 @@ def test_export_of_a_two_sensor_best_trial(storage, tmp_path):
     out = tmp_path / "acc"
     paths = export(storage, "acc", "c2", out)
     assert [p.name for p in paths] == ["best_controller.json", "pareto.csv", "trials.csv",
-                                       "coefficients.txt"]
+                                       "coefficients.txt", "forms.json", "deploy.md", "checks.csv", "controller.py", "controller.m"]
     stored = from_dict(acc)
     loaded = load(out / "best_controller.json")
     assert loaded.structure == "two_sensor" and loaded.key() == stored.key()

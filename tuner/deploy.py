@@ -38,6 +38,8 @@ FLOAT32_RTOL = 0.005
 #: The files :func:`write_forms` writes.
 FORMS_FILE, CHECKS_FILE, TABLE_FILE = "forms.json", "checks.csv", "deploy.md"
 PYTHON_FILE, MATLAB_FILE = "controller.py", "controller.m"
+#: The keys of ``forms.json`` with each form's verdict and the lines to show.
+CHECKS_KEY, WARNINGS_KEY = "checks", "verdicts"
 
 Design = dict[str, Controller | MultiSensorController]
 
@@ -260,7 +262,8 @@ def write_forms(name: str, design: Design, out_dir: Path,
     forms_path.write_text(json.dumps(forms_document(design), indent=1) + "\n")
     document = json.loads(forms_path.read_text())   # what is checked is what was written
     checks = check_forms(design, document, evaluator)
-    document["checks"] = {f"{c.part} {c.form}": c.verdict() for c in checks}
+    document[CHECKS_KEY] = {f"{c.part} {c.form}": c.verdict() for c in checks}
+    document[WARNINGS_KEY] = verdict_lines(checks)
     forms_path.write_text(json.dumps(document, indent=1) + "\n")
     table = out_dir / TABLE_FILE
     table.write_text(table_text(name, design, checks))
@@ -277,3 +280,8 @@ def write_forms(name: str, design: Design, out_dir: Path,
     python_path.write_text(python_text(design, document))
     matlab_path.write_text(matlab_text(design, document))
     return [forms_path, table, csv_path, python_path, matlab_path], checks
+
+
+def verdicts_in(out_dir: Path) -> list[str]:
+    """The verdict lines (:func:`verdict_lines`) stored in ``out_dir``'s ``forms.json``."""
+    return json.loads((Path(out_dir) / FORMS_FILE).read_text())[WARNINGS_KEY]

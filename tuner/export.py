@@ -40,6 +40,9 @@ from objectives.controller import Controller, ControllerError, MultiSensorContro
 # (defined once, in tuner.budget, which the search charges by it; named here for
 # the tables and summaries).
 from tuner.budget import SIMULATED_RUNS
+from tuner.ccode import c_identifier, write_c
+from tuner.deploy import FormCheck, verdict_lines, write_forms
+from tuner.forms import sos_of
 # is_diverged and ExportError: also imported from here (tuner.search, the tests).
 from tuner.records import (ROLES, ExportError, StoredStudy, UnknownSchema, as_float, best_of,
                            cannot_open, criteria_from, definition_of, from_optuna, is_diverged,
@@ -306,15 +309,27 @@ PART_NAMES = {"motor": ("m", "e_m = -(motor angle qm delayed) [rad]"),
               "tool_acceleration": ("a", "e_a = -(tool acceleration a delayed) [m/s^2]")}
 
 
-def _tf_lines(controller: Controller, suffix: str = "") -> list[str]:
+def _tf_lines(controller: Controller, suffix: str = "",
+              checks: dict[str, FormCheck] | None = None) -> list[str]:
+    """The part's num/den lines, its verdicts (``checks`` by form) and its sections."""
     num, den = controller.transfer_function()
-    return [f"num{suffix} = {_repr_list(num)}", f"den{suffix} = {_repr_list(den)}"]
+    lines = [f"num{suffix} = {_repr_list(num)}", f"den{suffix} = {_repr_list(den)}"]
+    if checks:
+        lines += [f"# {form} form: {check.verdict()}" for form, check in checks.items()]
+        if not checks["tf"].passed:
+            use = next((f for f, c in checks.items() if c.passed), None)
+            lines.append(f"# WARNING: do not deploy num{suffix}/den{suffix}: use the "
+                         f"{use or 'ss'} form (sos{suffix} below, or A, B, C, D)")
+    lines.append(f"sos{suffix} = {sos_of(controller).tolist()!r}")
+    return lines
 
 
 def coefficients_text(name: str, target: str, storage: str,
                       exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial,
-                                                Controller | MultiSensorController]]) -> str:
-    """The text of ``coefficients.txt`` for the exported controllers (by role).
+                                                Controller | MultiSensorController]],
+                      checks: list[FormCheck] | None = None) -> str:
+    """The text of ``coefficients.txt`` for the exported controllers (by role),
+    with the verdicts of their forms (``checks``, :mod:`tuner.deploy`) where given.
 
     A motor-only controller is one ``num``/``den`` pair. A multi-sensor one
     (``two_sensor``, BENCHMARK.md §9) has a pair per part, ``num_m``/``den_m``
@@ -326,7 +341,14 @@ def coefficients_text(name: str, target: str, storage: str,
              "# C(z) = (num[0] + num[1] z^-1 + ...) / (1 + den[1] z^-1 + ...), e -> u,",
              "# ready for a discrete transfer-function block (Simulink 'Discrete Transfer Fcn'",
              "# with the sample time Ts; Matlab: tf(num, den, Ts, 'Variable', 'z^-1')).",
-             "# The num/den/Ts lines are valid Python and Matlab; numbers at full precision."]
+             "# The num/den/Ts lines are valid Python and Matlab; numbers at full precision.",
+             "# Only where its checks below pass: a transfer function of high order can be",
+             "# badly conditioned (deploy.md). sos = second-order sections [b0 b1 b2 1 a1 a2]."]
+    warnings = verdict_lines(checks) if checks else []
+    lines += [f"# {line}" for line in warnings if line.startswith("WARNING")]
+    by_part = {}
+    for check in checks or []:
+        by_part.setdefault(check.part, {})[check.form] = check
     for role, (study, trial, controller) in exported.items():
         lines += ["", f"[{role}]",
                   f"role: {role}",
@@ -338,13 +360,13 @@ def coefficients_text(name: str, target: str, storage: str,
         lines += [f"controller: {json.dumps(controller.to_dict())}",
                   f"Ts = {bm.SAMPLE_TIME!r}"]
         if not isinstance(controller, MultiSensorController):
-            lines += _tf_lines(controller)
+            lines += _tf_lines(controller, checks=by_part.get(role))
             continue
         lines.append("# u = C_m(e_m) + C_a(e_a): one transfer function per part, summed")
         for part_name, part in controller.parts.items():
             suffix, what = PART_NAMES[part_name]
             lines += [f"# {part_name} part: {part.structure} (order {part.order}), {what} -> u [Nm]"]
-            lines += _tf_lines(part, f"_{suffix}")
+            lines += _tf_lines(part, f"_{suffix}", by_part.get(f"{role}.{part_name}"))
     if set(exported) == set(ROLES):
         c1, c2 = exported["C1"][1], exported["C2"][1]
         lines += ["", f"# total V = {bm.BETA_NOM} * V_nom(C1 trial {c1.number}) "
@@ -376,14 +398,20 @@ def described(exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial,
                                                  "description": text})
 
 
-def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
-    """Write the best controller(s), the Pareto set(s) and the trial table(s).
+def export(storage: str, name: str, target: str, out_dir: Path,
+           c_form: str | None = None) -> list[Path]:
+    """Write the best controller(s), the Pareto set(s), the trial table(s)
+    and the deployable forms, checked.
 
     Files in ``out_dir`` (created if needed), for target ``c1`` or ``c2``:
     ``best_controller.json``, ``pareto.csv``, ``trials.csv``,
     ``coefficients.txt``. For target ``both``: ``best_controller_c1.json`` (C1, for
     Mnom), ``best_controller_c2.json`` (C2, for M1 and M2), ``pareto_c1.csv``, ``pareto_c2.csv``, ``trials_c1.csv``,
-    ``trials_c2.csv``, ``coefficients.txt``.
+    ``trials_c2.csv``, ``coefficients.txt``. Then the forms of every part and
+    their checks (:func:`tuner.deploy.write_forms`): ``forms.json``,
+    ``deploy.md``, ``checks.csv``, ``controller.py``, ``controller.m``; with
+    ``c_form`` (``"sos"`` or ``"ss"``) also ``NAME_ROLE.h`` and ``NAME_ROLE.c``
+    per role (:mod:`tuner.ccode`).
 
     Parameters
     ----------
@@ -395,6 +423,8 @@ def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
         ``"c1"``, ``"c2"`` or ``"both"``.
     out_dir : pathlib.Path
         Output folder.
+    c_form : str or None
+        The form of the C code, or None for none.
 
     Returns
     -------
@@ -415,10 +445,11 @@ def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     when = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
+    design = {role: described(exported, role, storage, when) for role in exported}
     if target == "both":
         for role in ROLES:
             path = out_dir / f"best_controller_{role.lower()}.json"
-            save(described(exported, role, storage, when), path)
+            save(design[role], path)
             written.append(path)
         for kind, index in (("pareto", 1), ("trials", 0)):
             for role in ROLES:
@@ -428,15 +459,20 @@ def export(storage: str, name: str, target: str, out_dir: Path) -> list[Path]:
     else:
         (role,) = studies
         path = out_dir / "best_controller.json"
-        save(described(exported, role, storage, when), path)
+        save(design[role], path)
         written.append(path)
         for kind, index in (("pareto", 1), ("trials", 0)):
             path = out_dir / f"{kind}.csv"
             tables[role][index].to_csv(path, index=False)
             written.append(path)
+    forms_files, checks = write_forms(name, design, out_dir)
     path = out_dir / "coefficients.txt"
-    path.write_text(coefficients_text(name, target, storage, exported))
-    written.append(path)
+    path.write_text(coefficients_text(name, target, storage, exported, checks))
+    written += [path, *forms_files]
+    if c_form is not None:
+        for role, controller in design.items():
+            written += write_c(controller, out_dir, c_identifier(f"{name}_{role.lower()}"), c_form,
+                               controller.spec.get("description", ""))
     return written
 
 
