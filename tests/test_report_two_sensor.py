@@ -152,8 +152,8 @@ def test_two_sensor_report_writes_the_figures_and_names_both_parts(acc40_report)
         k1 = f"k1_{slope} = {rp.K1_VALUES[slope]:g}"
         total = margins[("C1 = C2: L = L_m + L_a", k1)]
         assert total[2] == f"{report.margins[('C1=C2', slope)].gain:.3f}"
-        assert total[12].startswith("stable")
-        assert margins[("C1 = C2: L_m alone (motor angle qm)", k1)][12] == "-"
+        assert total[14].split(" (")[0] in ("stable", "conditionally stable")
+        assert margins[("C1 = C2: L_m alone (motor angle qm)", k1)][14] == "-"
         assert ("C1 = C2: L_a alone (tool acceleration a)", k1) in margins
     html = (out / "index.html").read_text()
     assert "e_a → u" in html and "loop_channels.png" in html

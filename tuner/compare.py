@@ -27,10 +27,11 @@ from tuner.errors import InputError
 from tuner.report import (K1_VALUES, LOOP_SLOPES, SET_TITLES, AnyController, Block, FigureRef,
                           Heading, LoopAnalysis, Paragraph, Report, Table, TimeRun, _fmt, _prepare,
                           analyze_loop, channel_figure, controller_bode_figure, controller_name,
-                          controllers_blocks, is_multi_sensor, margins_table, save, simulate_runs,
+                          controllers_blocks, disturbance_panel, gain_margins_text, is_multi_sensor,
+                          margins_table, save, shade_windows, simulate_runs, stability_text,
                           structure_text, write_pages)
 
-__all__ = ["Design", "compare_files", "COMPARE_FIGURES"]
+__all__ = ["Design", "compare_files", "COMPARE_FIGURES", "summary_line"]
 
 #: Figure files of a comparison.
 COMPARE_FIGURES = {"time_nom": "compare_time_nom.png", "time_M1": "compare_time_M1.png",
@@ -58,29 +59,56 @@ def _labels(paths: Sequence[Path], controllers: Sequence[AnyController]) -> list
             for label, p in zip(labels, paths)]
 
 
+#: Line style of each compared design (by its index), so that overlaid curves of
+#: the same colour family stay apart; torques are also drawn translucent.
+DESIGN_STYLES = ("-", "--", "-.", ":")
+
+
+def design_style(index: int) -> dict:
+    """Colour, line style and width of the ``index``-th design in the overlaid figures."""
+    return dict(color=f"C{index % 10}", linestyle=DESIGN_STYLES[index % len(DESIGN_STYLES)],
+                linewidth=1.1 if index == 0 else 0.9)
+
+
 def time_overlay_figure(designs: Sequence[Design], key: str, path: Path) -> Path:
-    """Tool position and motor torque of each design's run ``key`` overlaid."""
-    fig = Figure(figsize=(13, 7.5), layout="constrained")
-    ax_z, ax_u = fig.subplots(2, 1, sharex=True, height_ratios=(3, 2))
+    """Tool position and motor torque of each design's run ``key`` overlaid, over the
+    windows W1..W8, above the load disturbances.
+
+    Each design has its colour and line style (:func:`design_style`); the torques are
+    translucent, the first design's drawn on top, so no design hides another.
+    """
+    fig = Figure(figsize=(13, 9), layout="constrained")
+    ax_z, ax_u, ax_d = fig.subplots(3, 1, sharex=True, height_ratios=(3, 2, 1.2))
+    shade_windows(ax_z, label=True)
+    shade_windows(ax_u, label=False)
+    n = bm.N_SAMPLES
     for i, d in enumerate(designs):
         run = next((r for r in d.runs if r.key == key), None)
         if run is None:
             continue
-        t = np.arange(run.response.tool_position.size) * bm.SAMPLE_TIME
+        n = run.response.tool_position.size
+        t = np.arange(n) * bm.SAMPLE_TIME
         z_mm = np.array(run.response.tool_position, dtype=float) * 1e3
         z_mm[~np.isfinite(z_mm) | (np.abs(z_mm) >= bm.Z_BOUND * 1e3)] = np.nan
         where = "" if key == "nom" else f" on {run.model.name}"
-        style = dict(color=f"C{i % 10}", linewidth=1.0 if i == 0 else 0.8)
-        ax_z.plot(t, z_mm, label=f"{d.label}{where}", **style)
-        ax_u.plot(t, np.array(run.response.torque, dtype=float), **style)
+        style = design_style(i)
+        order = len(designs) - i + 2   # the first design on top
+        ax_z.plot(t, z_mm, label=f"{d.label}{where}", zorder=order, **style)
+        ax_u.plot(t, np.array(run.response.torque, dtype=float), alpha=0.65, zorder=order,
+                  label=d.label, **style)
     fig.suptitle(f"Time responses on {SET_TITLES[key]}" + ("" if key == "nom" else
                  " (each design's own worst model)"), fontsize=13)
     ax_z.set_ylabel("tool position z [mm]")
     ax_u.set_ylabel("motor torque u [Nm]")
-    ax_u.set_xlabel("time [s]")
+    for limit in (bm.TORQUE_LIMIT, -bm.TORQUE_LIMIT):
+        ax_u.axhline(limit, color="0.4", linestyle=":", linewidth=1.0)
+    disturbance_panel(ax_d, n)
     for ax in (ax_z, ax_u):
         ax.grid(True, alpha=0.4)
-    ax_z.legend(fontsize=9, loc="lower right")
+        ax.tick_params(labelbottom=False)
+    ax_z.legend(fontsize=9, loc="lower right", framealpha=0.9)
+    ax_u.legend(fontsize=8.5, loc="upper right", ncols=len(designs), framealpha=0.9,
+                title=f"saturation ±{bm.TORQUE_LIMIT:g} Nm dotted", title_fontsize=8.5)
     return save(fig, path)
 
 
@@ -99,8 +127,8 @@ def loop_overlay_figure(designs: Sequence[Design], path: Path) -> Path:
             label = f"{d.label}, k1_{a.slope}"
             f = a.loop.f_hz
             ax_m.semilogx(f, a.loop.magnitude_db,
-                          label=f"{label}: PM {_fmt(a.margins.phase_deg, 1)}°, "
-                                f"GM {_fmt(a.margins.gain_db, 1)} dB", **style)
+                          label=f"{label}: {stability_text(a)}, PM {_fmt(a.margins.phase_deg, 1)}°,"
+                                f"\n{gain_margins_text(a.margins, at=False)}", **style)
             ax_p.semilogx(f, a.loop.phase_deg, label=label, **style)
             ax_s.semilogx(f, a.sensitivity.magnitude_db,
                           label=f"{label}: Ms {_fmt(a.margins.ms, 2)}", **style)
@@ -145,6 +173,16 @@ def measures_comparison_table(designs: Sequence[Design], set_name: str) -> Table
                  f"Table I: performance measures, {title[set_name]}", "ll" + "r" * len(designs))
 
 
+def summary_line(design: Design) -> str:
+    """One line of a design's V's and feasibility, e.g. ``"reference PID: V 151.42,
+    V_nom 77.68, V1 80.82, V2 79.97, V_C2 104.82, feasible yes"``."""
+    e = design.evaluation
+    cells = ", ".join(f"{name} {_fmt(getattr(e, name), 2)}" for name in ("V", "V_nom", "V1", "V2", "V_C2"))
+    feasible = "yes" if e.feasible else \
+        f"no ({len(e.violations)} violation{'s' if len(e.violations) != 1 else ''})"
+    return f"{design.label}: {cells}, feasible {feasible}"
+
+
 def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None,
                   evaluator: Evaluator | None = None) -> Report:
     """Evaluate every controller file (C1 = C2) and write the comparison page."""
@@ -166,7 +204,7 @@ def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None
         loops = [analyze_loop(NOMINAL, controller, s) for s in LOOP_SLOPES]
         designs.append(Design(label, controller, evaluation, runs, loops))
 
-    report = Report(out)
+    report = Report(out, summary=[summary_line(d) for d in designs])
     files = report.files
     blocks: list[Block] = [
         Paragraph("Designs compared on the Moberg-Öhr-Gunnarsson flexible-manipulator benchmark, "

@@ -49,6 +49,7 @@ import control
 import numpy as np
 import optuna
 import pandas as pd
+import sqlalchemy
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
@@ -67,6 +68,7 @@ from tuner.errors import InputError
 from tuner.export import (V_COLUMNS, best_trial, load_studies, objective_names, pareto_criteria,
                           pareto_frame, trials_frame)
 from tuner.search import DIVERGED_VALUE
+from tuner.storage import storage_backend
 from tuner.study import load_study_file
 
 __all__ = ["FIGURE_FILES", "INDEX", "STUDY_FIGURES", "TABLES", "Margins", "Report", "analyze_loop",
@@ -273,7 +275,21 @@ class Margins:
 
     @property
     def gain_db(self) -> float:
-        return 20 * math.log10(self.gain) if 0 < self.gain < math.inf else math.inf
+        return _db(self.gain)
+
+    @property
+    def lower_gain(self) -> float:
+        """The lower gain margin: the largest gain factor below 1 at which a phase
+        crossover of -180° reaches -1 (the loop goes unstable when its gain drops by
+        it); ``nan`` if every crossover lies below |L| = 1."""
+        below = [g for g in self.all_gains if g < 1.0]
+        return max(below) if below else math.nan
+
+    @property
+    def upper_gain(self) -> float:
+        """The upper gain margin: the smallest gain factor above 1 that puts a phase
+        crossover at -1; ``inf`` if none."""
+        return min((g for g in self.all_gains if g >= 1.0), default=math.inf)
 
     @property
     def ms_db(self) -> float:
@@ -282,6 +298,11 @@ class Margins:
     @property
     def delay_samples(self) -> float:
         return self.delay_s / TS
+
+
+def _db(gain: float) -> float:
+    """A gain factor in dB (``inf`` for a missing margin)."""
+    return 20 * math.log10(gain) if 0 < gain < math.inf else math.inf
 
 
 def margins(loop: control.LTI, f_min_hz: float = MARGIN_F_MIN_HZ,
@@ -339,6 +360,11 @@ class LoopAnalysis:
     @property
     def stable(self) -> bool:
         return self.spectral_radius < 1.0
+
+    @property
+    def conditionally_stable(self) -> bool:
+        """Stable, with a lower gain margin: unstable if the loop gain drops far enough."""
+        return self.stable and math.isfinite(self.margins.lower_gain)
 
 
 def analyze_loop(model: Model, controller: AnyController, slope: str,
@@ -438,7 +464,7 @@ def _format_value(value: float, digits: int = 2) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
-def _shade_windows(ax, label: bool) -> None:
+def shade_windows(ax, label: bool) -> None:
     """Shade W1..W8; with ``label``, name them along the top edge."""
     for i, start in enumerate(bm.WINDOW_STARTS):
         t0, t1 = start * bm.SAMPLE_TIME, (start + bm.WINDOW_SAMPLES) * bm.SAMPLE_TIME
@@ -449,6 +475,22 @@ def _shade_windows(ax, label: bool) -> None:
 
 
 # --- 1. Time responses (paper Fig. 8-10) -----------------------------------------
+
+
+def disturbance_panel(ax, n: int) -> None:
+    """The load disturbances of the first ``n`` samples (paper Fig. 8), windows shaded:
+    the bottom panel of a time-response figure (its time axis labelled)."""
+    d = disturbances()
+    t = np.arange(n) * bm.SAMPLE_TIME
+    shade_windows(ax, label=False)
+    ax.plot(t, d.tool_torque[:n], color="C1", linewidth=0.9, label="v: tool torque")
+    ax.plot(t, d.motor_torque[:n], color="C2", linestyle="--", linewidth=0.9,
+            label="w: motor torque")
+    ax.set_ylabel("disturbance [Nm]")
+    ax.set_xlabel("time [s]")
+    ax.set_xlim(0, n * bm.SAMPLE_TIME)
+    ax.legend(loc="upper right", fontsize=8.5, ncols=2, framealpha=0.9)
+    ax.grid(True, alpha=0.4)
 
 
 def time_response_figure(time_run: TimeRun, path: Path) -> Path:
@@ -484,7 +526,7 @@ def time_response_figure(time_run: TimeRun, path: Path) -> Path:
                  fontsize=13)
 
     # Tool position with windows, e_i and Ts_i.
-    _shade_windows(ax_z, label=True)
+    shade_windows(ax_z, label=True)
     ax_z.plot(t, z_mm, color="C0", linewidth=0.7, label="tool position z")
     finite = z_mm[np.isfinite(z_mm)]
     low, high = (float(finite.min()), float(finite.max())) if finite.size else (-1.0, 1.0)
@@ -517,7 +559,7 @@ def time_response_figure(time_run: TimeRun, path: Path) -> Path:
     ax_z.grid(True, alpha=0.4)
 
     # Motor torque.
-    _shade_windows(ax_u, label=False)
+    shade_windows(ax_u, label=False)
     first, end = bm.NOISE_WINDOW
     ax_u.axvspan(first * bm.SAMPLE_TIME, end * bm.SAMPLE_TIME, color="#f6d6a8", zorder=0.5,
                  linewidth=0, label="T_NOISE window (0.5-1 s)")
@@ -540,16 +582,7 @@ def time_response_figure(time_run: TimeRun, path: Path) -> Path:
     ax_u.legend(loc="upper right", fontsize=8.5, ncols=4, framealpha=0.9)
     ax_u.grid(True, alpha=0.4)
 
-    # Disturbances (paper Fig. 8).
-    _shade_windows(ax_d, label=False)
-    ax_d.plot(t, d.tool_torque[:n], color="C1", linewidth=0.9, label="v: tool torque")
-    ax_d.plot(t, d.motor_torque[:n], color="C2", linestyle="--", linewidth=0.9,
-              label="w: motor torque")
-    ax_d.set_ylabel("disturbance [Nm]")
-    ax_d.set_xlabel("time [s]")
-    ax_d.set_xlim(0, n * bm.SAMPLE_TIME)
-    ax_d.legend(loc="upper right", fontsize=8.5, ncols=2, framealpha=0.9)
-    ax_d.grid(True, alpha=0.4)
+    disturbance_panel(ax_d, n)
     for ax in (ax_z, ax_u):
         ax.tick_params(labelbottom=False)
     return save(fig, path)
@@ -644,16 +677,36 @@ def _interp_log(f_hz: np.ndarray, values: np.ndarray, at_hz: float) -> float:
     return float(np.interp(math.log10(at_hz), np.log10(f_hz), values))
 
 
+def gain_margins_text(m: Margins, at: bool = True) -> str:
+    """The lower and upper gain margins, e.g. ``"GM lower 0.476 (-6.4 dB) at 26.4 Hz,
+    upper 2.63 (8.4 dB) at 94.7 Hz"`` (``at=False``: without the frequencies)."""
+    parts = []
+    for name, gain in (("lower", m.lower_gain), ("upper", m.upper_gain)):
+        if not math.isfinite(gain):
+            parts.append(f"{name} none" if name == "lower" else f"{name} ∞")
+            continue
+        where = f" at {m.all_gain_hz[m.all_gains.index(gain)]:.1f} Hz" if at else ""
+        parts.append(f"{name} {gain:.3g} ({_db(gain):+.1f} dB){where}")
+    return "GM " + ", ".join(parts)
+
+
+def stability_text(loop: LoopAnalysis) -> str:
+    """``"stable"``, ``"conditionally stable"`` or ``"CLOSED LOOP UNSTABLE"``."""
+    if not loop.stable:
+        return "CLOSED LOOP UNSTABLE"
+    return "conditionally stable" if loop.conditionally_stable else "stable"
+
+
 def margin_label(loop: LoopAnalysis, k1_value: float) -> str:
+    """The legend entry of one gear slope: stability, both gain margins, phase and
+    delay margins (three lines)."""
     m = loop.margins
-    gain = "GM ∞" if not math.isfinite(m.gain) else \
-        f"GM {m.gain:.2f} ({m.gain_db:.1f} dB) at {m.gain_hz:.1f} Hz"
     phase = "PM ∞" if not math.isfinite(m.phase_deg) else \
         f"PM {m.phase_deg:.1f}° at {m.phase_hz:.1f} Hz"
     delay = "delay margin ∞" if not math.isfinite(m.delay_s) else \
         f"delay margin {m.delay_s * 1e3:.2f} ms"
-    stable = "" if loop.stable else ", CLOSED LOOP UNSTABLE"
-    return f"k1_{loop.slope} = {k1_value:g} Nm/rad: {gain}, {phase}, {delay}{stable}"
+    return (f"k1_{loop.slope} = {k1_value:g} Nm/rad: {stability_text(loop)}\n"
+            f"{gain_margins_text(m)}\n{phase}, {delay}")
 
 
 def loop_figure(title: str, analyses: Sequence[LoopAnalysis], k1_values: dict[str, float],
@@ -683,11 +736,18 @@ def loop_figure(title: str, analyses: Sequence[LoopAnalysis], k1_values: dict[st
         # Labels of the first slope to the left of their arrow, of the second to the right.
         side = dict(ha="right") if index % 2 == 0 else dict(ha="left")
         nudge = 1 / 1.08 if index % 2 == 0 else 1.08
-        if math.isfinite(m.gain) and f[0] <= m.gain_hz <= f[-1]:
-            level = _interp_log(f, a.loop.magnitude_db, m.gain_hz)
-            ax_m.annotate("", xy=(m.gain_hz, 0.0), xytext=(m.gain_hz, level), arrowprops=arrow)
-            ax_m.text(m.gain_hz * nudge, min(level, 0.0) - 4, f"GM {m.gain_db:.1f} dB", color=color,
-                      fontsize=9, va="top", fontweight="bold", bbox=_LABEL_BOX, **side)
+        for name, gain in (("lower", m.lower_gain), ("upper", m.upper_gain)):
+            if not math.isfinite(gain):
+                continue
+            gain_hz = m.all_gain_hz[m.all_gains.index(gain)]
+            if not f[0] <= gain_hz <= f[-1]:
+                continue
+            level = _interp_log(f, a.loop.magnitude_db, gain_hz)
+            ax_m.annotate("", xy=(gain_hz, 0.0), xytext=(gain_hz, level), arrowprops=arrow)
+            # The lower margin's arrow points down from |L| > 1: its label above the 0 dB line.
+            y, va = (max(level, 0.0) + 4, "bottom") if name == "lower" else (min(level, 0.0) - 4, "top")
+            ax_m.text(gain_hz * nudge, y, f"GM {name} {_db(gain):+.1f} dB", color=color,
+                      fontsize=9, va=va, fontweight="bold", bbox=_LABEL_BOX, **side)
         if math.isfinite(m.phase_deg) and f[0] <= m.phase_hz <= f[-1]:
             phase = _interp_log(f, a.loop.phase_deg, m.phase_hz)
             reference = phase - m.phase_deg
@@ -875,6 +935,88 @@ def _elapsed_s(frame: pd.DataFrame) -> np.ndarray:
     return (done - start.min()).dt.total_seconds().to_numpy(dtype=float)
 
 
+#: The kinds of trial in :func:`history_frame`.
+HISTORY_KINDS = ("complete", "stopped", "diverged")
+
+
+def _finished_trials(study: optuna.Study) -> pd.DataFrame:
+    """Every COMPLETE and PRUNED trial's ``number``, ``state``, ``datetime_start``,
+    ``duration_s``, last intermediate value ``bound`` (NaN without one) and ``stopped``
+    reason ("" without one).
+
+    On an RDB storage one query of Optuna's tables (loading 17,000 stopped trials
+    as Optuna's trials took 30 s); elsewhere through Optuna.
+    """
+    from optuna.storages import RDBStorage
+    from optuna.storages._rdb import models
+
+    states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    backend = storage_backend(study._storage)
+    rows = []
+    if isinstance(backend, RDBStorage):
+        trials = models.TrialModel.__table__.c
+        steps = models.TrialIntermediateValueModel.__table__.c
+        attrs = models.TrialUserAttributeModel.__table__.c
+        query = (sqlalchemy.select(trials.number, trials.state, trials.datetime_start,
+                                   trials.datetime_complete, steps.step, steps.intermediate_value,
+                                   steps.intermediate_value_type, attrs.value_json)
+                 .select_from(models.TrialModel.__table__)
+                 .outerjoin(models.TrialIntermediateValueModel.__table__,
+                            steps.trial_id == trials.trial_id)
+                 .outerjoin(models.TrialUserAttributeModel.__table__,
+                            sqlalchemy.and_(attrs.trial_id == trials.trial_id, attrs.key == "stopped"))
+                 .where(trials.study_id == study._study_id, trials.state.in_(states)))
+        to_value = models.TrialIntermediateValueModel.stored_repr_to_intermediate_value
+        with backend.engine.connect() as connection:
+            for number, state, start, done, step, value, kind, stopped in connection.execute(query):
+                rows.append((number, getattr(state, "name", state), start, done,
+                             -1 if step is None else step,
+                             math.nan if step is None else to_value(value, kind),
+                             "" if stopped is None else json.loads(stopped)))
+    else:
+        for t in study.get_trials(deepcopy=False, states=states):
+            step = max(t.intermediate_values, default=None)
+            rows.append((t.number, t.state.name, t.datetime_start, t.datetime_complete,
+                         -1 if step is None else step,
+                         math.nan if step is None else t.intermediate_values[step],
+                         str(t.user_attrs.get("stopped", ""))))
+    frame = pd.DataFrame(rows, columns=["number", "state", "datetime_start", "datetime_complete",
+                                        "step", "bound", "stopped"])
+    # A trial's last intermediate value is its bound (one row per trial).
+    frame = frame.sort_values(["number", "step"], kind="stable").drop_duplicates("number", keep="last")
+    frame["duration_s"] = (pd.to_datetime(frame["datetime_complete"])
+                           - pd.to_datetime(frame["datetime_start"])).dt.total_seconds()
+    return frame.drop(columns=["datetime_complete", "step"]).reset_index(drop=True)
+
+
+def history_frame(study: optuna.Study) -> pd.DataFrame:
+    """Every finished trial of a study (complete and pruned), by trial number.
+
+    Columns: ``number``, ``kind`` (one of :data:`HISTORY_KINDS`), ``elapsed_s``
+    (completion since the first trial started), ``feasible``, ``enqueued`` and one
+    ``value_<objective>`` per objective. A complete trial has its values; a trial
+    stopped early its lower bound (its last intermediate value, as the search
+    stores it) as the first objective's value, NaN elsewhere; a diverged trial
+    (no V) NaN.
+    """
+    names = objective_names(study)
+    values = [f"value_{name}" for name in names]
+    frame = _finished_trials(study)
+    complete = trials_frame(study)
+    complete = complete[["number"] + values].assign(
+        feasible=complete["feasible"].astype(bool),
+        enqueued=complete["source"].astype(str).str.startswith("enqueued"))
+    frame = frame.merge(complete, on="number", how="left")
+    pruned = (frame["state"] == "PRUNED").to_numpy()
+    diverged = frame["stopped"].astype(str).str.startswith("diverged").to_numpy()
+    frame["kind"] = np.where(~pruned, "complete", np.where(diverged, "diverged", "stopped"))
+    frame.loc[pruned, values[0]] = frame.loc[pruned, "bound"]
+    frame["feasible"] = frame["feasible"].fillna(False).astype(bool)
+    frame["enqueued"] = frame["enqueued"].fillna(False).astype(bool)
+    frame["elapsed_s"] = _elapsed_s(frame) if len(frame) else np.zeros(0)
+    return frame[["number", "kind", "elapsed_s", "feasible", "enqueued"] + values]
+
+
 def _value_range(values: np.ndarray, feasible: np.ndarray) -> tuple[float, float]:
     """The y-range of a history panel: from the lowest value up to the highest feasible one
     (or, with fewer than two distinct feasible values, the highest value of a run that did
@@ -892,54 +1034,84 @@ def _value_range(values: np.ndarray, feasible: np.ndarray) -> tuple[float, float
     return low - pad, high + pad
 
 
+def best_so_far(values: np.ndarray, feasible: np.ndarray, sign: float) -> np.ndarray:
+    """The best feasible value up to each position (``sign`` -1 for a maximized
+    objective), NaN before the first feasible one."""
+    ranked = np.where(feasible & np.isfinite(values), sign * values, np.inf)
+    best = sign * np.minimum.accumulate(ranked) if ranked.size else ranked
+    return np.where(np.isfinite(best), best, np.nan)
+
+
 def history_figure(study: optuna.Study, title: str, path: Path) -> Path:
-    """Each objective against trial number and against time, with the best feasible so far."""
-    frame = trials_frame(study)
+    """Each objective against trial number and against time, over every trial.
+
+    Complete trials at their values (feasible, infeasible), trials stopped early
+    at their lower bound, diverged ones (no V) at the top edge; the line is the
+    best feasible value so far, drawn to the last trial.
+    """
+    frame = history_frame(study)
     names = objective_names(study)
-    feasible = frame["feasible"].to_numpy(dtype=bool)
-    elapsed = _elapsed_s(frame) if len(frame) else np.zeros(0)
-    minutes = elapsed.size and elapsed.max() > 180
+    kind = frame["kind"].to_numpy()
+    complete, stopped, diverged = (kind == k for k in HISTORY_KINDS)
+    feasible = frame["feasible"].to_numpy(dtype=bool) & complete
+    enqueued = frame["enqueued"].to_numpy(dtype=bool)
+    elapsed = frame["elapsed_s"].to_numpy(dtype=float)
+    minutes = elapsed.size and np.nanmax(elapsed) > 180
     time_axis = elapsed / 60 if minutes else elapsed
     time_label = "time since the first trial started [min]" if minutes else \
         "time since the first trial started [s]"
     signs = [1.0 if d == optuna.study.StudyDirection.MINIMIZE else -1.0 for d in study.directions]
+    # Many points: smaller and lighter markers, so the line and the best stay readable.
+    dense = len(frame) > 2000
 
     fig = Figure(figsize=(12, 2.2 + 2.9 * len(names)), layout="constrained")
     axes = np.atleast_2d(fig.subplots(len(names), 2, squeeze=False, sharey="row"))
-    fig.suptitle(title, fontsize=13)
+    fig.suptitle(f"{title}: {complete.sum():,} complete, {stopped.sum():,} stopped early"
+                 + (f", {diverged.sum():,} diverged" if diverged.any() else ""), fontsize=13)
     for row, (name, sign) in enumerate(zip(names, signs)):
         values = frame[f"value_{name}"].to_numpy(dtype=float)
-        low, high = _value_range(values, feasible)
+        low, high = _value_range(np.where(complete, values, np.nan), feasible)
+        best = best_so_far(values, feasible, sign)
         for col, (x, xlabel) in enumerate(((frame["number"].to_numpy(dtype=float), "trial number"),
                                            (time_axis, time_label))):
             ax = axes[row, col]
-            order = np.argsort(x, kind="stable")
             shown = np.clip(values, low, high)
-            clipped = ~np.isfinite(values) | (values > high) | (values < low)
-            infeasible = ~feasible
-            ax.scatter(x[feasible], values[feasible], s=16, color="C0", alpha=0.7,
+            off = ~np.isfinite(values) | (values > high) | (values < low)
+            bounds = stopped & np.isfinite(values)
+            if bounds.any():
+                ax.scatter(x[bounds & ~off], values[bounds & ~off], s=4 if dense else 10,
+                           marker=".", color="C1", alpha=0.35 if dense else 0.6, linewidths=0,
+                           label="stopped early (lower bound)", zorder=1)
+                if (bounds & off).any():
+                    ax.scatter(x[bounds & off], shown[bounds & off], s=10, marker="^", color="C1",
+                               alpha=0.35, linewidths=0, label="stopped early, bound off scale",
+                               zorder=1, clip_on=False)
+            ax.scatter(x[feasible], values[feasible], s=16, color="C0", alpha=0.8,
                        label="feasible trial", zorder=3)
+            infeasible = complete & ~feasible
             if infeasible.any():
-                ax.scatter(x[infeasible & ~clipped], values[infeasible & ~clipped], s=18,
-                           marker="x", color="0.55", linewidths=1.0, label="infeasible trial",
+                ax.scatter(x[infeasible & ~off], values[infeasible & ~off], s=18,
+                           marker="x", color="0.45", linewidths=1.0, label="infeasible trial",
                            zorder=2)
-                off = infeasible & clipped
-                if off.any():
-                    ax.scatter(x[off], np.where(np.isfinite(shown[off]), shown[off], high), s=22,
-                               marker="^", color="0.55", label="infeasible, off scale", zorder=2,
+                if (infeasible & off).any():
+                    ax.scatter(x[infeasible & off],
+                               np.where(np.isfinite(shown[infeasible & off]),
+                                        shown[infeasible & off], high), s=22,
+                               marker="^", color="0.45", label="infeasible, off scale", zorder=2,
                                clip_on=False)
-            enqueued = frame["source"].astype(str).str.startswith("enqueued").to_numpy()
+            if diverged.any():
+                ax.scatter(x[diverged], np.full(diverged.sum(), high), s=22, marker="v",
+                           color="C3", label="diverged (no V), at the top edge", zorder=2,
+                           clip_on=False)
             if enqueued.any():
                 ax.scatter(x[enqueued], shown[enqueued], s=120, marker="*", facecolors="none",
                            edgecolors="black", linewidths=1.0, label="enqueued start", zorder=5)
-            best = np.full(x.size, np.nan)
-            running = math.inf
-            for position, i in enumerate(order):
-                if feasible[i] and np.isfinite(values[i]) and sign * values[i] < running:
-                    running = sign * values[i]
-                best[position] = sign * running if math.isfinite(running) else np.nan
+            order = np.argsort(x, kind="stable")
             if np.isfinite(best).any():
-                ax.step(x[order], best, where="post", color="C3", linewidth=2.0,
+                # The running best over trial numbers; against time, over completion order.
+                line = best if col == 0 else best_so_far(values[order], feasible[order], sign)
+                ends = np.append(x[order], np.nanmax(x)) if col else np.append(x, np.nanmax(x))
+                ax.step(ends, np.append(line, line[-1]), where="post", color="C3", linewidth=2.0,
                         label="best feasible so far", zorder=4)
             ax.set_ylim(low, high)
             ax.ticklabel_format(axis="y", useOffset=False)
@@ -948,7 +1120,11 @@ def history_figure(study: optuna.Study, title: str, path: Path) -> Path:
             if col == 0:
                 ax.xaxis.set_major_locator(MaxNLocator(integer=True))
                 ax.set_ylabel(axis_label(name))
-                ax.legend(fontsize=8.5, loc="upper right")
+                legend = ax.legend(fontsize=8.5, loc="upper right")
+                for handle in legend.legend_handles:   # the small dense dots, legible
+                    if hasattr(handle, "set_sizes"):
+                        handle.set_sizes([max(handle.get_sizes()[0], 30.0)])
+                        handle.set_alpha(1.0)
     return save(fig, path)
 
 
@@ -1240,6 +1416,8 @@ class Report:
     evaluation: Evaluation | None = None
     margins: dict[tuple[str, str], Margins] = field(default_factory=dict)  # (role, slope)
     notes: list[str] = field(default_factory=list)
+    #: One line per design for the terminal (``compare``: its V's and feasibility).
+    summary: list[str] = field(default_factory=list)
 
     @property
     def figures(self) -> list[Path]:
@@ -1329,7 +1507,7 @@ def _crossings(values, freqs, fmt: str) -> str:
 
 def _margin_cells(m: Margins) -> list[str]:
     return [_fmt(m.gain, 3), _fmt(m.gain_db, 1), _fmt(m.gain_hz, 1),
-            _fmt(m.phase_deg, 1), _fmt(m.phase_hz, 1),
+            _fmt(m.lower_gain, 3), _fmt(m.upper_gain, 3), _fmt(m.phase_deg, 1), _fmt(m.phase_hz, 1),
             _fmt(m.delay_s * 1e3, 3), _fmt(m.delay_samples, 2),
             _fmt(m.ms, 2), _fmt(m.ms_db, 1), _fmt(m.ms_hz, 1)]
 
@@ -1354,20 +1532,21 @@ def margins_table(loops: dict[str, list[LoopAnalysis]], labels: dict[str, str]) 
             slope = f"k1_{a.slope} = {K1_VALUES[a.slope]:g}"
             label = f"{labels[role]}: {channel_names(a)}" if a.channels else labels[role]
             rows.append([label, slope] + _margin_cells(m)
-                        + [f"{'stable' if a.stable else 'UNSTABLE'} ({a.spectral_radius:.5f})"]
+                        + [f"{stability_text(a)} ({a.spectral_radius:.5f})"]
                         + _crossing_cells(m))
             for name, channel in a.channel_margins.items():
                 sub, what, _ = CHANNELS[name]
                 rows.append([f"{labels[role]}: L_{sub} alone ({what})", slope]
                             + _margin_cells(channel) + ["-"] + _crossing_cells(channel))
-    header = ["controller", "gear slope [Nm/rad]", "GM [-]", "GM [dB]", "at [Hz]", "PM [deg]",
+    header = ["controller", "gear slope [Nm/rad]", "GM [-]", "GM [dB]", "at [Hz]",
+              "GM lower [-]", "GM upper [-]", "PM [deg]",
               "at [Hz]", "delay margin [ms]", "[samples]", "Ms [-]", "Ms [dB]", "at [Hz]",
               "closed loop (spectral radius)", "all gain crossings of -180°", "all phase margins"]
     caption = "Loop margins: Mnom linearized, L = P(z) z^-1 C(z)"
     if any(a.channels for analyses in loops.values() for a in analyses):
         caption += ("; two-sensor: L = L_m + L_a, L_m = C_m(z) z^-1 G_qm(z), "
                     "L_a = C_a(z) z^-1 G_a(z), each channel also alone")
-    return Table(header, rows, caption, "ll" + "r" * 10 + "lll")
+    return Table(header, rows, caption, "ll" + "r" * 12 + "lll")
 
 
 def structure_text(controller: AnyController) -> str:
@@ -1503,8 +1682,10 @@ def design_report(out_dir: Path, c2: AnyController, c1: AnyController | None,
                          f"{bm.ROBUST_DELAY_SAMPLES * bm.SAMPLE_TIME * 1e3:g} ms, i.e. "
                          f"{(bm.ROBUST_DELAY_SAMPLES - bm.DELAY_SAMPLES) * bm.SAMPLE_TIME * 1e3:g} ms "
                          "beyond the loop's own delay. GM is the gain margin closest to 1 "
-                         "(python-control's pick; a GM below 1 means the loop goes unstable when "
-                         "its gain drops); the delay margin is the least extra delay that puts a "
+                         "(python-control's pick); GM lower is the largest gain factor below 1 "
+                         "and GM upper the smallest above 1 at which a -180° crossing reaches -1: "
+                         "the linear loop is stable between them (a loop with a lower margin is "
+                         "conditionally stable: it goes unstable when its gain drops); the delay margin is the least extra delay that puts a "
                          "gain crossover at -180°.")]
 
     sets = model_sets()
