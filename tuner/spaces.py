@@ -9,6 +9,11 @@ parameters; its *space* is a plain (TOML-like) dict of ranges for them::
     params = suggest(trial, distributions)
     controller = structure.controller(params, space)
 
+A space key is either shared by every parameter of a kind (``frequency_hz``,
+``notch_hz``, ``notch_damping``) or the name of one parameter (``pole1_hz``,
+``notch2_hz``, ``notch1_zeta_zero``), whose own range then overrides the
+shared one (:meth:`Structure.parameter_keys`).
+
 Structures:
 
 ``pid``
@@ -543,8 +548,11 @@ class PIDSectionsStructure(Structure):
     Tustin (default) or pole-zero matching. Sections are numbered per kind:
     ``notch1_hz``, ``notch1_zeta_zero``, ``notch1_zeta_pole``,
     ``notch2_hz``, .., ``lowpass1_hz``, ``lowpass1_ratio``, ``lowpass1_zeta``,
-    ``lead1_hz``, ``lead1_ratio``; every parameter is log-uniform
-    (:class:`Sections`). Each section has an identity point inside its space,
+    ``lead1_hz``, ``lead1_ratio``; every parameter is log-uniform, its range
+    given by its own space key or else by its kind's (``notch_hz``,
+    ``notch_damping``, ``lowpass_hz``, ``lowpass_ratio``,
+    ``lowpass_damping``, ``lead_hz``, ``lead_ratio``; :class:`Sections`).
+    Each section has an identity point inside its space,
     so every PID with parameters in the space is a point of the structure
     (:meth:`params_of`).
 
@@ -783,8 +791,9 @@ class ToolAccelerationStructure(Structure):
     ``Ka/(s + w0) prod S_j(s)`` by Tustin, parameters ``acc_gain`` (Ka
     [Nm/(m/s)], linear, the range must hold 0),
     ``acc_hz`` (w0 / 2 pi, log) and the sections after ``+acc`` (as in
-    ``pid+...``, prefixed ``acc_``: ``acc_lowpass1_hz``, space key
-    ``acc_lowpass_hz``). Controllers are ``two_sensor``; ``acc_gain = 0``
+    ``pid+...``, prefixed ``acc_``: ``acc_lowpass1_hz``, shared space key
+    ``acc_lowpass_hz``, own key ``acc_lowpass1_hz``). Controllers are
+    ``two_sensor``; ``acc_gain = 0``
     gives exactly the motor part's loop, so every controller of the motor
     structure is a point of this one (:meth:`params_of`).
     """
