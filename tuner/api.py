@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -95,6 +95,9 @@ def design(structure: str, params: Mapping[str, float],
     """
     try:
         shape = get_structure(structure)
+    except SpaceError as exc:
+        raise InputError(str(exc)) from None   # it names the structure
+    try:
         return shape.controller(dict(params), shape.validate_space(dict(space or {})))
     except SpaceError as exc:
         raise InputError(f"structure {structure!r}: {exc}") from None
@@ -280,7 +283,7 @@ class Best:
     role: str
     trial: StoredTrial
     values: Mapping[str, float]
-    controller: AnyController
+    controller: AnyController = field(compare=False)   # its arrays have no truth value; the trial holds it
 
     def __repr__(self) -> str:   # the trial's ~60 attributes left out
         return (f"Best(study={self.study!r}, role={self.role!r}, number={self.number}, "
