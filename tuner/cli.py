@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
+import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 from tuner.errors import InputError, storage_failure
 
@@ -23,6 +25,8 @@ if TYPE_CHECKING:
 # needs (numpy, scipy, casadi, optuna, pandas, matplotlib) in its function.
 
 EXIT_INPUT_ERROR = 2
+#: How the commands are started, as their help and messages name it.
+PROG = "python -m tuner"
 
 
 
@@ -144,8 +148,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         from tuner.study import load_study_file
 
         loaded = load_study_file(args.study)
-        if args.budget is not None:   # like the file's key, a search's total
-            loaded.study = loaded.study.model_copy(update={"budget": args.budget})
+        # Like the file's keys: n_trials and budget are the study's totals (a
+        # larger value continues it), timeout and n_jobs are per search.
+        overrides = {key: value for key, value in (
+            ("n_trials", args.n_trials), ("timeout", args.timeout), ("n_jobs", args.jobs),
+            ("budget", args.budget)) if value is not None}
+        if overrides:
+            loaded.study = loaded.study.model_copy(update=overrides)
         code = run_study(loaded, workers=args.workers, cluster=args.cluster)
         finished = True
         return code
@@ -225,16 +234,35 @@ def cmd_report(args: argparse.Namespace) -> int:
 class _Parser(argparse.ArgumentParser):
     """A command's parser whose description may be written only when its help
     is shown (``describe``): ``run``'s lists the structures and samplers,
-    which would otherwise import optuna, cmaes and scipy for every command."""
+    which would otherwise import optuna, cmaes and scipy for every command.
+
+    Its help ends with the epilog of :func:`_examples`, kept line by line
+    (RawDescriptionHelpFormatter); the description is filled to the
+    terminal's width here, as argparse's default formatter fills it. A usage
+    error is one line and exit code 2."""
 
     def __init__(self, *args, describe: Callable[[], str] | None = None, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
         super().__init__(*args, **kwargs)
         self._describe = describe
 
     def format_help(self) -> str:
         if self._describe is not None:
             self.description, self._describe = self._describe(), None
+        if self.description:
+            self.description = textwrap.fill(" ".join(self.description.split()),
+                                             shutil.get_terminal_size().columns - 2)
         return super().format_help()
+
+    def error(self, message: str) -> NoReturn:
+        # argparse prints the whole usage (several lines for run) before the message.
+        self.exit(EXIT_INPUT_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _examples(*commands: str) -> str:
+    """A help epilog: the example command lines, each to copy as it is."""
+    return (f"example{'s' if len(commands) > 1 else ''}:\n"
+            + "\n".join(f"  {PROG} {command}" for command in commands))
 
 
 def _run_description() -> str:
@@ -247,16 +275,21 @@ def _run_description() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m tuner",
-        description="Tune and evaluate controllers for the flexible-manipulator benchmark.")
+    parser = _Parser(
+        prog=PROG,
+        description="Tune and evaluate controllers for the flexible-manipulator benchmark.",
+        epilog=_examples("run studies/quick.toml", "show studies/quick.toml",
+                         "evaluate studies/reference_pid.json"))
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
                                      parser_class=_Parser)
 
     evaluate = commands.add_parser(
         "evaluate", help="score a controller on the benchmark (cost V and feasibility)",
         description="Score a design: C2 over Mnom, M1, M2 and the robustness runs; "
-                    "C1 (default: the same controller) over Mnom.")
+                    "C1 (default: the same controller) over Mnom.",
+        epilog=_examples("evaluate studies/reference_pid.json",
+                         "evaluate results/designs/both_best/controller_c2.json "
+                         "--c1 results/designs/both_best/controller_c1.json"))
     evaluate.add_argument("controller", metavar="C2.json", help="controller file for C2")
     evaluate.add_argument("--c1", metavar="C1.json", help="controller file for C1 (default: C2)")
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
@@ -267,11 +300,22 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.set_defaults(handler=cmd_evaluate)
 
     run = commands.add_parser("run", help="run (or continue) a tuning study",
-                              describe=_run_description)
+                              describe=_run_description,
+                              epilog=_examples("run studies/quick.toml --n-trials 200",
+                                               "run studies/quick.toml --timeout 60 --jobs 1"))
     run.add_argument("study", metavar="STUDY.toml", help="study file, e.g. studies/quick.toml")
     run.add_argument("--workers", type=_positive_int, metavar="N",
                      help="processes on the study, each with its share of the cores "
                           "(default: the file's workers, 1)")
+    run.add_argument("--n-trials", type=_positive_int, metavar="N",
+                     help="the study's total trials, the stored ones included: a larger value "
+                          "continues it (default: the file's n_trials)")
+    run.add_argument("--timeout", type=_positive_float, metavar="SECONDS",
+                     help="wall-time limit of each search of this run (default: the file's "
+                          "timeout)")
+    run.add_argument("--jobs", type=_positive_int, metavar="N",
+                     help="cores per search: threads per evaluation, or processes evaluating "
+                          "CMA-ES samples ahead (default: the file's n_jobs, all cores)")
     run.add_argument("--budget", type=_positive_float, metavar="RUNS",
                      help="simulated run-equivalents (27 s of closed loop each) per search, "
                           "counting the stored trials' (default: the file's budget)")
@@ -284,7 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
         "refine", help="polish the best trials by gradients of a smooth surrogate",
         description="L-BFGS-B on the smooth surrogate of the study's objective from its best "
                     "feasible trials; a result is kept, as a new trial, only if it is feasible "
-                    "and better under the true evaluator.")
+                    "and better under the true evaluator.",
+        epilog=_examples("refine studies/quick.toml --top 3"))
     refine.add_argument("study", metavar="STUDY.toml")
     refine.add_argument("--top", type=_positive_int, default=3, metavar="K",
                         help="how many of the best feasible trials (default 3)")
@@ -298,7 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "to results/<name>/ (or --out); for target both best_controller_c1.json "
                     "(C1, for Mnom) and best_controller_c2.json (C2, for M1 and M2), and "
                     "the tables per role. Each controller file's description says which "
-                    "study, trial and V's it came from.")
+                    "study, trial and V's it came from.",
+        epilog=_examples("export studies/quick.toml"))
     export.add_argument("study", metavar="STUDY.toml")
     export.add_argument("--out", metavar="DIR", help="output folder (default results/<name>)")
     export.set_defaults(handler=cmd_export)
@@ -311,7 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
         "dashboard", help="watch a study in optuna-dashboard (best trial: the feasible best)",
         description="Serve optuna-dashboard on the study file's storage. Its Best Trial is "
                     "the best feasible trial (plain optuna-dashboard ignores constraints "
-                    "there); infeasible trials are gray in its plots.")
+                    "there); infeasible trials are gray in its plots.",
+        epilog=_examples("dashboard studies/quick.toml --port 8080"))
     dashboard.add_argument("study", metavar="STUDY.toml")
     dashboard.add_argument("--host", default="127.0.0.1",
                            help="address to listen on (default 127.0.0.1, this machine only)")
@@ -323,7 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Write paper-style PNG figures (time responses, controller Bode plot, loop "
                     "gain with margins, plant responses; for a study also the optimization "
                     "history, Pareto set and parameter importances), tables.md and index.html. "
-                    "A study file (.toml) is reported through its best feasible controller(s).")
+                    "A study file (.toml) is reported through its best feasible controller(s).",
+        epilog=_examples("report studies/reference_pid.json", "report studies/quick.toml"))
     report.add_argument("input", metavar="C2.json|STUDY.toml",
                         help="controller file (C2, and C1 unless --c1) or study file")
     report.add_argument("--c1", metavar="C1.json", help="controller file for C1 (default: C2)")
@@ -337,7 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Evaluate each controller file (C1 = C2) and write one page, in the "
                     "report's format: Table II and Table I of every design side by side, "
                     "loop margins, and overlaid time responses (Mnom, each design's worst "
-                    "M1 and M2 model), controller Bode plots and loop gains.")
+                    "M1 and M2 model), controller Bode plots and loop gains.",
+        epilog=_examples("compare studies/reference_pid.json "
+                         "results/designs/c2_best/controller.json"))
     compare.add_argument("controllers", nargs="+", metavar="CONTROLLER.json",
                          help="two or more controller files")
     compare.add_argument("--out", metavar="DIR", help="output folder (default results/compare)")
@@ -346,7 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = commands.add_parser(
         "bench", help="measure full evaluations per second",
         description="Full evaluations per second on all cores and on one core, beside "
-                    "the naive per-sample solve_ivp loop (extrapolated from a short slice).")
+                    "the naive per-sample solve_ivp loop (extrapolated from a short slice).",
+        epilog=_examples("bench --repeats 11"))
     bench.add_argument("--repeats", type=_positive_int, default=7, metavar="N",
                        help="timed evaluations per setting; medians are printed (default 7)")
     bench.add_argument("--naive-samples", type=_positive_int, default=200, metavar="N",
@@ -356,6 +407,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run a command; returns its exit code. A reader of stdout that goes
+    away (``show STUDY | head -1``) ends it quietly, with exit code 0."""
+    try:
+        try:
+            return _command(argv)
+        finally:   # output still buffered meets the closed pipe here
+            sys.stdout.flush()
+    except BrokenPipeError:
+        # As Python's documentation of SIGPIPE recommends: stdout to devnull,
+        # so that the flush at exit does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _command(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     lanes = os.environ.get("TUNER_LANES", "").strip()
@@ -368,6 +434,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_INPUT_ERROR
+    except BrokenPipeError:   # stdout's reader went away: see main
+        raise
     except OSError as exc:  # a path the user gave cannot be written or read
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"{parser.prog} {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)

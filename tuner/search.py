@@ -48,7 +48,7 @@ from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
 from tuner.spaces import suggest
 from tuner.storage import (TrialLimitReached, TunerStorage, fail_orphaned_trials,
                            read_definitions, storage_backend, trial_counts)
-from tuner.study import LoadedStudy, StudyFileError
+from tuner.study import LoadedStudy, Study, StudyFileError
 
 log = logging.getLogger("tuner.run")
 
@@ -461,29 +461,29 @@ def study_sampler(study: optuna.Study, loaded: LoadedStudy, seed: int | None = N
 
 class Progress:
     """Terminal progress and the run log: trials, best feasible, rate,
-    simulation per trial, ETA (by the budget's run-equivalents when there is
-    one, else by trials)."""
+    simulation per trial (the bar counts the budget's run-equivalents when
+    there is one, else trials), and the ETA, the least of what ``total``
+    (the trials this run may add), the budget and ``timeout`` imply."""
 
     def __init__(self, label: str, total: int | None, names: list[str], quiet: bool = False,
-                 budget: Budget | None = None):
-        from tqdm import tqdm
+                 budget: Budget | None = None, timeout: float | None = None):
+        from tuner.eta import EtaBar, trials_format
 
         self.names = names
         self.started = time.monotonic()
         self.new = 0
+        self.total = total
         self.simulated = 0.0   # run-equivalents of this run's trials
         self.budget = budget
         if budget is not None:
-            self.bar = tqdm(total=math.ceil(budget.budget), initial=self._budget_used(),
-                            desc=label, disable=quiet, dynamic_ncols=True,
-                            bar_format="{desc}: {n_fmt}/{total_fmt} run-equivalents |{bar}| "
-                                       "{elapsed}<{remaining}{postfix}")
+            self.bar = EtaBar(total=math.ceil(budget.budget), initial=self._budget_used(),
+                              desc=label, disable=quiet, dynamic_ncols=True, timeout=timeout,
+                              bar_format="{desc}: {n_fmt}/{total_fmt} run-equivalents |{bar}| "
+                                         "{elapsed}<{left}{postfix}")
         else:
-            self.bar = tqdm(total=total, initial=0, desc=label, unit="trial", dynamic_ncols=True,
-                            disable=quiet,
-                            bar_format="{desc}: {n_fmt}/{total_fmt} trials |{bar}| "
-                                       "{elapsed}<{remaining}{postfix}" if total else
-                                       "{desc}: {n_fmt} trials, {elapsed}{postfix}")
+            self.bar = EtaBar(total=total, initial=0, desc=label, unit="trial", dynamic_ncols=True,
+                              disable=quiet, timeout=timeout,
+                              bar_format=trials_format(total, timeout))
         self.best: list[float] | None = None
         self.stopped = 0
         self.diverged = 0
@@ -517,6 +517,8 @@ class Progress:
                                  f"{self.simulated / self.new:.2f} runs/trial{stopped}",
                                  refresh=False)
         if self.budget is not None:
+            if self.total:   # n_trials bounds the run too
+                self.bar.limits = [(self.new, self.total)]
             self.bar.update(self._budget_used() - self.bar.n)
         else:
             self.bar.update(1)
@@ -714,20 +716,22 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     if remaining == 0:
         if not quiet:
             print(f"{study_name}: already has {done} (n_trials = "
-                  f"{settings.n_trials}); raise n_trials in {loaded.path} to continue")
+                  f"{settings.n_trials}); raise n_trials in {loaded.path} (or run "
+                  "--n-trials N) to continue")
         return study
     budget = None if settings.budget is None else Budget(study, settings.budget, shared=quiet)
     if budget is not None and budget.reached:
         if not quiet:
             print(f"{study_name}: already used its budget ({budget.charged:,.1f} of "
                   f"{settings.budget:,g} run-equivalents, {done}); raise budget in "
-                  f"{loaded.path} to continue")
+                  f"{loaded.path} (or run --budget RUNS) to continue")
         return study
     if settings.n_trials is not None and isinstance(storage, TunerStorage):
         storage.trial_limits[study._study_id] = settings.n_trials   # exact with many workers
     if "last_run" in study.user_attrs and not quiet:   # an earlier run searched it
         print(f"{study_name}: continuing with {done}")
-    progress = Progress(study_name, remaining, names, quiet=quiet, budget=budget)
+    progress = Progress(study_name, remaining, names, quiet=quiet, budget=budget,
+                        timeout=settings.timeout)
     stored_best = best_trial(study)
     if stored_best is not None:  # the enqueued start or an earlier run's best
         progress.best = list(stored_best.values)
@@ -757,7 +761,8 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     finally:
         progress.close()
         if not quiet:
-            _record_last_run(study, why, progress.new, time.monotonic() - started)
+            _record_last_run(study, why, progress.new, time.monotonic() - started,
+                             run_settings(settings, evaluator.n_jobs))
     return study
 
 
@@ -806,12 +811,24 @@ def stopped_by(interrupted: bool, reached_n_trials: bool, timeout: float | None,
             else "finished")
 
 
-def _record_last_run(study: optuna.Study, why: str, trials: int, seconds: float) -> None:
-    """How the run ended, for ``show`` (keys: see :data:`tuner.export.STOPPED_BY`)."""
+def run_settings(settings: Study, n_jobs: int | None, workers: int = 1) -> dict[str, Any]:
+    """The limits and parallelism a run used (the study file's, or the ``run``
+    options' that override them), for the run log and the ``last_run`` record.
+    ``n_jobs``: the threads (or processes ahead) of each search process, None
+    for the default share of the cores."""
+    return {"n_trials": settings.n_trials, "timeout": settings.timeout,
+            "budget": settings.budget, "n_jobs": n_jobs, "workers": workers}
+
+
+def _record_last_run(study: optuna.Study, why: str, trials: int, seconds: float,
+                     used: dict[str, Any]) -> None:
+    """How the run ended, for ``show`` (keys: see :data:`tuner.export.STOPPED_BY`),
+    and ``used``, its :func:`run_settings`."""
     try:
         study.set_user_attr("last_run", {
             "stopped_by": why, "trials": trials, "seconds": round(seconds, 1),
-            "ended": datetime.datetime.now().astimezone().isoformat(timespec="seconds")})
+            "ended": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+            "settings": used})
     except Exception as exc:  # noqa: BLE001 - never hide the run's own outcome behind this
         log.warning("could not record how the run ended: %s", exc)
 
@@ -834,8 +851,15 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
                 and settings.early_stopping_on
                 and any(len(settings.objective_names(role)) == 1 for role in settings.roles)):
             ahead.prestart(evaluator.n_jobs)   # importing while the enqueued start is evaluated
-        log.info("run %s: target %s, structure %s, sampler %s, storage %s", settings.name,
-                 settings.target, settings.structure, settings.sampler_name, settings.storage_url)
+        # The limits used, the file's or the run options'; several workers'
+        # threads are their share of n_jobs (logged by tuner.workers).
+        used = run_settings(settings, evaluator.n_jobs if workers == 1 and cluster is None
+                            else settings.n_jobs, workers)
+        shown = {key: ("default" if key == "n_jobs" else "none") if value is None else value
+                 for key, value in used.items()}
+        log.info("run %s: target %s, structure %s, sampler %s, storage %s; %s", settings.name,
+                 settings.target, settings.structure, settings.sampler_name, settings.storage_url,
+                 ", ".join(f"{key} {value}" for key, value in shown.items()))
         studies = {}
         with _StopOnInterrupt() as stopper:
             # Target both: C2 first, then C1 also from C2's best. C2's constraints
@@ -887,5 +911,5 @@ def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> Non
 
 
 __all__ = ["Objective", "check_resumable", "constraint_value", "existing_definitions",
-           "objective_value", "open_role", "run_role", "run_study", "search_role", "study_sampler",
-           "trial_attributes", "warm_start"]
+           "objective_value", "open_role", "run_role", "run_settings", "run_study", "search_role",
+           "study_sampler", "trial_attributes", "warm_start"]

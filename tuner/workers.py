@@ -211,10 +211,10 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     cluster, all run there and this process only watches. ``log_handler``:
     the run log, whose lines of this process's trials get its worker label.
     """
-    from tqdm import tqdm
-
     from objectives.evaluate import Evaluator
-    from tuner.search import STOP_KEY, _record_last_run, label_log, search_role, stopped_by
+    from tuner.eta import EtaBar, trials_format
+    from tuner.search import (STOP_KEY, _record_last_run, label_log, run_settings, search_role,
+                              stopped_by)
     from tuner.storage import storage_backend
 
     settings = loaded.study
@@ -223,19 +223,19 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     remaining = None if settings.n_trials is None else max(settings.n_trials - initial, 0)
     if remaining == 0:
         print(f"{study.study_name}: already has {initial:,} trials (n_trials = "
-              f"{settings.n_trials}); raise n_trials in {loaded.path} to continue")
+              f"{settings.n_trials}); raise n_trials in {loaded.path} (or run --n-trials N) "
+              "to continue")
         return study
     where = cluster or "this machine"
     threads = worker_threads(settings.n_jobs, workers)
     print(f"{study.study_name}: {workers} workers on {where}, {threads} thread"
           f"{'s' if threads > 1 else ''} each")
-    log.info("%s: %d workers on %s", study.study_name, workers, where)
+    log.info("%s: %d workers on %s, %d threads each", study.study_name, workers, where, threads)
     here = 1 if cluster is None else 0   # this process is worker 1, or none
     executor = _Executor(workers - here, cluster) if workers > here else None
     started = time.monotonic()
-    bar = tqdm(total=remaining, desc=study.study_name, unit="trial", dynamic_ncols=True,
-               bar_format="{desc}: {n_fmt}/{total_fmt} trials |{bar}| {elapsed}<{remaining}{postfix}"
-               if remaining else "{desc}: {n_fmt} trials, {elapsed}{postfix}")
+    bar = EtaBar(total=remaining, desc=study.study_name, unit="trial", dynamic_ncols=True,
+                 timeout=settings.timeout, bar_format=trials_format(remaining, settings.timeout))
     watch = _Watch(study, storage, bar, initial, started, stopper, STOP_KEY)
     futures: list = []
     try:
@@ -271,7 +271,8 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     finished = watch.finished
     why = stopped_by(stopper.requested, remaining is not None and finished - initial >= remaining,
                      settings.timeout, elapsed)
-    _record_last_run(study, why, finished - initial, elapsed)
+    _record_last_run(study, why, finished - initial, elapsed,
+                     run_settings(settings, threads, workers))
     return study
 
 
