@@ -349,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--out", metavar="DIR", help="output folder (default results/<name>)")
     export.set_defaults(handler=cmd_export)
 
-    show = commands.add_parser("show", help="summarize a study: trials, feasible share, best")
+    show = commands.add_parser("show", help="summarize a study: trials, feasible share, best",
+                               epilog=_examples("show studies/quick.toml"))
     show.add_argument("study", metavar="STUDY.toml")
     show.set_defaults(handler=cmd_show)
 
