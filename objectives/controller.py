@@ -39,7 +39,58 @@ MAX_MAGNITUDE = 1e50
 #: The largest controller file read, bytes (an order-40 ss file is ~40 kB).
 MAX_FILE_BYTES = 1_000_000
 _REQUIRED = {"pid": ("Kp", "Ki", "Kd", "Tf"), "tf": ("num", "den"), "ss": ("A", "B", "C", "D")}
-_OPTIONAL = ("type", "Ts", "name", "description")
+_OPTIONAL = ("type", "Ts", "name", "description", "provenance")
+#: The key of a controller file's provenance (:class:`Provenance`): the
+#: structure and parameters it was realized from. Only the matrices (or the
+#: pid/tf coefficients) are evaluated; tuner checks the two agree on load.
+PROVENANCE = "provenance"
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where a realized controller came from: the tuner structure's name
+    (``tuner.spaces``), the design parameters of the sample and the search
+    space that maps them (as the study stored it)."""
+
+    structure: str
+    parameters: dict[str, float]
+    space: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"structure": self.structure, "parameters": dict(self.parameters),
+                "space": self.space}
+
+
+def provenance_of(controller: Controller | MultiSensorController) -> Provenance | None:
+    """The controller file's :class:`Provenance`, None if it has none."""
+    value = controller.spec.get(PROVENANCE)
+    if value is None:
+        return None
+    return Provenance(value["structure"], dict(value["parameters"]), value.get("space", {}))
+
+
+def _provenance(value: Any) -> dict[str, Any]:
+    """The checked ``provenance`` object of a file."""
+    if not isinstance(value, dict) or not isinstance(value.get("structure"), str) \
+            or not isinstance(value.get("parameters"), dict):
+        raise ControllerError(f"'{PROVENANCE}' must be an object like {{\"structure\": \"pid\", "
+                              f"\"parameters\": {{\"Kp\": 20.0, ..}}, \"space\": {{..}}}}, "
+                              f"got {_shown(value)}")
+    unknown = [k for k in value if k not in ("structure", "parameters", "space")]
+    if unknown:
+        raise ControllerError(f"'{PROVENANCE}': unknown key {unknown[0]!r} (allowed: structure, "
+                              "parameters, space)")
+    parameters = value["parameters"]
+    for name in parameters:
+        try:
+            _number(parameters, name)
+        except ControllerError as exc:
+            raise ControllerError(f"'{PROVENANCE}': parameter {exc}") from None
+    space = value.get("space", {})
+    if not isinstance(space, dict):
+        raise ControllerError(f"'{PROVENANCE}': 'space' must be an object, got {_shown(space)}")
+    return {"structure": value["structure"],
+            "parameters": {k: float(v) for k, v in parameters.items()}, "space": space}
 
 
 class ControllerError(ValueError):
@@ -148,7 +199,7 @@ class MultiSensorController:
 
     def to_dict(self) -> dict[str, Any]:
         """The controller-file form, each part with ``Ts``."""
-        extra = {k: self.spec[k] for k in ("name", "description") if k in self.spec}
+        extra = {k: self.spec[k] for k in ("name", "description", PROVENANCE) if k in self.spec}
         return {"type": self.structure, **{name: part.to_dict() for name, part in self.parts.items()},
                 **extra}
 
@@ -300,7 +351,7 @@ def _multi_sensor_from_dict(spec: dict) -> MultiSensorController:
         raise ControllerError(
             f"missing key{'s' if len(missing) > 1 else ''} {', '.join(repr(k) for k in missing)} "
             f"for type '{kind}' (one controller per sensor: {', '.join(names)})")
-    allowed = ("type", *names, "Ts", "name", "description")
+    allowed = ("type", *names, "Ts", "name", "description", PROVENANCE)
     unknown = [k for k in spec if k not in allowed]
     if unknown:
         raise ControllerError(f"unknown key{'s' if len(unknown) > 1 else ''} "
@@ -323,6 +374,8 @@ def _multi_sensor_from_dict(spec: dict) -> MultiSensorController:
     for key in ("name", "description"):
         if key in spec:
             clean[key] = spec[key]
+    if PROVENANCE in spec:
+        clean[PROVENANCE] = _provenance(spec[PROVENANCE])
     return MultiSensorController(clean, parts)
 
 
@@ -397,6 +450,8 @@ def _single_from_dict(spec: Any) -> Controller:
     for key in ("name", "description"):
         if key in spec:
             clean[key] = spec[key]
+    if PROVENANCE in spec:
+        clean[PROVENANCE] = _provenance(spec[PROVENANCE])
     return Controller(clean, np.ascontiguousarray(A, dtype=float), np.asarray(B, dtype=float),
                       np.asarray(C, dtype=float), float(D))
 

@@ -153,6 +153,8 @@ def test_export_single(multi, storage, tmp_path):
     loaded = load(out / "best_controller.json")
     description = loaded.spec.pop("description")
     assert loaded.spec.pop("name") == "multi trial 0"
+    assert loaded.spec.pop("provenance") == {"structure": "pid", "space": {}, "parameters": {
+        k: v for k, v in pid(Kp=20.0).items() if k in PID_DISTRIBUTIONS}}
     assert loaded.spec == stored.spec and loaded.key() == stored.key()
     assert description.startswith("C2 exported ") and "from study 'multi'" in description
     assert "trial 0 (" in description and "V_C2 = " in description
@@ -193,6 +195,7 @@ def test_export_both(storage, tmp_path):
         "forms.json", "deploy.md", "checks.csv", "controller.py", "controller.m"]
     for role, spec in (("c1", c1_controller), ("c2", tf)):
         loaded = load(out / f"best_controller_{role}.json").spec
+        loaded.pop("provenance", None)   # the pid trial's (test_export_single checks it)
         description = loaded.pop("description")
         assert loaded.pop("name").startswith(f"pair.{role} trial ")
         assert loaded == from_dict(spec).spec

@@ -35,7 +35,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, ControllerError, MultiSensorController, from_dict, save
+from objectives.controller import (PROVENANCE, Controller, ControllerError, MultiSensorController,
+                                   from_dict, save)
 # User attribute: simulated run-equivalents of a trial, simulated seconds / 27 s
 # (defined once, in tuner.budget, which the search charges by it; named here for
 # the tables and summaries).
@@ -43,6 +44,7 @@ from tuner.budget import SIMULATED_RUNS
 from tuner.ccode import c_identifier, write_c
 from tuner.deploy import FormCheck, verdict_lines, write_forms
 from tuner.forms import sos_of
+from tuner.provenance import provenance
 # is_diverged and ExportError: also imported from here (tuner.search, the tests).
 from tuner.records import (ROLES, ExportError, StoredStudy, UnknownSchema, as_float, best_of,
                            cannot_open, criteria_from, definition_of, from_optuna, is_diverged,
@@ -394,8 +396,12 @@ def described(exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial,
     elif role == "C2":
         text += " (V and V_nom with C1 = C2)"
     name = controller.spec.get("name") or f"{study.study_name} trial {trial.number}"
-    return dataclasses.replace(controller, spec={**controller.spec, "name": name,
-                                                 "description": text})
+    spec = {**controller.spec, "name": name, "description": text}
+    definition = definition_of(study.user_attrs)
+    if trial.params and isinstance(definition.get("structure"), str):
+        spec[PROVENANCE] = provenance(definition["structure"], trial.params,
+                                      definition.get("space") or {}).to_dict()
+    return dataclasses.replace(controller, spec=spec)
 
 
 def export(storage: str, name: str, target: str, out_dir: Path,
