@@ -98,6 +98,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         c1 = load(args.c1) if args.c1 else None
     except ControllerFileError as exc:
         raise InputError(str(exc)) from None
+    from objectives.controller import provenance_of
+    from tuner.provenance import describe, mismatch
+
+    for path, controller in ((args.controller, c2), (args.c1, c1)):
+        record = None if controller is None else provenance_of(controller)
+        if record is not None:   # stdout holds only the JSON object with --json
+            print(f"{path}: {describe(record)}", file=sys.stderr if args.json else sys.stdout)
+            problem = mismatch(controller)
+            if problem:
+                print(f"warning: {path}: {problem}", file=sys.stderr)
     evaluator = Evaluator(n_jobs=args.jobs)
     for _ in range(args.repeat):
         result = evaluator.evaluate(c2, c1)
@@ -176,12 +186,17 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     study = load_study_file(args.study).study
     out_dir = Path(args.out) if args.out else study.results_dir
+    c_form = args.c_form if args.format == "c" else None
     try:
-        written = export(study.storage_url, study.name, study.target, out_dir)
+        written = export(study.storage_url, study.name, study.target, out_dir, c_form)
     except InputError as exc:
         raise InputError(f"{args.study}: {exc}") from None
     for path in written:
         print(path)
+    from tuner.deploy import verdicts_in
+
+    for line in verdicts_in(out_dir):
+        print(line, file=sys.stderr if line.startswith("WARNING") else sys.stdout)
     return 0
 
 
@@ -343,10 +358,21 @@ def build_parser() -> argparse.ArgumentParser:
                     "to results/<name>/ (or --out); for target both best_controller_c1.json "
                     "(C1, for Mnom) and best_controller_c2.json (C2, for M1 and M2), and "
                     "the tables per role. Each controller file's description says which "
-                    "study, trial and V's it came from.",
-        epilog=_examples("export studies/quick.toml"))
+                    "study, trial and V's it came from. Also every controller part's "
+                    "deployable forms (second-order sections, state space, transfer "
+                    "function) in forms.json, each checked by the evaluator in float64 and "
+                    "rounded to float32 (deploy.md, checks.csv; a failing form is named on "
+                    "stderr with the form to use), controller.py (python-control) and "
+                    "controller.m (MATLAB).",
+        epilog=_examples("export studies/quick.toml",
+                         "export studies/c2_best.toml --format c --c-form ss"))
     export.add_argument("study", metavar="STUDY.toml")
     export.add_argument("--out", metavar="DIR", help="output folder (default results/<name>)")
+    export.add_argument("--format", choices=("c",), default=None,
+                        help="also write C code: NAME_ROLE.h and NAME_ROLE.c (double and float "
+                             "step and reset functions; saturation left to the caller)")
+    export.add_argument("--c-form", choices=("sos", "ss"), default="sos",
+                        help="the C code's form: second-order sections (default) or state space")
     export.set_defaults(handler=cmd_export)
 
     show = commands.add_parser("show", help="summarize a study: trials, feasible share, best",
