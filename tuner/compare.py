@@ -31,7 +31,8 @@ from tuner.report import (K1_VALUES, LOOP_SLOPES, SET_TITLES, AnyController, Blo
                           margins_table, save, shade_windows, simulate_runs, stability_text,
                           structure_text, write_pages)
 
-__all__ = ["Design", "compare_files", "COMPARE_FIGURES", "summary_line"]
+__all__ = ["COMPARE_FIGURES", "Design", "compare_files", "draw_time_overlay", "evaluate_designs",
+           "summary_line"]
 
 #: Figure files of a comparison.
 COMPARE_FIGURES = {"time_nom": "compare_time_nom.png", "time_M1": "compare_time_M1.png",
@@ -71,6 +72,11 @@ def design_style(index: int) -> dict:
 
 
 def time_overlay_figure(designs: Sequence[Design], key: str, path: Path) -> Path:
+    """Write :func:`draw_time_overlay`'s figure to ``path``."""
+    return save(draw_time_overlay(designs, key), path)
+
+
+def draw_time_overlay(designs: Sequence[Design], key: str) -> Figure:
     """Tool position and motor torque of each design's run ``key`` overlaid, over the
     windows W1..W8, above the load disturbances.
 
@@ -109,7 +115,7 @@ def time_overlay_figure(designs: Sequence[Design], key: str, path: Path) -> Path
     ax_z.legend(fontsize=9, loc="lower right", framealpha=0.9)
     ax_u.legend(fontsize=8.5, loc="upper right", ncols=len(designs), framealpha=0.9,
                 title=f"saturation ±{bm.TORQUE_LIMIT:g} Nm dotted", title_fontsize=8.5)
-    return save(fig, path)
+    return fig
 
 
 def loop_overlay_figure(designs: Sequence[Design], path: Path) -> Path:
@@ -173,6 +179,20 @@ def measures_comparison_table(designs: Sequence[Design], set_name: str) -> Table
                  f"Table I: performance measures, {title[set_name]}", "ll" + "r" * len(designs))
 
 
+def evaluate_designs(paths: Sequence[Path], controllers: Sequence[AnyController],
+                     evaluator: Evaluator | None = None) -> list[Design]:
+    """Each controller (C1 = C2) evaluated, its shown runs simulated and its loop analysed."""
+    evaluator = evaluator or Evaluator()
+    designs = []
+    for label, controller in zip(_labels(paths, controllers), controllers):
+        evaluation = evaluator.evaluate(controller)
+        runs = simulate_runs(evaluation, {"C1": controller, "C2": controller, "C1=C2": controller},
+                             {"C1": label, "C2": label, "C1=C2": label})
+        loops = [analyze_loop(NOMINAL, controller, s) for s in LOOP_SLOPES]
+        designs.append(Design(label, controller, evaluation, runs, loops))
+    return designs
+
+
 def summary_line(design: Design) -> str:
     """One line of a design's V's and feasibility, e.g. ``"reference PID: V 151.42,
     V_nom 77.68, V1 80.82, V2 79.97, V_C2 104.82, feasible yes"``."""
@@ -195,14 +215,7 @@ def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None
     except ControllerFileError as exc:
         raise InputError(str(exc)) from None
     out = _prepare(Path(out_dir) if out_dir else Path("results") / "compare")
-    evaluator = evaluator or Evaluator()
-    designs = []
-    for label, controller in zip(_labels(paths, controllers), controllers):
-        evaluation = evaluator.evaluate(controller)
-        runs = simulate_runs(evaluation, {"C1": controller, "C2": controller, "C1=C2": controller},
-                             {"C1": label, "C2": label, "C1=C2": label})
-        loops = [analyze_loop(NOMINAL, controller, s) for s in LOOP_SLOPES]
-        designs.append(Design(label, controller, evaluation, runs, loops))
+    designs = evaluate_designs(paths, controllers, evaluator)
 
     report = Report(out, summary=[summary_line(d) for d in designs])
     files = report.files

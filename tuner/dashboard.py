@@ -6,18 +6,23 @@ Best Trial box showed an unstable design; Optuna issue #6825). Here the
 dashboard gets the study's storage behind :class:`FeasibleBestStorage`, whose
 best trial is the best feasible one, and its study view drops any infeasible
 trial from the best trials it sends (none is left when no trial is feasible
-yet). Everything else is optuna-dashboard's own: the constraints the tuner
-stores (the ``constraints`` system attribute) make it draw infeasible trials
-gray in the history and slice plots.
+yet). A trial stopped early is stored without a value and its lower bound
+as its intermediate value (step: the samples simulated); the dashboard plots
+a pruned trial's intermediate values only if it has a value, so it is shown
+with its bound as value, as Optuna's own pruned trials have. Everything else
+is optuna-dashboard's own: the constraints the tuner stores (the
+``constraints`` system attribute) make it draw infeasible trials gray in the
+history and slice plots.
 """
 
 from __future__ import annotations
 
 import abc
+import copy
 import functools
 import math
 import wsgiref.simple_server
-from collections.abc import Callable
+from collections.abc import Callable, Container
 from typing import Any
 
 import optuna
@@ -29,7 +34,7 @@ from tuner.errors import InputError
 from tuner.storage import sqlite_path
 from tuner.study import LoadedStudy
 
-__all__ = ["FeasibleBestStorage", "dashboard_app", "serve"]
+__all__ = ["FeasibleBestStorage", "bound_as_value", "dashboard_app", "serve"]
 
 #: The dashboard's study view, whose ``best_trials`` it reads for the Best Trial box.
 STUDY_VIEW = "/api/studies/<study_id:int>"
@@ -39,11 +44,31 @@ def _feasible(trial: FrozenTrial) -> bool:
     return all(c <= 0.0 for c in trial.constraints.values())
 
 
+def bound_as_value(trial: FrozenTrial) -> FrozenTrial:
+    """A trial stopped early as the dashboard shows it: a PRUNED trial without a
+    value gets its last intermediate value (its early-stopping lower bound) as
+    its value, as Optuna's own ``tell`` stores a pruned trial's value; any other
+    trial as it is.
+
+    The dashboard's intermediate-value plot draws a pruned trial only if it has
+    a value; the search stores a stopped trial without one (its bound is no V).
+    """
+    if trial.state != TrialState.PRUNED or trial.values is not None or not trial.intermediate_values:
+        return trial
+    bound = trial.intermediate_values[max(trial.intermediate_values)]
+    if math.isnan(bound):
+        return trial
+    shown = copy.copy(trial)   # the backend's trial is shared (deepcopy=False)
+    shown.values = [bound]
+    return shown
+
+
 class FeasibleBestStorage(BaseStorage):
     """A storage that answers like ``backend`` except that its best trial of
     a study is the best feasible COMPLETE one (all constraints <= 0), or,
     when none is feasible, ``backend``'s own (which the dashboard view then
-    drops)."""
+    drops), and that a single-objective study's trials stopped early have their
+    bound as value (:func:`bound_as_value`)."""
 
     def __init__(self, backend: BaseStorage):
         self._backend = backend
@@ -59,6 +84,20 @@ class FeasibleBestStorage(BaseStorage):
             return self._backend.get_best_trial(study_id)
         return min(feasible, key=lambda t: (sign * t.values[0], t.number))
 
+    def get_all_trials(self, study_id: int, deepcopy: bool = True,
+                       states: Container[TrialState] | None = None) -> list[FrozenTrial]:
+        trials = self._backend.get_all_trials(study_id, deepcopy=deepcopy, states=states)
+        if len(self._backend.get_study_directions(study_id)) != 1:
+            return trials
+        return [bound_as_value(t) for t in trials]
+
+    def get_trial(self, trial_id: int) -> FrozenTrial:
+        trial = self._backend.get_trial(trial_id)
+        study_id = self._backend.get_study_id_from_trial_id(trial_id)
+        if len(self._backend.get_study_directions(study_id)) != 1:
+            return trial
+        return bound_as_value(trial)
+
     def __getattr__(self, name: str) -> Any:  # the non-abstract rest, e.g. get_n_trials
         if name == "_backend":  # not set yet (e.g. while unpickling): no recursion
             raise AttributeError(name)
@@ -73,7 +112,8 @@ def _delegate(name: str) -> Callable:
 
 
 for _name in BaseStorage.__abstractmethods__:
-    setattr(FeasibleBestStorage, _name, _delegate(_name))
+    if _name not in FeasibleBestStorage.__dict__:   # not those it answers itself
+        setattr(FeasibleBestStorage, _name, _delegate(_name))
 abc.update_abstractmethods(FeasibleBestStorage)
 
 

@@ -1043,6 +1043,11 @@ def best_so_far(values: np.ndarray, feasible: np.ndarray, sign: float) -> np.nda
 
 
 def history_figure(study: optuna.Study, title: str, path: Path) -> Path:
+    """Write :func:`draw_history`'s figure to ``path``."""
+    return save(draw_history(study, title), path)
+
+
+def draw_history(study: optuna.Study, title: str) -> Figure:
     """Each objective against trial number and against time, over every trial.
 
     Complete trials at their values (feasible, infeasible), trials stopped early
@@ -1125,14 +1130,20 @@ def history_figure(study: optuna.Study, title: str, path: Path) -> Path:
                     if hasattr(handle, "set_sizes"):
                         handle.set_sizes([max(handle.get_sizes()[0], 30.0)])
                         handle.set_alpha(1.0)
-    return save(fig, path)
+    return fig
 
 
 def pareto_figure(study: optuna.Study, title: str, path: Path) -> Path | None:
-    """Feasible trials and the Pareto set over the export criteria, pairwise.
+    """Write :func:`draw_pareto`'s figure to ``path``; None (nothing written) without one."""
+    fig = draw_pareto(study, title)
+    return None if fig is None else save(fig, path)
 
-    Returns None (and writes nothing) when there is a single criterion or no
-    feasible trial.
+
+def draw_pareto(study: optuna.Study, title: str) -> Figure | None:
+    """Feasible trials and the Pareto set over the export criteria, pairwise, every
+    point inside the axes (:func:`padded_limits`).
+
+    Returns None when there is a single criterion or no feasible trial.
     """
     criteria, _ = pareto_criteria(study)
     frame = trials_frame(study)
@@ -1158,27 +1169,22 @@ def pareto_figure(study: optuna.Study, title: str, path: Path) -> Path | None:
         ax.set_ylabel(axis_label(y))
         ax.grid(True, alpha=0.4)
         ax.legend(fontsize=8.5, loc="best")
-        _zoom(ax, feasible[x].to_numpy(float), feasible[y].to_numpy(float),
-              pareto[x].to_numpy(float), pareto[y].to_numpy(float))
+        ax.set_xlim(*padded_limits(np.concatenate([feasible[x], pareto[x]]).astype(float)))
+        ax.set_ylim(*padded_limits(np.concatenate([feasible[y], pareto[y]]).astype(float)))
     for ax in axes[len(pairs):]:
         ax.set_visible(False)
-    return save(fig, path)
+    return fig
 
 
-def _zoom(ax, x: np.ndarray, y: np.ndarray, px: np.ndarray, py: np.ndarray) -> None:
-    """Limit the axes to the bulk of the feasible trials, keeping every Pareto point."""
-    def limits(values, keep):
-        if values.size < 8:
-            return None
-        low = min(np.percentile(values, 0), keep.min())
-        high = max(np.percentile(values, 90), keep.max())
-        pad = 0.05 * (high - low) if high > low else 1.0
-        return low - pad, high + pad
-
-    for values, keep, setter in ((x, px, ax.set_xlim), (y, py, ax.set_ylim)):
-        span = limits(values, keep)
-        if span is not None:
-            setter(*span)
+def padded_limits(values: np.ndarray, pad: float = 0.06) -> tuple[float, float]:
+    """Axis limits that hold every finite value with a margin of ``pad`` of their
+    span on each side (markers at the extremes stay whole)."""
+    finite = values[np.isfinite(values)]
+    if not finite.size:
+        return 0.0, 1.0
+    low, high = float(finite.min()), float(finite.max())
+    margin = pad * (high - low) if high > low else max(abs(high) * 0.02, 1e-3)
+    return low - margin, high + margin
 
 
 def importances(study: optuna.Study) -> tuple[dict[str, dict[str, float]], str | None]:
@@ -1823,9 +1829,11 @@ def optimization_blocks(studies: dict[str, optuna.Study], out: Path, report: Rep
             blocks.append(Heading(f"Study {study.study_name} (role {role})", 3))
         report.files.append(history_figure(
             study, f"Optimization history of {study.study_name}", out / history))
-        blocks.append(FigureRef(history, "Objective of every complete trial against trial number "
-                                "and against time; the line is the best feasible value so far. "
-                                "Infeasible trials off the scale are drawn at its top edge."))
+        blocks.append(FigureRef(history, "The objective of every trial against trial number "
+                                "and against time: complete trials at their value, trials stopped "
+                                "early at their lower bound (the value they were proven above), "
+                                "diverged ones at the top edge; the line is the best feasible value "
+                                "so far. Points off the scale are drawn at its top edge."))
         written = pareto_figure(study, f"Pareto set of {study.study_name}",
                                               out / pareto)
         criteria, _ = pareto_criteria(study)
@@ -1836,7 +1844,7 @@ def optimization_blocks(studies: dict[str, optuna.Study], out: Path, report: Rep
             blocks.append(Paragraph(f"No Pareto figure for {study.study_name}: {reason}."))
         else:
             report.files.append(written)
-            blocks.append(FigureRef(pareto, "Feasible trials and their Pareto set over "
+            blocks.append(FigureRef(pareto, "Every feasible trial and the Pareto set over "
                                     + ", ".join(map(axis_label, criteria))
                                     + " (all minimized)."))
             blocks.append(_pareto_table(study))
