@@ -64,7 +64,7 @@ def test_the_example_of_the_docs_runs(example):
     assert run.exit_code == 0 and run.study.study.n_trials == 30
     assert best.feasible and set(best.values) == {"V_C2"} and set(best.params) == {
         "Kp", "Ki", "Kd", "Tf"}
-    assert run.best["C2"] == best
+    assert run.best["C2"] == best == tuner.best(run) == tuner.best(run.study)
     # Continued, not run again: the dict's 20 trials, then 10 more.
     settings = run.study.study
     (stored,) = read_studies(settings.storage_url, settings.name, settings.target).values()
@@ -112,6 +112,9 @@ def test_controllers_from_a_dict_and_a_structure():
                                          "notch1_hz": 20.0, "notch1_zeta_zero": 0.1,
                                          "notch1_zeta_pole": 0.5})
     assert notched.order == 4
+    two = tuner.design("pid+acc", {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042,
+                                   "acc_gain": 0.0, "acc_hz": 5.0})
+    assert two.to_dict()["type"] == "two_sensor"
     with pytest.raises(InputError, match="notch1_hz"):
         tuner.design("pid+notch", {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042})
     with pytest.raises(InputError, match=r"^unknown structure 'pid\+fuzzy'"):

@@ -36,14 +36,11 @@ from tuner.study import LoadedStudy, Study, load_study_file
 if TYPE_CHECKING:
     from objectives.evaluate import Evaluation
 
-__all__ = ["Best", "Run", "best", "controller", "design", "evaluate", "export", "load_controller",
-           "load_study", "run"]
+# The API's names, as ``tuner`` gives them, are tuner.API.
 
 AnyController = Controller | MultiSensorController
 #: A controller as the API takes it: an object, a controller file's path, or its dict.
 ControllerLike = AnyController | str | Path | Mapping[str, Any]
-#: A study as the API takes it: a study file's path, its keys as a dict, or a loaded study.
-StudyLike = str | Path | Mapping[str, Any] | LoadedStudy
 #: First line of a study file written from a dict: only such a file is ever rewritten.
 GENERATED_HEADER = "# Written by tuner.run (or tuner.load_study) from a dict; rewritten from it each time.\n"
 
@@ -81,7 +78,7 @@ def controller(spec: Mapping[str, Any]) -> AnyController:
 
 
 def design(structure: str, params: Mapping[str, float],
-           space: Mapping[str, Any] | None = None) -> Controller:
+           space: Mapping[str, Any] | None = None) -> AnyController:
     """The controller of a structure (``"pid+notch"``, ``"order5"``, ..) at
     ``params``, e.g. a trial's parameters (:attr:`Best.params`).
 
@@ -146,6 +143,80 @@ def evaluate(c2: ControllerLike, c1: ControllerLike | None = None,
         return evaluator.evaluate(design_c2, design_c1)
     finally:
         evaluator.executor.close()
+
+
+# --- Records ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Best:
+    """The best feasible trial of one search of a study.
+
+    Attributes
+    ----------
+    study : str
+        The search's study name in the storage (``NAME``, or ``NAME.c1`` /
+        ``NAME.c2`` for target both).
+    role : str
+        ``"C1"`` or ``"C2"``.
+    trial : tuner.records.StoredTrial
+        The trial as stored: ``number``, ``state``, ``values``, ``params``,
+        ``user_attrs`` (``V_nom``, ``V1``, ``V2``, ``V``, ``V_C2``, the
+        measures, ``violations``, ``source``, ..).
+    values : Mapping[str, float]
+        Its objective values by objective name (e.g. ``{"V_C2": 102.99}``).
+    controller : Controller or MultiSensorController
+        The controller it evaluated (what ``export`` writes).
+    """
+
+    study: str
+    role: str
+    trial: StoredTrial
+    values: Mapping[str, float]
+    controller: AnyController = field(compare=False)   # its arrays have no truth value; the trial holds it
+
+    def __repr__(self) -> str:   # the trial's ~60 attributes left out
+        return (f"Best(study={self.study!r}, role={self.role!r}, number={self.number}, "
+                f"values={dict(self.values)!r}, params={dict(self.params)!r})")
+
+    @property
+    def number(self) -> int:
+        return self.trial.number
+
+    @property
+    def params(self) -> Mapping[str, Any]:
+        """The structure's parameters (empty for an enqueued controller that is no point of it)."""
+        return self.trial.params
+
+    @property
+    def feasible(self) -> bool:
+        return is_feasible(self.trial)
+
+
+@dataclass(frozen=True)
+class Run:
+    """What :func:`run` did.
+
+    Attributes
+    ----------
+    study : tuner.study.LoadedStudy
+        The study, with the overrides; pass it to :func:`best` or :func:`export`.
+    exit_code : int
+        ``python -m tuner run``'s: 0, or 128 + the signal's number if a signal
+        (Ctrl-C: 130) stopped it after the current trial.
+    best : Mapping[str, Best]
+        The best feasible trial per role (``"C1"``, ``"C2"``), for the roles
+        that have one.
+    """
+
+    study: LoadedStudy
+    exit_code: int
+    best: Mapping[str, Best]
+
+
+#: A study as the API takes it: a study file's path, its keys as a dict, a
+#: loaded study, or a :class:`Run` of it.
+StudyLike = str | Path | Mapping[str, Any] | LoadedStudy | Run
 
 
 # --- Studies ----------------------------------------------------------------------------
@@ -220,8 +291,8 @@ def write_study_file(study: Mapping[str, Any], base_dir: str | Path = ".") -> Pa
 
 
 def load_study(study: StudyLike, base_dir: str | Path = ".") -> LoadedStudy:
-    """The validated study of a study file's path, a dict of its keys, or a
-    loaded study (returned as is).
+    """The validated study of a study file's path, a dict of its keys, a
+    loaded study (returned as is) or a :class:`Run` (its study).
 
     A dict is written to ``base_dir/NAME.toml`` first (:func:`write_study_file`),
     so that its relative paths (``storage``, ``results``, ``enqueue``) are
@@ -233,6 +304,8 @@ def load_study(study: StudyLike, base_dir: str | Path = ".") -> LoadedStudy:
     InputError
         The study file's one-line message (field and problem).
     """
+    if isinstance(study, Run):
+        return study.study
     if isinstance(study, LoadedStudy):
         return study
     if isinstance(study, (str, Path)):
@@ -256,72 +329,6 @@ def _with_overrides(loaded: LoadedStudy, overrides: Mapping[str, Any]) -> Loaded
 
 
 # --- Results ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Best:
-    """The best feasible trial of one search of a study.
-
-    Attributes
-    ----------
-    study : str
-        The search's study name in the storage (``NAME``, or ``NAME.c1`` /
-        ``NAME.c2`` for target both).
-    role : str
-        ``"C1"`` or ``"C2"``.
-    trial : tuner.records.StoredTrial
-        The trial as stored: ``number``, ``state``, ``values``, ``params``,
-        ``user_attrs`` (``V_nom``, ``V1``, ``V2``, ``V``, ``V_C2``, the
-        measures, ``violations``, ``source``, ..).
-    values : Mapping[str, float]
-        Its objective values by objective name (e.g. ``{"V_C2": 102.99}``).
-    controller : Controller or MultiSensorController
-        The controller it evaluated (what ``export`` writes).
-    """
-
-    study: str
-    role: str
-    trial: StoredTrial
-    values: Mapping[str, float]
-    controller: AnyController = field(compare=False)   # its arrays have no truth value; the trial holds it
-
-    def __repr__(self) -> str:   # the trial's ~60 attributes left out
-        return (f"Best(study={self.study!r}, role={self.role!r}, number={self.number}, "
-                f"values={dict(self.values)!r}, params={dict(self.params)!r})")
-
-    @property
-    def number(self) -> int:
-        return self.trial.number
-
-    @property
-    def params(self) -> Mapping[str, Any]:
-        """The structure's parameters (empty for an enqueued controller that is no point of it)."""
-        return self.trial.params
-
-    @property
-    def feasible(self) -> bool:
-        return is_feasible(self.trial)
-
-
-@dataclass(frozen=True)
-class Run:
-    """What :func:`run` did.
-
-    Attributes
-    ----------
-    study : tuner.study.LoadedStudy
-        The study, with the overrides; pass it to :func:`best` or :func:`export`.
-    exit_code : int
-        ``python -m tuner run``'s: 0, or 128 + the signal's number if a signal
-        (Ctrl-C: 130) stopped it after the current trial.
-    best : Mapping[str, Best]
-        The best feasible trial per role (``"C1"``, ``"C2"``), for the roles
-        that have one.
-    """
-
-    study: LoadedStudy
-    exit_code: int
-    best: Mapping[str, Best]
 
 
 def _bests(loaded: LoadedStudy) -> dict[str, Best]:
