@@ -5,6 +5,7 @@ import ctypes
 import json
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -220,3 +221,21 @@ def test_provenance_of_another_realization_of_the_same_controller_matches():
 def test_a_bad_provenance_is_one_clear_error(value, message):
     with pytest.raises(ControllerError, match=message):
         from_dict({"type": "pid", "Kp": 1.0, "Ki": 1.0, "Kd": 0.1, "Tf": 0.01, "provenance": value})
+
+
+def test_every_committed_design_has_a_form_that_passes(tmp_path):
+    """The table of docs/deploy.md (bench/deploy_forms.py): every part of every
+    committed design (orders 2 to 9, both two_sensor parts) passes in the ss
+    form; c2_best's tf fails, and so do the pid's sections in float32."""
+    printed = subprocess.run([sys.executable, str(ROOT / "bench" / "deploy_forms.py"),
+                              "--out", str(tmp_path)], check=True, capture_output=True,
+                             text=True).stdout
+    rows = [line.strip("|").split(" | ") for line in printed.splitlines()[2:]]
+    verdicts = {(r[0].strip(), r[1], r[3]): r[-1].strip() for r in rows}
+    designs = {p.name for p in DESIGNS.iterdir() if p.is_dir()}
+    assert {d for d, _, _ in verdicts} == designs
+    for design, part, form in verdicts:
+        assert verdicts[design, part, "ss"] == "passes", (design, part)
+    assert verdicts["c2_best", "C2", "tf"].startswith("FAILS float64")
+    assert verdicts["c2_pid", "C2", "sos"].startswith("FAILS float32")
+    assert {part for d, part, _ in verdicts if d == "acc_best"} == {"C2.motor", "C2.tool_acceleration"}
