@@ -9,8 +9,8 @@ functions that need them. docs/api.md shows it at work.
 
 A study is given as a study file's path, as a dict of the same keys (written
 to a study file in ``base_dir``, so that the command line can show, export or
-continue it too), or as the :class:`~tuner.study.LoadedStudy` of a
-:class:`Run`.
+continue it too), as a :class:`~tuner.study.LoadedStudy`, or as a :class:`Run`.
+The names ``tuner`` gives are ``tuner.API``.
 """
 
 from __future__ import annotations
@@ -35,8 +35,6 @@ from tuner.study import LoadedStudy, Study, load_study_file
 
 if TYPE_CHECKING:
     from objectives.evaluate import Evaluation
-
-# The API's names, as ``tuner`` gives them, are tuner.API.
 
 AnyController = Controller | MultiSensorController
 #: A controller as the API takes it: an object, a controller file's path, or its dict.
