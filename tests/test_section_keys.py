@@ -120,6 +120,8 @@ def test_old_shared_keys_normalize_as_before():
     ("order3", {"zero1_damping": [0.0, 1.0]}, "zero1_damping", "must be > 0"),
     ("pid+notch+notch", {"notch2_zeta_zero": [0.01, 0.1], "notch2_zeta_pole": [0.2, 1.0]},
      "notch2_zeta_zero", "must overlap"),
+    ("pid+notch", {"notch_damping": [0.01, 0.1], "notch1_zeta_pole": [0.2, 1.0]},
+     "notch1_zeta_pole", "notch1_zeta_zero [0.01, 0.1] (from 'notch_damping')"),
 ])
 def test_bad_section_key_is_one_line_naming_it(name, space, field, fragment):
     with pytest.raises(SpaceError) as info:

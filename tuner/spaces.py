@@ -496,13 +496,17 @@ class Sections:
     def check_space(self, space: dict[str, Any]) -> None:
         """Each section's tied ranges overlap, so it has its identity point."""
         for (kind, names), ranges in zip(self._layout, self.ranges(space)):
-            if kind.tied and _overlap([ranges[suffix] for suffix in kind.tied]) is None:
-                keys = dict(names)
-                shown = " and ".join(f"'{keys[suffix]}' {_show(ranges[suffix])}" for suffix in kind.tied)
-                raise SpaceError(keys[kind.tied[0]],
-                                 f"{shown} must overlap: the section equals 1 where they are "
-                                 "equal, which makes every PID a point of the structure "
-                                 f"(widen one, e.g. both [0.01, 1.0])")
+            # (parameter, the key its range came from: its own, else the shared one, range)
+            tied = [(name, name if name in space else self.shared_keys[name], ranges[suffix])
+                    for suffix, name in names if suffix in kind.tied]
+            if tied and _overlap([bounds for _, _, bounds in tied]) is None:
+                shown = " and ".join(f"{name} {_show(bounds)}"
+                                     + ("" if key == name else f" (from '{key}')")
+                                     for name, key, bounds in tied)
+                field = next((key for name, key, _ in tied if key == name), tied[0][1])
+                raise SpaceError(field, f"'{field}': the ranges of {shown} must overlap: the "
+                                        "section equals 1 where they are equal, which makes "
+                                        "every PID a point of the structure (widen one)")
 
     def distributions(self, space: dict[str, Any]) -> dict[str, optuna.distributions.FloatDistribution]:
         return {name: _log_float(ranges[suffix])
