@@ -12,34 +12,37 @@ that commit::
 
 (the cases only use names both versions have).
 
-The file must hold on any x86-64 machine, not only the one that wrote it, so
-what it keeps follows from which results are the same bits everywhere:
+The file must hold on any x86-64 machine, not only on the one that wrote it.
+Float ``+ - * /`` and ``sqrt`` are correctly rounded (IEEE 754), so they give
+the same bits everywhere, and so does ``np.poly`` (the same bits on every
+x86-64 kernel of numpy's OpenBLAS, Katmai to SkylakeX). Libm's ``exp``,
+``log``, ``sin``, ``cos`` and ``pow`` do not: glibc picks an FMA or an SSE2
+build of them by CPU (their ``exp`` and their ``x**2`` differ in about 7 of
+10,000 arguments), and numpy's float64 ``np.exp`` and ``np.log`` have AVX-512
+kernels of their own (``np.exp`` differs from glibc's in about 5 of 100). So:
 
-* float ``+ - * /`` and ``sqrt`` are correctly rounded (IEEE 754), so Python's
-  and numpy's arithmetic are; so is ``np.poly`` (its two-term convolutions
-  gave the same bits on every x86-64 kernel of numpy's OpenBLAS, Katmai to
-  SkylakeX);
-* ``exp``, ``log``, ``sin``, ``cos`` are not: glibc picks an FMA or an SSE2
-  build of them by CPU (their ``exp`` differ in about 7 of 10,000
-  arguments), and numpy's float64 ``np.exp``/``np.log`` have AVX-512 kernels
-  of their own (``np.exp`` differs from glibc's in about 5 of 100). Nor is
-  LAPACK (``np.linalg.eigvals``) from one OpenBLAS kernel to another.
+* the cases' parameters are drawn with arithmetic and square roots only
+  (:func:`log_uniform`). The former version of this test drew the
+  prototypes' frequencies with ``np.exp``: its digests, written on a machine
+  without AVX-512, failed on one with it (20 prototype cases), while the two
+  codes agreed bit for bit on each machine. The ``c2_best`` parameters,
+  which Optuna draws with ``math.exp``, are stored and replayed (and checked
+  against what Optuna draws now, to within its last bits);
+* Tustin designs whose roots are all real (:data:`REAL_ROOTS`) and the
+  cascades of ``series`` are made with arithmetic alone: their sha256
+  digests are compared, bit for bit, and so are the errors' texts (one has
+  listed more allowed keys since: :data:`GROWN_LISTS`);
+* everything else goes through libm: through ``z = exp(s Ts)`` (pole-zero
+  matching; numpy's complex exp calls glibc's ``exp``, ``cos`` and ``sin``)
+  or through ``damping**2`` and ``imag**2`` of a complex pair (CPython's
+  float power is libm's ``pow``). Its values are stored (JSON numbers, which
+  json writes exactly) and compared to within :data:`RTOL` and :data:`ATOL`
+  (:func:`close`).
 
-So the cases' parameters are drawn with arithmetic and square roots only
-(:func:`log_uniform`; an earlier version drew prototype frequencies with
-``np.exp``, and 20 digests written on a machine without AVX-512 failed on one
-with it), and the ``c2_best`` ones, which Optuna draws with ``math.exp``,
-are stored and replayed (the test still checks that Optuna gives them). Then:
-
-* what is made with arithmetic alone (Tustin, the PID, cascades and series,
-  the ``tf`` and ``ss`` forms of Tustin designs) is kept as a sha256 digest,
-  compared bit for bit. ``np.roots`` (LAPACK) only decides between a ``tf``
-  and a cascade ``ss`` (``Discrete.holds``), by a margin far above its last
-  bits;
-* what goes through pole-zero matching (``z = exp(s Ts)``: numpy's complex
-  exp, which calls glibc's ``exp``, ``cos`` and ``sin``) is kept as its values
-  and compared to within :data:`RTOL` (see :func:`close`);
-* errors are compared exactly (their messages hold no such numbers).
+``np.roots`` (LAPACK, whose last bits can change with the OpenBLAS kernel)
+only decides whether a ``tf`` holds the designed roots, else a cascade ``ss``
+is made (``Discrete.holds``): in these cases far from the threshold, except
+in those of :data:`BORDERLINE_FORM`, which are compared in both forms.
 """
 
 import hashlib
@@ -62,16 +65,35 @@ STRUCTURES = ("pid+notch+notch+lead+lowpass", "pid+notch", "pid+lowpass", "pid+l
               "pid+notch+notch+lead+lowpass+acc+lowpass",
               "leadlag", "order1", "order4", "order5", "order9", "order13", "pid")
 
-#: Matched values agree to within RTOL of the magnitude of their array (see
-#: :func:`close`). glibc's exp, cos and sin are within 1 ulp (2.2e-16) in each
-#: build, so two machines' matched roots differ by a few ulps; the sums and
-#: products of a realization carry that at most as far as their condition
-#: allows: with every libm result of the cases moved by 2 ulps at random, the
-#: worst deviation was MEASURED_WORST. RTOL leaves a margin of about 100
-#: above it, and is still 1e-4 of a parameter change in the 7th digit (which
-#: moves a root, a coefficient or the gain by 1e-7 of its size and more).
-RTOL = 1e-11
-MEASURED_WORST = None
+#: Values agree entry by entry: ``|now - stored| <= RTOL |stored| + ATOL m``,
+#: ``m`` the largest magnitude in the entry's array (a realization's small
+#: entries are differences of larger ones, e.g. ``C = gain (r0 + a r1, r1)``
+#: with ``r1`` a difference of root sums). Measured on these cases with every
+#: exp result of the matched roots and every parameter moved by up to 4 ulps
+#: (libm builds differ by 1 or 2), at random or all one way: with ATOL = 1e-13
+#: the worst needed RTOL was 1.2e-11, in a matched gain (each factor
+#: ``1/(1 - exp(p Ts))`` multiplies a root's relative error by ``1/|p Ts|``,
+#: up to 2,000 here). So 1e-12 would fail on some machine; RTOL = 1e-10 and
+#: ATOL = 1e-12 leave margins of 8 and 10, and still fail the value cases
+#: when every parameter moves by 1e-9 of itself (or a formula changes).
+RTOL = 1e-10
+ATOL = 1e-12
+
+#: Structures whose roots are all real. A complex pair goes through
+#: ``damping**2`` and ``imag**2`` (libm's ``pow``, not always ``x * x``).
+REAL_ROOTS = ("pid", "pid+acc", "pid+lead", "leadlag", "order1")
+#: Structures whose default realization (``tf`` if its coefficients hold the
+#: roots, else ``ss``) is decided within a factor 2 of ``ROOT_TOLERANCE`` in
+#: about 1 case of 10: there the design's last bits decide (with exp results
+#: moved by 2 ulps, 9 of their matched cases changed form), so both forms are
+#: compared instead. The other structures' cases are 3.7 times from it or
+#: more (order9), 400 times or more for leadlag and order1, which check the
+#: decision bit for bit.
+BORDERLINE_FORM = ("order4", "order5")
+#: Errors whose list of allowed space keys has grown since f6aff78 (9c91c3d:
+#: every parameter's name is a space key of its own): the former message,
+#: its list first and unchanged, then more keys.
+GROWN_LISTS = ("error/space nope",)
 
 
 def log_uniform(rng, low: float, high: float) -> float:
@@ -104,8 +126,8 @@ def digest(controller) -> str:
     h = hashlib.sha256(json.dumps(controller.spec, sort_keys=True, default=repr).encode())
     for part in parts_of(controller):
         for matrix in (part.A, part.B, part.C, part.D):
-            array = np.asarray(matrix, dtype=float)
-            h.update(repr(array.shape).encode() + array.tobytes())
+            m = np.asarray(matrix, dtype=float)
+            h.update(repr(m.shape).encode() + m.tobytes())
         h.update(type(part.D).__name__.encode())
     return h.hexdigest()
 
@@ -115,73 +137,110 @@ def parts_of(controller) -> list:
     return list(parts.values()) if parts else [controller]
 
 
-def number(x):
-    """A float as a JSON number (exact: json writes repr), a complex as [re, im]."""
-    return [float(x.real), float(x.imag)] if isinstance(x, complex) else float(x)
+def array(matrix) -> dict:
+    """An array as JSON: its dtype, shape and entries as nested lists, floats
+    as JSON numbers (exact: json writes repr), complex ones as [re, im]."""
+    matrix = np.asarray(matrix)
+    values = matrix.tolist()
+    if matrix.dtype.kind == "c":
+        values = np.stack([matrix.real, matrix.imag], axis=-1).tolist()
+    return {"array": matrix.dtype.str, "shape": list(matrix.shape), "values": values}
 
 
-def array(matrix, dtype=None) -> dict:
-    """An array as JSON: its dtype, shape and entries (row-major)."""
-    matrix = np.asarray(matrix, dtype=dtype)
-    return {"array": matrix.dtype.str, "shape": list(matrix.shape),
-            "values": [number(x) for x in matrix.ravel().tolist()]}
+def entries(side: dict) -> np.ndarray:
+    """The entries of an :func:`array`, as complex numbers."""
+    complex_ = side["array"][1] == "c"
+    values = np.array(side["values"], dtype=float).reshape(side["shape"] + [2] * complex_)
+    return values[..., 0] + 1j * values[..., 1] if complex_ else values.astype(complex)
+
+
+def jsonable(value):
+    """A spec as JSON, each list of numbers (a vector or a matrix) as an
+    :func:`array`, a text of over 64 characters (a description) as its sha256."""
+    if isinstance(value, str) and len(value) > 64:
+        return "sha256 " + hashlib.sha256(value.encode()).hexdigest()
+    if isinstance(value, dict):
+        return {key: jsonable(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        try:
+            numbers = np.asarray(value) if value else np.zeros(0)
+        except ValueError:   # ragged
+            numbers = None
+        if numbers is not None and numbers.dtype.kind in "fic":
+            return array(numbers)
+        return [jsonable(item) for item in value]
+    return json.loads(json.dumps(value, default=repr))
 
 
 def controller_values(controller) -> dict:
-    """A controller's spec and realization as JSON values."""
-    return {"spec": json.loads(json.dumps(controller.spec, default=repr)),
-            "realization": [[array(m, float) for m in (part.A, part.B, part.C, part.D)]
-                            + [type(part.D).__name__] for part in parts_of(controller)]}
+    """A controller's spec and realization as JSON values. An ``ss`` part's
+    A, B and C in the spec are ``"the realization's"`` when they are its
+    entries exactly (so they are not written twice)."""
+    parts = getattr(controller, "parts", None)
+    spec = jsonable(controller.spec)
+    realization = []
+    for name, part in (parts.items() if parts else [(None, controller)]):
+        matrices = [np.asarray(m, dtype=float) for m in (part.A, part.B, part.C, part.D)]
+        part_spec = spec if name is None else spec[name]
+        if part_spec.get("type") == "ss" and all(
+                _holds(part_spec.get(key), m) for key, m in zip("ABC", matrices)):
+            part_spec.update({key: "the realization's" for key in "ABC"})
+        realization.append([array(m) for m in matrices] + [type(part.D).__name__])
+    return {"spec": spec, "realization": realization}
+
+
+def _holds(side, matrix: np.ndarray) -> bool:
+    """Whether the spec's :func:`array` ``side`` is ``matrix``, bit for bit."""
+    return (isinstance(side, dict) and side.get("array") == "<f8"
+            and side["shape"] == list(matrix.shape)
+            and np.array(side["values"], dtype=float).tobytes() == matrix.tobytes())
 
 
 def prototype_values(discrete) -> dict:
-    """A discretized prototype's root groups and gain as JSON values."""
-    def groups(roots):
-        return [[number(r) for r in group] for group in roots]
-    return {"zeros": groups(discrete.zeros), "poles": groups(discrete.poles),
-            "gain": float(discrete.gain)}
+    """A discretized prototype's root groups (each an array: float or complex)
+    and gain as JSON values."""
+    return {"zeros": [array(group) for group in discrete.zeros],
+            "poles": [array(group) for group in discrete.poles], "gain": float(discrete.gain)}
+
+
+def _within(now: np.ndarray, stored: np.ndarray) -> bool:
+    """Every entry within RTOL of itself plus ATOL of the largest magnitude
+    of ``stored``; the non-finite ones equal."""
+    finite = np.isfinite(stored)
+    if not (np.array_equal(finite, np.isfinite(now)) and np.all(now[~finite] == stored[~finite])):
+        return False
+    now, stored = now[finite], stored[finite]
+    scale = np.max(np.abs(stored), initial=0.0)
+    return bool(np.all(np.abs(now - stored) <= RTOL * np.abs(stored) + ATOL * scale))
+
+
+def _shown(value) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 100 else text[:97] + "..."
 
 
 def close(now, stored, where="") -> list[str]:
-    """Where ``now`` differs from ``stored``: each array (a list of numbers)
-    of entries within RTOL of the largest magnitude among them, a number
-    within RTOL of its own, anything else (keys, shapes, types, strings)
-    equal."""
-    if isinstance(stored, dict) or isinstance(now, dict):
-        if not (isinstance(stored, dict) and isinstance(now, dict)) or now.keys() != stored.keys():
-            return [f"{where}: keys {sorted(now) if isinstance(now, dict) else now!r}"]
-        if "array" in stored:
-            if (now["array"], now["shape"]) != (stored["array"], stored["shape"]):
-                return [f"{where}: {now['array']} {now['shape']} for "
-                        f"{stored['array']} {stored['shape']}"]
-            return close(now["values"], stored["values"], where)
+    """Where the values ``now`` differ from ``stored``: an :func:`array` of
+    the same dtype and shape with its entries :func:`_within` the stored
+    ones (a float as an array of one), anything else (keys, lengths, types,
+    strings) equal."""
+    differ = [f"{where}: {_shown(now)} for {_shown(stored)}"]
+    if isinstance(stored, dict) and "array" in stored:
+        if not (isinstance(now, dict) and now.keys() == stored.keys()
+                and (now["array"], now["shape"]) == (stored["array"], stored["shape"])):
+            return differ
+        return [] if _within(entries(now), entries(stored)) else differ
+    if isinstance(stored, dict):
+        if not (isinstance(now, dict) and now.keys() == stored.keys()):
+            return differ
         return [d for key in stored for d in close(now[key], stored[key], f"{where}/{key}")]
-    if isinstance(stored, list) and stored and all(
-            isinstance(x, float) or (isinstance(x, list) and len(x) == 2
-                                     and all(isinstance(y, float) for y in x)) for x in stored):
-        # Entries of one array: floats, or complex ones as [re, im].
-        kinds = [isinstance(x, float) for x in stored]
-        if not (isinstance(now, list) and len(now) == len(stored)
-                and [isinstance(x, float) for x in now] == kinds):
-            return [f"{where}: {now!r} for {stored!r}"]
-        a = np.array([complex(*x) if isinstance(x, list) else x for x in now], dtype=complex)
-        b = np.array([complex(*x) if isinstance(x, list) else x for x in stored], dtype=complex)
-        if not (np.all(np.isfinite(a) == np.isfinite(b)) and np.all(a[~np.isfinite(b)]
-                                                                    == b[~np.isfinite(b)])):
-            return [f"{where}: {now!r} for {stored!r}"]
-        finite = np.isfinite(b)
-        scale = np.max(np.abs(b[finite]), initial=0.0)
-        deviation = np.max(np.abs(a[finite] - b[finite]), initial=0.0)
-        if deviation > RTOL * scale:
-            return [f"{where}: off by {deviation:.3g} of {scale:.3g}"]
-        return []
-    if isinstance(stored, float) and isinstance(now, float) and stored != now:
-        if not (abs(now - stored) <= RTOL * abs(stored)):
-            return [f"{where}: {now!r} for {stored!r}"]
-        return []
-    if isinstance(stored, list) and isinstance(now, list) and len(now) == len(stored):
+    if isinstance(stored, list):
+        if not (isinstance(now, list) and len(now) == len(stored)):
+            return differ
         return [d for i, (x, y) in enumerate(zip(now, stored)) for d in close(x, y, f"{where}/{i}")]
-    return [] if now == stored and type(now) is type(stored) else [f"{where}: {now!r} for {stored!r}"]
+    if isinstance(stored, float) and type(now) is float:
+        return [] if _within(np.array([now]), np.array([stored])) else differ
+    return [] if type(now) is type(stored) and now == stored else differ
 
 
 def optuna_params(structure, space, suggest) -> list[dict]:
@@ -201,7 +260,7 @@ def outcomes(get_structure, suggest, design, from_dict, c2_params=None) -> dict:
     ``c2_best`` parameters (drawn by Optuna unless given)."""
     found = {}
 
-    def record(key, make, exact=True):
+    def record(key, make, exact):
         try:
             controller = make()
             found[key] = digest(controller) if exact else controller_values(controller)
@@ -216,16 +275,23 @@ def outcomes(get_structure, suggest, design, from_dict, c2_params=None) -> dict:
             space = structure.validate_space({} if name in ("pid", "pid+acc")
                                              else {"discretization": method})
             distributions = structure.distributions(space)
+            exact = method == "tustin" and name in REAL_ROOTS
             for i, params in enumerate([*samples(distributions, 60, seed=len(name)),
                                         *samples(distributions, 20, seed=7, widen=3.0)]):
-                record(f"{name}/{method}/{i}", lambda: structure.controller(params, space),
-                       exact=method == "tustin")
+                if name in BORDERLINE_FORM:
+                    for form in ("tf", "ss"):
+                        record(f"{name}/{method}/{i}/{form}",
+                               lambda: structure.controller(params, space, form=form), exact)
+                else:
+                    record(f"{name}/{method}/{i}", lambda: structure.controller(params, space),
+                           exact)
     for name in ("order5", "order9", "leadlag"):
         structure = get_structure(name)
         space = structure.validate_space({})   # Tustin
         for form in ("tf", "ss"):
             for i, params in enumerate(samples(structure.distributions(space), 20, seed=11)):
-                record(f"{name}/{form}/{i}", lambda: structure.controller(params, space, form=form))
+                record(f"{name}/{form}/{i}", lambda: structure.controller(params, space, form=form),
+                       name in REAL_ROOTS)
     study = tomllib.loads((ROOT / "studies" / "c2_best.toml").read_text())
     structure = get_structure(study["structure"])
     space = structure.validate_space(study["space"])
@@ -233,8 +299,9 @@ def outcomes(get_structure, suggest, design, from_dict, c2_params=None) -> dict:
     if c2_params is None:
         c2_params = optuna_params(structure, space, suggest)
     for i, params in enumerate(c2_params):
-        record(f"c2_best/{i}", lambda: structure.controller(params, space))
-        record(f"c2_best/partial/{i}", lambda: structure.controller(params, study["space"]))
+        record(f"c2_best/{i}", lambda: structure.controller(params, space), exact=False)
+        record(f"c2_best/partial/{i}", lambda: structure.controller(params, study["space"]),
+               exact=False)
     structure = get_structure("pid+notch+lead")
     space = structure.validate_space({})
     params = structure.params_of(from_dict({"type": "pid", "Kp": 3.0, "Ki": 7.0, "Kd": 0.5,
@@ -244,10 +311,10 @@ def outcomes(get_structure, suggest, design, from_dict, c2_params=None) -> dict:
            "text": {**params, "lead1_ratio": "x"}, "negative Tf": {**params, "Tf": -0.01},
            "huge Kp": {**params, "Kp": 1e300}, "huge Kd": {**params, "Kd": 1e49}}
     for label, values in bad.items():
-        record(f"error/{label}", lambda: structure.controller(values, space))
+        record(f"error/{label}", lambda: structure.controller(values, space), True)
     for label, bad_space in (("zero hz", {"notch_hz": [0.0, 1.0]}),
                              ("euler", {"discretization": "euler"}), ("nope", {"nope": 1})):
-        record(f"error/space {label}", lambda: structure.controller(params, bad_space))
+        record(f"error/space {label}", lambda: structure.controller(params, bad_space), True)
     rng = np.random.default_rng(3)
     for i in range(120):
         prototype = design.Prototype(0.1 + 9.9 * float(rng.random()), bool(rng.integers(2)))
@@ -261,17 +328,10 @@ def outcomes(get_structure, suggest, design, from_dict, c2_params=None) -> dict:
         if len(prototype.zeros) > len(prototype.poles) + (not prototype.integrator):
             continue
         for method in design.DISCRETIZATIONS:
-            exact = method == "tustin"
             discrete = prototype.discretize(method)
-            found[f"prototype/{i}/{method}"] = (hashlib.sha256(repr(
-                (discrete.zeros, discrete.poles, float(discrete.gain).hex())).encode()).hexdigest()
-                if exact else prototype_values(discrete))
+            found[f"prototype/{i}/{method}"] = prototype_values(discrete)
             try:
-                realization = [np.asarray(m) for m in discrete.state_space()]
-                found[f"prototype/{i}/{method}/ss"] = (hashlib.sha256(b"".join(
-                    repr((m.shape, m.dtype.str)).encode() + m.tobytes()
-                    for m in realization)).hexdigest()
-                    if exact else [array(m) for m in realization])
+                found[f"prototype/{i}/{method}/ss"] = [array(m) for m in discrete.state_space()]
             except (ValueError, IndexError) as error:   # chunks that do not pair
                 found[f"prototype/{i}/{method}/ss"] = f"error {type(error).__name__}"
     parts = [from_dict({"type": "pid", "Kp": 3.0, "Ki": 7.0, "Kd": 0.5, "Tf": 0.01}),
@@ -280,7 +340,7 @@ def outcomes(get_structure, suggest, design, from_dict, c2_params=None) -> dict:
              from_dict({"type": "ss", "A": [[0.5]], "B": [-1.0], "C": [0.0], "D": -0.0})]
     for k in range(1, len(parts) + 1):
         for direction, order in (("forward", parts[:k]), ("reverse", parts[:k][::-1])):
-            record(f"series/{k}/{direction}", lambda: design.series(*order, description="d"))
+            record(f"series/{k}/{direction}", lambda: design.series(*order, description="d"), True)
     return {"outcomes": found, "c2_best params": c2_params}
 
 
@@ -297,23 +357,31 @@ def expected() -> dict:
     return json.loads(DATA.read_text())
 
 
+def same(key: str, now, stored) -> list[str]:
+    """Where case ``key``'s outcome ``now`` differs from the stored one: a
+    digest or an error exactly (see GROWN_LISTS), values by :func:`close`."""
+    if not isinstance(stored, str):
+        return close(now, stored)
+    if now == stored or (key in GROWN_LISTS and isinstance(now, str) and stored.endswith(")")
+                         and now.startswith(stored[:-1] + ", ") and now.endswith(")")):
+        return []
+    return [f"{now} for {stored}"]
+
+
 def test_every_controller_and_error_is_the_former_one(expected):
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     now = current(expected["c2_best params"])["outcomes"]
     stored = expected["outcomes"]
     assert now.keys() == stored.keys()
-    differ = {key: (close(now[key], stored[key]) if isinstance(stored[key], (dict, list))
-                    else [] if now[key] == stored[key] else [f"{now[key]} for {stored[key]}"])
-              for key in stored}
-    differ = {key: found for key, found in differ.items() if found}
+    differ = {key: found for key in stored if (found := same(key, now[key], stored[key]))}
     assert not differ, (f"{len(differ)} of {len(stored)} differ, e.g. "
                         f"{dict(list(differ.items())[:3])}")
     # The sample has controllers, errors, both realizations of prototypes, and
     # both digests and values.
     assert sum(isinstance(v, str) and v.startswith("error") for v in now.values()) >= 9
-    assert sum(isinstance(v, dict) for v in now.values()) > 1000
-    assert sum(isinstance(v, str) and len(v) == 64 for v in now.values()) > 1500
-    assert len(now) > 2000
+    assert sum(not isinstance(v, str) for v in now.values()) > 2500
+    assert sum(isinstance(v, str) and len(v) == 64 for v in now.values()) > 400
+    assert len(now) > 3000
 
 
 def test_optuna_gives_the_stored_c2_best_parameters(expected):
