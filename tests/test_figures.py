@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -33,6 +34,7 @@ from objectives.disturbances import disturbances
 from objectives.models import NOMINAL
 from tuner.compare import draw_time_overlay, evaluate_designs, summary_line
 from tuner.dashboard import dashboard_app
+from test_dashboard import _chromium, _render
 
 REFERENCE = ROOT / "studies" / "reference_pid.json"
 C2_BEST = ROOT / "results" / "designs" / "c2_best" / "controller.json"
@@ -177,6 +179,26 @@ def test_dashboard_api_gives_each_stopped_trial_its_bound(stopped_study):
         assert served[trial.number]["state"] == "Pruned"
         assert served[trial.number]["values"] == [bound]
         assert trial.values is None                          # the stored trial has no V
+
+
+@pytest.mark.skipif(_chromium() is None,
+                    reason="no Chromium (.ci/run installs Debian's chromium; apt install chromium)")
+def test_rendered_intermediate_value_plot_draws_the_stopped_trials(stopped_study):
+    """optuna-dashboard's plot draws a pruned trial only with a value: plain
+    optuna-dashboard draws none of these, ``python -m tuner dashboard`` each."""
+    url = stopped_study._storage._backend.url
+    server = wsgiref.simple_server.make_server("127.0.0.1", 0, dashboard_app(url))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        page = _render(f"http://127.0.0.1:{server.server_port}/dashboard/studies/"
+                       f"{stopped_study._study_id}")
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert "Intermediate values" in page
+    drawn = {int(n) for n in re.findall(r'class="legendtext"[^>]*>trial #(\d+)', page)}
+    assert drawn == {t.number for t in stopped_study.get_trials(deepcopy=False)
+                     if t.intermediate_values}
 
 
 # --- Pareto axes ---------------------------------------------------------------------
