@@ -9,6 +9,7 @@ studies are real runs of ``python -m tuner run`` (a few seconds each).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -157,27 +158,34 @@ def test_history_figure_draws_every_trial_and_the_best_to_the_last(stopped_study
 # --- The bounds in the dashboard -----------------------------------------------------
 
 
-def test_dashboard_api_gives_each_stopped_trial_its_bound(stopped_study):
-    url = stopped_study._storage._backend.url
-    server = wsgiref.simple_server.make_server("127.0.0.1", 0, dashboard_app(url))
+@contextlib.contextmanager
+def served(study: optuna.Study):
+    """``python -m tuner dashboard``'s app on the study's storage; its base address."""
+    server = wsgiref.simple_server.make_server(
+        "127.0.0.1", 0, dashboard_app(study._storage._backend.url))
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{server.server_port}/api/studies/"
-                                    f"{stopped_study._study_id}", timeout=60) as response:
-            body = json.load(response)
+        yield f"http://127.0.0.1:{server.server_port}"
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_dashboard_api_gives_each_stopped_trial_its_bound(stopped_study):
+    with served(stopped_study) as base:
+        with urllib.request.urlopen(f"{base}/api/studies/{stopped_study._study_id}",
+                                    timeout=60) as response:
+            body = json.load(response)
     assert body["has_intermediate_values"]
-    served = {t["number"]: t for t in body["trials"]}
+    api = {t["number"]: t for t in body["trials"]}
     stored = [t for t in stopped_study.get_trials(deepcopy=False) if t.intermediate_values]
     assert stored
     for trial in stored:
         (step, bound), = trial.intermediate_values.items()   # one row per stopped trial
-        assert served[trial.number]["intermediate_values"] == [{"step": step, "value": bound}]
+        assert api[trial.number]["intermediate_values"] == [{"step": step, "value": bound}]
         # The dashboard plots a pruned trial only with a value: its bound.
-        assert served[trial.number]["state"] == "Pruned"
-        assert served[trial.number]["values"] == [bound]
+        assert api[trial.number]["state"] == "Pruned"
+        assert api[trial.number]["values"] == [bound]
         assert trial.values is None                          # the stored trial has no V
 
 
@@ -186,15 +194,8 @@ def test_dashboard_api_gives_each_stopped_trial_its_bound(stopped_study):
 def test_rendered_intermediate_value_plot_draws_the_stopped_trials(stopped_study):
     """optuna-dashboard's plot draws a pruned trial only with a value: plain
     optuna-dashboard draws none of these, ``python -m tuner dashboard`` each."""
-    url = stopped_study._storage._backend.url
-    server = wsgiref.simple_server.make_server("127.0.0.1", 0, dashboard_app(url))
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    try:
-        page = _render(f"http://127.0.0.1:{server.server_port}/dashboard/studies/"
-                       f"{stopped_study._study_id}")
-    finally:
-        server.shutdown()
-        server.server_close()
+    with served(stopped_study) as base:
+        page = _render(f"{base}/dashboard/studies/{stopped_study._study_id}")
     assert "Intermediate values" in page
     drawn = {int(n) for n in re.findall(r'class="legendtext"[^>]*>trial #(\d+)', page)}
     assert drawn == {t.number for t in stopped_study.get_trials(deepcopy=False)
