@@ -239,3 +239,22 @@ def test_every_committed_design_has_a_form_that_passes(tmp_path):
     assert verdicts["c2_best", "C2", "tf"].startswith("FAILS float64")
     assert verdicts["c2_pid", "C2", "sos"].startswith("FAILS float32")
     assert {part for d, part, _ in verdicts if d == "acc_best"} == {"C2.motor", "C2.tool_acceleration"}
+
+
+def test_a_part_switched_off_is_a_zero_gain_section(evaluator, tmp_path):
+    """acc_best's start: the reference PID in the motor part, the tool-acceleration
+    part at gain 0 (C = 0, D = 0): one section [0 0 0 1 0 0], every form passes."""
+    import tomllib
+
+    from tuner.spaces import get_structure
+
+    settings = tomllib.loads((ROOT / "studies" / "acc_best.toml").read_text())
+    structure = get_structure(settings["structure"])
+    space = structure.validate_space(settings.get("space"))
+    start = structure.controller(structure.params_of(load(PID), space), space)
+    off = start.parts["tool_acceleration"]
+    assert off.silent and off.order > 0
+    assert forms.sos_of(off).tolist() == [[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]]
+    assert forms.dc_gain(off) == 0.0 and forms.zeros(off).size == 0
+    _, checks = deploy.write_forms("start", {"C2": start}, tmp_path, evaluator)
+    assert all(c.passed for c in checks if c.part == "C2.tool_acceleration")

@@ -45,6 +45,7 @@ def test_refine_improves_the_true_objective(tmp_path):
     assert tuner(tmp_path, "export", study_file).returncode == 0
     best = json.loads((tmp_path / "results" / "tiny" / "best_controller.json").read_text())
     assert "refined from trial 0" in best.pop("description") and best.pop("name") == "tiny trial 1"
+    assert best.pop("provenance")["parameters"] == new.params
     assert best == {k: v for k, v in new.user_attrs["controller"].items() if k != "description"}
 
 

@@ -87,6 +87,8 @@ def test_run_resume_export_evaluate(tmp_path, storage_url):
     written = json.loads((out / "best_controller.json").read_text())
     assert "trial" in written.pop("description")
     assert written.pop("name") == best.user_attrs["controller"].get("name", f"tiny trial {best.number}")
+    assert written.pop("provenance") == {"structure": "pid", "parameters": best.params,
+                                         "space": study.user_attrs["definition"]["space"]}
     assert written == {k: v for k, v in best.user_attrs["controller"].items()
                        if k not in ("name", "description")}
 

@@ -140,7 +140,8 @@ def check_forms(design: Design, document: dict, evaluator=None) -> list[FormChec
     parts = parts_of(design)
     checks = []
     for name, written in document["parts"].items():
-        true = fm.poles(parts[name])
+        # a part switched off (C = 0, D = 0) has no poles that show
+        true = np.zeros(0, complex) if parts[name].silent else fm.poles(parts[name])
         for form in fm.FORMS:
             arrays, arrays32 = written[form], fm.rounded(written[form])
             V64, feasible64 = score(substituted(design, name, fm.form_controller(form, arrays)),

@@ -40,7 +40,7 @@ def poles(part: Controller) -> np.ndarray:
 def zeros(part: Controller) -> np.ndarray:
     """The invariant zeros of ``(A, B, C, D)`` (python-control's, from the
     state space, not from the badly conditioned numerator polynomial)."""
-    if part.order == 0:
+    if part.order == 0 or part.silent:
         return np.zeros(0, complex)
     import control
 
@@ -56,7 +56,9 @@ def response(part: Controller, z: complex) -> complex:
 
 
 def dc_gain(part: Controller) -> float:
-    """``H(1)``; ``inf`` with a pole at z = 1 (an integrator)."""
+    """``H(1)``; ``inf`` with a pole at z = 1 (an integrator) that shows in the output."""
+    if part.silent:
+        return 0.0
     if part.order and np.min(np.abs(poles(part) - 1.0)) < 1e-9:
         return float("inf")
     return response(part, 1.0).real
@@ -75,7 +77,7 @@ def sos_of(part: Controller) -> np.ndarray:
     against the poles (relative degree) is a delay z^-1 in a section's
     numerator. An odd order has a first-order section (``b2 = a2 = 0``).
     """
-    if part.order == 0:
+    if part.order == 0 or part.silent:   # a gain (0 for a part switched off)
         return np.array([[part.D, 0.0, 0.0, 1.0, 0.0, 0.0]])
     import scipy.signal
 
@@ -149,6 +151,8 @@ def form_arrays(part: Controller, form: str) -> dict[str, list]:
         return {key: part.spec[key] for key in ("A", "B", "C", "D")} if part.structure == "ss" \
             else {"A": part.A.tolist(), "B": part.B.tolist(), "C": part.C.tolist(), "D": part.D}
     if form == "tf":
+        if part.silent:   # 0 (scipy's ss2tf and tf2ss warn of a zero numerator)
+            return {"num": [0.0], "den": [1.0]}
         num, den = part.transfer_function()
         return {"num": num.tolist(), "den": den.tolist()}
     raise ValueError(f"unknown form {form!r} (use one of {', '.join(FORMS)})")
@@ -184,6 +188,8 @@ def pole_shift(true: np.ndarray, moved: np.ndarray) -> float:
     (matched one to one; a cascade may have an extra pole at 0, left out)."""
     if len(true) == 0:
         return 0.0
+    if len(moved) == 0:
+        return float("inf")
     import scipy.optimize
 
     cost = np.abs(true[:, None] - moved[None, :])
