@@ -4,8 +4,10 @@ Each controller file is a design with C1 = C2. The page (the same HTML and
 Markdown format as ``report``, default folder ``results/compare``) has Table
 II and Table I of every design side by side, their loop margins, and
 overlaid figures: the tool position and torque on Mnom and on each design's
-worst model of M1 and M2, the controllers' Bode plots, and the loop gains
-with the sensitivity. A two-sensor design (BENCHMARK.md §9) shows its parts
+worst model of M1 and M2 (windows shaded, the disturbances below, a line
+style per design), the controllers' Bode plots, and the loop gains with the
+sensitivity. :attr:`Report.summary` holds one line of V's per design
+(:func:`summary_line`) for the terminal. A two-sensor design (BENCHMARK.md §9) shows its parts
 in the Bode plot per sensor input, its total loop gain ``L = L_m + L_a`` with
 each channel beside it, and its parts in the tables.
 """
