@@ -330,6 +330,11 @@ def test_compare_puts_designs_side_by_side(tmp_path, reference):
     assert rows["tuned PID"][5] == f"{tuned_V:.2f}"
     # Table I side by side: one column per design.
     assert len(rows["e1"]) == 1 + 2
+    # stdout: a V line per design, then the files written
+    printed = done.stdout.splitlines()
+    assert printed[0].startswith("reference PID (BENCHMARK.md test vector): V 151.42")
+    assert printed[1].startswith(f"tuned PID: V {tuned_V:.2f}")
+    assert all(Path(line).exists() for line in printed[2:]) and len(printed) > 2
 
 
 def test_compare_needs_two_designs(tmp_path):

@@ -224,6 +224,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from tuner.compare import compare_files
 
     report = compare_files(args.controllers, args.out)
+    for line in report.summary:
+        print(line)
     for path in report.files:
         print(path)
     return 0
