@@ -170,6 +170,7 @@ def test_export_format_c_writes_code_that_matches(tmp_path, capsys):
     text = (out / "coefficients.txt").read_text()
     assert "# WARNING: do not deploy num_m/den_m: use the sos form" in text
     assert "sos_a = [[" in text
+    assert "WARNING" not in (out / "deploy_c2.h").read_text()   # its sections pass
     library = compiled(out / "deploy_c2.c", tmp_path)
     errors = [np.sin(np.arange(2000) * 0.01) * 1e-3, np.cos(np.arange(2000) * 0.003)]
     expected = stepped_in_python(load(out / "best_controller.json"), "sos", errors)
@@ -258,3 +259,12 @@ def test_a_part_switched_off_is_a_zero_gain_section(evaluator, tmp_path):
     assert forms.dc_gain(off) == 0.0 and forms.zeros(off).size == 0
     _, checks = deploy.write_forms("start", {"C2": start}, tmp_path, evaluator)
     assert all(c.passed for c in checks if c.part == "C2.tool_acceleration")
+
+
+def test_c_code_in_a_failing_form_says_so(tmp_path):
+    """c2_pid's sections fail in float32: its C code in sections says so in both files."""
+    params = json.loads(design_file("c2_pid").read_text())
+    study = make_study(tmp_path, [(params, {})])
+    assert main(["export", str(study), "--out", str(tmp_path / "out"), "--format", "c"]) == 0
+    header = (tmp_path / "out" / "deploy_c2.h").read_text()
+    assert "WARNING: C2 sos form FAILS float32" in header.splitlines()[0]

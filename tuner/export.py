@@ -477,8 +477,10 @@ def export(storage: str, name: str, target: str, out_dir: Path,
     written += [path, *forms_files]
     if c_form is not None:
         for role, controller in design.items():
+            failing = [f"WARNING: {c.part} {c.form} form {c.verdict()}" for c in checks
+                       if c.form == c_form and c.part.split(".")[0] == role and not c.passed]
             written += write_c(controller, out_dir, c_identifier(f"{name}_{role.lower()}"), c_form,
-                               controller.spec.get("description", ""))
+                               " ".join([controller.spec.get("description", ""), *failing]))
     return written
 
 
