@@ -1,6 +1,7 @@
 """Deployable forms (tuner.forms, tuner.deploy), the C code (tuner.ccode) and
 provenance (tuner.provenance), on the committed designs."""
 
+import csv
 import ctypes
 import json
 import shutil
@@ -69,6 +70,10 @@ def test_c2_best_tf_form_fails_and_the_export_says_to_use_sos(evaluator, tmp_pat
     table = (tmp_path / deploy.TABLE_FILE).read_text()
     assert f"**{warnings[0]}**" in table and "DC gain: inf" in table
     assert "| sos | 135.6978 |" in table and "- zeros: 0.995765" in table
+    with (tmp_path / deploy.PARTS_FILE).open() as file:
+        (row,) = csv.DictReader(file)
+    assert row["part"] == "C2" and row["order"] == "9" and row["dc_gain"] == "inf"
+    assert len(row["poles"].split()) == 9 and len(row["zeros"].split()) == 9
     document = json.loads((tmp_path / deploy.FORMS_FILE).read_text())
     assert document["checks"]["C2 ss"] == "passes" and document["checks"]["C2 tf"].startswith("FAILS")
 

@@ -146,7 +146,7 @@ def test_export_single(multi, storage, tmp_path):
     out = tmp_path / "out" / "multi"
     paths = export(storage, "multi", "c2", out)
     assert [p.name for p in paths] == ["best_controller.json", "pareto.csv", "trials.csv",
-                                       "coefficients.txt", "forms.json", "deploy.md", "checks.csv", "controller.py", "controller.m"]
+                                       "coefficients.txt", "forms.json", "deploy.md", "checks.csv", "parts.csv", "controller.py", "controller.m"]
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in paths)
 
     stored = from_dict(pid(Kp=20.0))
@@ -192,7 +192,7 @@ def test_export_both(storage, tmp_path):
     assert [p.name for p in paths] == [
         "best_controller_c1.json", "best_controller_c2.json",
         "pareto_c1.csv", "pareto_c2.csv", "trials_c1.csv", "trials_c2.csv", "coefficients.txt",
-        "forms.json", "deploy.md", "checks.csv", "controller.py", "controller.m"]
+        "forms.json", "deploy.md", "checks.csv", "parts.csv", "controller.py", "controller.m"]
     for role, spec in (("c1", c1_controller), ("c2", tf)):
         loaded = load(out / f"best_controller_{role}.json").spec
         loaded.pop("provenance", None)   # the pid trial's (test_export_single checks it)
@@ -296,7 +296,7 @@ def test_export_of_a_two_sensor_best_trial(storage, tmp_path):
     out = tmp_path / "acc"
     paths = export(storage, "acc", "c2", out)
     assert [p.name for p in paths] == ["best_controller.json", "pareto.csv", "trials.csv",
-                                       "coefficients.txt", "forms.json", "deploy.md", "checks.csv", "controller.py", "controller.m"]
+                                       "coefficients.txt", "forms.json", "deploy.md", "checks.csv", "parts.csv", "controller.py", "controller.m"]
     stored = from_dict(acc)
     loaded = load(out / "best_controller.json")
     assert loaded.structure == "two_sensor" and loaded.key() == stored.key()

@@ -13,7 +13,7 @@ with the evaluator, in the design with that part replaced by the form
 Beside them, the conditioning figure of each form: how far the poles of its
 coefficients as written (float64, float32) are from the eigenvalues of the
 design's ``A``. The verdicts go to ``deploy.md`` (with the poles, zeros and
-DC gain of each part), ``checks.csv``, and the python-control and MATLAB
+DC gain of each part, also in ``parts.csv``), ``checks.csv``, and the python-control and MATLAB
 scripts (``controller.py``, ``controller.m``). A part is a role's controller
 (``C2``) or, for a two_sensor design, one sensor's (``C2.motor``).
 """
@@ -37,6 +37,7 @@ FLOAT64_RTOL = 1e-9
 FLOAT32_RTOL = 0.005
 #: The files :func:`write_forms` writes.
 FORMS_FILE, CHECKS_FILE, TABLE_FILE = "forms.json", "checks.csv", "deploy.md"
+PARTS_FILE = "parts.csv"
 PYTHON_FILE, MATLAB_FILE = "controller.py", "controller.m"
 #: The keys of ``forms.json`` with each form's verdict and the lines to show.
 CHECKS_KEY, WARNINGS_KEY = "checks", "verdicts"
@@ -256,6 +257,7 @@ def write_forms(name: str, design: Design, out_dir: Path,
     -------
     (list[pathlib.Path], list[FormCheck])
         The files written (``forms.json``, ``deploy.md``, ``checks.csv``,
+        ``parts.csv``: each part's order, DC gain, poles and zeros,
         ``controller.py``, ``controller.m``) and the checks.
     """
     out_dir = Path(out_dir)
@@ -277,10 +279,17 @@ def write_forms(name: str, design: Design, out_dir: Path,
         for c in checks:
             writer.writerow([c.part, c.form, c.V, c.V64, c.feasible64, c.V32, c.feasible32,
                              c.shift64, c.shift32, c.radius64, c.passed64, c.passed32])
+    parts_path = out_dir / PARTS_FILE
+    with parts_path.open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["part", "structure", "order", "dc_gain", "poles", "zeros"])
+        for part_name, part in parts_of(design).items():
+            writer.writerow([part_name, part.structure, part.order, fm.dc_gain(part),
+                             " ".join(map(str, fm.poles(part))), " ".join(map(str, fm.zeros(part)))])
     python_path, matlab_path = out_dir / PYTHON_FILE, out_dir / MATLAB_FILE
     python_path.write_text(python_text(design, document))
     matlab_path.write_text(matlab_text(design, document))
-    return [forms_path, table, csv_path, python_path, matlab_path], checks
+    return [forms_path, table, csv_path, parts_path, python_path, matlab_path], checks
 
 
 def verdicts_in(out_dir: Path) -> list[str]:

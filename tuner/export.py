@@ -415,7 +415,7 @@ def export(storage: str, name: str, target: str, out_dir: Path,
     Mnom), ``best_controller_c2.json`` (C2, for M1 and M2), ``pareto_c1.csv``, ``pareto_c2.csv``, ``trials_c1.csv``,
     ``trials_c2.csv``, ``coefficients.txt``. Then the forms of every part and
     their checks (:func:`tuner.deploy.write_forms`): ``forms.json``,
-    ``deploy.md``, ``checks.csv``, ``controller.py``, ``controller.m``; with
+    ``deploy.md``, ``checks.csv``, ``parts.csv``, ``controller.py``, ``controller.m``; with
     ``c_form`` (``"sos"`` or ``"ss"``) also ``NAME_ROLE.h`` and ``NAME_ROLE.c``
     per role (:mod:`tuner.ccode`).
 
