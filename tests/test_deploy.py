@@ -273,3 +273,12 @@ def test_c_code_in_a_failing_form_says_so(tmp_path):
     assert main(["export", str(study), "--out", str(tmp_path / "out"), "--format", "c"]) == 0
     header = (tmp_path / "out" / "deploy_c2.h").read_text()
     assert "WARNING: C2 sos form FAILS float32" in header.splitlines()[0]
+
+
+@pytest.mark.parametrize("form", ccode.C_FORMS)
+def test_c_code_of_a_pure_gain(form, tmp_path):
+    """An order-0 controller (no state) compiles warning-free and is its gain."""
+    gain = from_dict({"type": "tf", "num": [2.5], "den": [1.0]})
+    _, source = ccode.write_c(gain, tmp_path, "gain", form)
+    e = np.linspace(-1.0, 1.0, 11)
+    assert np.array_equal(stepped_in_c(compiled(source, tmp_path), "gain", [e]), 2.5 * e)

@@ -79,7 +79,8 @@ def _part_code(prefix: str, sensor: str, part: Controller, form: str, ctype: str
         return consts, members, ["{", *body, "}"]
     n = part.order
     if n == 0:
-        return [], [], [f"u += {_literal(part.D, ctype)} * e_{tag};"]
+        return [], [], ["(void)state;   /* a gain has no state */",
+                        f"u += {_literal(part.D, ctype)} * e_{tag};"]
     for name, values in (("A", part.A), ("B", part.B), ("C", part.C)):
         shape = f"[{n}][{n}]" if name == "A" else f"[{n}]"
         rows = (",\n    ".join(_array(row, ctype) for row in values) if name == "A"
