@@ -1,6 +1,7 @@
 """tuner report: figures, tables and the HTML page for a controller file and a study;
 margins against python-control and the benchmark's linear stability check; bad input."""
 
+import json
 import os
 import struct
 import subprocess
@@ -356,3 +357,18 @@ def test_report_of_an_extreme_design_that_evaluate_scores(tmp_path, design):
     for name in CONTROLLER_FIGURES:
         png_size(tmp_path / "report" / name)
     assert "feasible" in (tmp_path / "report" / "tables.md").read_text()
+
+
+def test_compare_shows_a_files_provenance(tmp_path):
+    spec = json.loads(Path(REFERENCE).read_text())
+    spec["name"] = "tagged PID"
+    spec["provenance"] = {"structure": "pid+notch", "space": {},
+                          "parameters": {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042}}
+    tagged = tmp_path / "tagged.json"
+    tagged.write_text(json.dumps(spec))
+    done = tuner(ROOT, "compare", REFERENCE, tagged, "--out", tmp_path / "cmp")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[1].startswith("tagged PID (pid+notch): V 151.42")
+    text = (tmp_path / "cmp" / "tables.md").read_text()
+    assert "| tagged PID | pid+notch (as pid) |" in text
+    assert "| tagged PID | structure pid+notch: Kp = 22.9, Ki = 97.7, Kd = 2.37, Tf = 0.0042 |" in text

@@ -26,6 +26,7 @@ from pydantic import ValidationError
 
 from objectives.controller import (Controller, ControllerError, MultiSensorController, from_dict,
                                    load)
+from tuner.ccode import C_FORMS
 from tuner.errors import InputError
 from tuner.export import export as export_study
 from tuner.export import read_studies
@@ -419,22 +420,26 @@ def run(study: StudyLike, base_dir: str | Path = ".", *, n_trials: int | None = 
 
 
 def export(study: StudyLike, out_dir: str | Path | None = None,
-           base_dir: str | Path = ".") -> list[Path]:
+           base_dir: str | Path = ".", c_form: str | None = None) -> list[Path]:
     """Write the study's best controller(s), Pareto and trial tables and
     coefficients, as ``python -m tuner export`` does.
 
-    ``out_dir``: default the study's results folder (``results/NAME``).
-    Returns the written paths.
+    ``out_dir``: default the study's results folder (``results/NAME``);
+    ``c_form``: also the C code in that form (``"sos"`` or ``"ss"``, as
+    ``export --format c --c-form``). Returns the written paths.
 
     Raises
     ------
     InputError
         No study stored yet, or no feasible trial (then nothing is written).
     """
+    if c_form is not None and c_form not in C_FORMS:
+        raise InputError(f"c_form {c_form!r}: use one of {', '.join(C_FORMS)} (or None)")
     loaded = load_study(study, base_dir)
     settings = loaded.study
     try:
         return export_study(settings.storage_url, settings.name, settings.target,
-                            Path(out_dir) if out_dir is not None else settings.results_dir)
+                            Path(out_dir) if out_dir is not None else settings.results_dir,
+                            c_form)
     except InputError as exc:
         raise InputError(f"{loaded.path}: {exc}") from None

@@ -22,10 +22,11 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from objectives import benchmark as bm
-from objectives.controller import ControllerFileError, load
+from objectives.controller import ControllerFileError, load, provenance_of
 from objectives.evaluate import Evaluation, Evaluator
 from objectives.models import NOMINAL
 from tuner.errors import InputError
+from tuner.provenance import describe
 from tuner.report import (K1_VALUES, LOOP_SLOPES, SET_TITLES, AnyController, Block, FigureRef,
                           Heading, LoopAnalysis, Paragraph, Report, Table, TimeRun, _fmt, _prepare,
                           analyze_loop, channel_figure, controller_bode_figure, controller_name,
@@ -156,11 +157,29 @@ def loop_overlay_figure(designs: Sequence[Design], path: Path) -> Path:
     return save(fig, path)
 
 
+def design_structure(controller: AnyController) -> str:
+    """The structure a design was tuned in (its file's provenance), else its type:
+    ``"pid+notch (as ss)"``, ``"pid"``."""
+    record = provenance_of(controller)
+    realized = structure_text(controller)
+    return realized if record is None else f"{record.structure} (as {realized})"
+
+
+def provenance_table(designs: Sequence[Design]) -> Table | None:
+    """Each design's structure and design parameters, for the files that keep them."""
+    rows = [[d.label, describe(record)] for d in designs
+            if (record := provenance_of(d.controller)) is not None]
+    if not rows:
+        return None
+    return Table(["design", "provenance (the matrices evaluated come from these)"], rows,
+                 "Where the designs come from", "ll")
+
+
 def cost_comparison_table(designs: Sequence[Design]) -> Table:
     rows = []
     for d in designs:
         e = d.evaluation
-        rows.append([d.label, structure_text(d.controller), str(d.controller.order), _fmt(e.V_nom, 2),
+        rows.append([d.label, design_structure(d.controller), str(d.controller.order), _fmt(e.V_nom, 2),
                      _fmt(e.V1, 2), _fmt(e.V2, 2), _fmt(e.V, 2), _fmt(e.V_C2, 2),
                      "yes" if e.feasible else f"no ({len(e.violations)} violations)"])
     return Table(["design", "structure", "order", "V_nom", "V1", "V2",
@@ -202,7 +221,9 @@ def summary_line(design: Design) -> str:
     cells = ", ".join(f"{name} {_fmt(getattr(e, name), 2)}" for name in ("V", "V_nom", "V1", "V2", "V_C2"))
     feasible = "yes" if e.feasible else \
         f"no ({len(e.violations)} violation{'s' if len(e.violations) != 1 else ''})"
-    return f"{design.label}: {cells}, feasible {feasible}"
+    record = provenance_of(design.controller)
+    tuned = "" if record is None else f" ({record.structure})"
+    return f"{design.label}{tuned}: {cells}, feasible {feasible}"
 
 
 def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None,
@@ -226,6 +247,9 @@ def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None
                   "each with C1 = C2: " + ", ".join(f"{d.label} (`{p}`)" for d, p in zip(designs, paths))
                   + "."),
         Heading("Results"), cost_comparison_table(designs)]
+    provenance = provenance_table(designs)
+    if provenance is not None:
+        blocks.append(provenance)
     blocks += [measures_comparison_table(designs, s) for s in ("nom", "M1", "M2")]
     blocks.append(Heading("Time responses (paper Fig. 8-10)"))
     for key in ("nom", "M1", "M2"):
