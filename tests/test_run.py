@@ -108,6 +108,9 @@ def test_run_resume_export_evaluate(tmp_path, storage_url):
     assert "last run   reached n_trials at " in shown.stdout
     assert "start      V_C2 = 104.815 (trial 0, enqueued" in shown.stdout
     assert f"python -m tuner export {study_file}" in shown.stdout
+    # the last export's verdicts on the deployable forms, as its deploy.md has them
+    verdicts = shown.stdout.split("last export's deployable forms (", 1)[1].splitlines()[1:]
+    assert verdicts and verdicts[0].strip().startswith(("forms: every form", "WARNING: C2"))
 
 
 def test_target_both_runs_two_searches_and_exports_both(tmp_path):

@@ -42,7 +42,7 @@ from objectives.controller import (PROVENANCE, Controller, ControllerError, Mult
 # the tables and summaries).
 from tuner.budget import SIMULATED_RUNS
 from tuner.ccode import c_identifier, write_c
-from tuner.deploy import FormCheck, verdict_lines, write_forms
+from tuner.deploy import FORMS_FILE, TABLE_FILE, FormCheck, verdict_lines, verdicts_in, write_forms
 from tuner.forms import sos_of
 from tuner.provenance import provenance
 # is_diverged and ExportError: also imported from here (tuner.search, the tests).
@@ -628,6 +628,9 @@ def summary_text(studies: Mapping[str, StoredStudy], storage: str, name: str, ta
             lines += ["", "total V: - (needs a feasible trial in both studies)"]
     if out is not None and (out / "run.log").exists():
         lines += ["", f"run log: {out / 'run.log'}"]
+    if out is not None and (out / FORMS_FILE).exists():   # what the last export found
+        lines += ["", f"last export's deployable forms ({out / TABLE_FILE}):"]
+        lines += [f"  {line}" for line in verdicts_in(out)]
     if study_file is not None:
         exported = ("best_controller_c1.json, best_controller_c2.json" if target == "both"
                     else "best_controller.json")
