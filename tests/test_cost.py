@@ -23,27 +23,43 @@ TABLE_II = {
 
 # The tables print rounded numbers, so a recomputed value may differ from the
 # printed one by the rounding of the inputs propagated through the weights,
-# plus the rounding of the printed result: that is the tolerance here.
+# plus the rounding of the printed result: that bound is what a gap may be.
 # BENCHMARK.md quotes 0.05 (Table I) and 0.02 (Table II); measured, the
 # largest gaps are 0.051 (Table I, D) and 0.06 (Table II, B): see README.
+# The tests check each gap against the measured gap plus a margin (tight, so
+# a change to the cost shows), and that margin against the rounding bound (so
+# the tight tolerance stays explained by the rounding of the printed tables).
 HALF_UNIT_TABLE_I = [0.005] * 14 + [0.005]
 HALF_UNIT_TABLE_I[13] = 0.05  # T_MAX is printed with one decimal
+TOLERANCE_TABLE_I = 0.06  # measured: <= 0.051
+TOLERANCE_TABLE_II = 0.07  # measured: <= 0.06
+
+
+def rounding_bound_table_i():
+    """Table I's V1 gap allowed by rounding: 0.246."""
+    return sum(w * h for w, h in zip(bm.WEIGHTS, HALF_UNIT_TABLE_I)) + 0.05
+
+
+def rounding_bound_table_ii():
+    """Table II's V gap allowed by rounding: 0.145."""
+    return 0.05 * (bm.BETA_NOM + bm.BETA_1 + bm.BETA_2) + 0.05
+
+
+def test_tolerances_lie_within_the_rounding_of_the_printed_tables():
+    assert TOLERANCE_TABLE_I <= rounding_bound_table_i()
+    assert TOLERANCE_TABLE_II <= rounding_bound_table_ii()
 
 
 @pytest.mark.parametrize("solution", sorted(TABLE_I))
 def test_table_one_v1_from_measures(solution):
     measures, v1 = TABLE_I[solution]
-    tolerance = sum(w * h for w, h in zip(bm.WEIGHTS, HALF_UNIT_TABLE_I)) + 0.05
-    assert weighted_sum(measures) == pytest.approx(v1, abs=tolerance)
-    assert weighted_sum(measures) == pytest.approx(v1, abs=0.06)  # measured: <= 0.051
+    assert weighted_sum(measures) == pytest.approx(v1, abs=TOLERANCE_TABLE_I)
 
 
 @pytest.mark.parametrize("solution", sorted(TABLE_II))
 def test_table_two_total_cost(solution):
     v_nom, v1, v2, v = TABLE_II[solution]
-    tolerance = 0.05 * (bm.BETA_NOM + bm.BETA_1 + bm.BETA_2) + 0.05
-    assert total_cost(v_nom, v1, v2) == pytest.approx(v, abs=tolerance)
-    assert total_cost(v_nom, v1, v2) == pytest.approx(v, abs=0.07)  # measured: <= 0.06
+    assert total_cost(v_nom, v1, v2) == pytest.approx(v, abs=TOLERANCE_TABLE_II)
 
 
 def test_weighted_sum_accepts_mapping_and_rejects_wrong_length():
