@@ -14,7 +14,7 @@ import scipy.optimize
 from conftest import ROOT
 from objectives import benchmark as bm
 from objectives.controller import from_dict, load
-from tuner.spaces import (NYQUIST_HZ, STRUCTURE_NAMES, SpaceError, get_structure, structure_help,
+from tuner.spaces import (NYQUIST_HZ, SpaceError, get_structure, structure_help,
                           suggest)
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -274,8 +274,8 @@ def test_params_of_is_none_outside_the_structure():
 # --- Spaces and distributions -------------------------------------------------
 
 def test_structure_names():
-    assert STRUCTURE_NAMES == ("pid", "leadlag", *(f"order{n}" for n in range(1, 14)))
-    for name in STRUCTURE_NAMES:
+    for name in ("pid", "leadlag", *(f"order{n}" for n in range(1, 14)),
+                 "pid+notch+lowpass", "pid+acc", "pid+notch+acc+lowpass"):
         assert get_structure(name).name == name
     assert [get_structure(f"order{n}").order for n in range(1, 14)] == list(range(1, 14))
 

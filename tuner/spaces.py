@@ -14,11 +14,19 @@ A space key is either shared by every parameter of a kind (``frequency_hz``,
 ``notch2_hz``, ``notch1_zeta_zero``), whose own range then overrides the
 shared one (:meth:`Structure.parameter_keys`).
 
-Structures:
+Structures (the five families of :data:`STRUCTURES`):
 
 ``pid``
     The benchmark PID (:func:`objectives.controller.pid_state_space`) with
     log-uniform ``Kp``, ``Ki``, ``Kd``, ``Tf``.
+``pid+<section>+..``
+    The PID in cascade with unit-DC-gain sections of :data:`SECTION_KINDS`
+    (``notch``, ``lowpass``, ``lead``), e.g. ``pid+notch+notch+lowpass``
+    (:class:`PIDSectionsStructure`).
+``<motor>+acc+..``
+    A motor structure plus tool-acceleration feedback ``Ka/(s + w0)`` times
+    sections, e.g. ``pid+acc``, ``pid+notch+acc+lowpass``: ``two_sensor``
+    controllers (:class:`ToolAccelerationStructure`).
 ``leadlag``
     ``K (1 + w_i/s) (s/w_z + 1)/(s/w_p + 1)``: a PI with one lead or lag.
 ``order1`` .. ``order13``
@@ -57,7 +65,7 @@ from objectives.controller import (MAX_MAGNITUDE, Controller, MultiSensorControl
 from objectives.design import DISCRETIZATIONS, Prototype, cascade, realize, realize_state_space
 
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
-           "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES", "STRUCTURE_NAMES",
+           "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "SECTION_KINDS", "STRUCTURES",
            "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure", "suggest"]
 
 if TYPE_CHECKING:
@@ -176,7 +184,7 @@ class Structure:
     :meth:`distributions` and :meth:`controller`.
     """
 
-    #: Structure name, as in :data:`STRUCTURE_NAMES`.
+    #: Structure name, as the study file spells it (:data:`STRUCTURES`).
     name: str
     #: Controller order (number of states) of every controller it produces.
     order: int
@@ -920,9 +928,6 @@ STRUCTURES: tuple[tuple[str, str, str, Callable[[re.Match], Structure]], ...] = 
     (r"order([1-9]\d*)", f"order1..order{MAX_ORDER}", "n poles and n zeros in time-constant form",
      lambda m: OrderStructure(int(m.group(1)))),
 )
-#: Names of the fixed-name structures and of the orders (``pid+...`` combines freely).
-STRUCTURE_NAMES: tuple[str, ...] = ("pid", "leadlag") + tuple(
-    f"order{n}" for n in range(1, MAX_ORDER + 1))
 
 
 def structure_help() -> str:
