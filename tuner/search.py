@@ -11,10 +11,13 @@ which marks such trials infeasible). A design whose run diverged has no V:
 it is a PRUNED trial without a value, its reason stored, so it neither wins
 nor squashes the dashboard's plots.
 
-Storage is any Optuna RDB URL; SQLite files get WAL journaling and a busy
-timeout so a dashboard can read the live file. Trials send heartbeats: a run
-killed mid-trial leaves a RUNNING trial that a later run marks failed and
-retries (Optuna's stale-trial handling with ``RetryFailedTrialCallback``).
+Storage is any Optuna RDB URL, opened by :mod:`tuner.storage`; SQLite files
+get WAL journaling and a busy timeout so a dashboard can read the live file.
+Trials send heartbeats: a run killed mid-trial leaves a RUNNING trial that a
+later run marks failed and retries (Optuna's stale-trial handling with
+``RetryHeartbeatStaleTrialCallback``, and
+:func:`tuner.storage.fail_orphaned_trials` for a trial killed before its
+first heartbeat).
 """
 
 from __future__ import annotations
