@@ -21,7 +21,6 @@ from objectives import benchmark as bm
 
 N_STATES = 8
 N_PARAMETERS = len(bm.PARAMETER_NAMES)
-GearKind = Literal["piecewise", "smooth"]
 
 
 def _ramp(s, smooth_width: float | None):
