@@ -316,3 +316,32 @@ def test_export_of_a_two_sensor_best_trial(storage, tmp_path):
     trials = pd.read_csv(out / "trials.csv")
     assert from_dict(json.loads(trials.loc[1, "controller"])).key() == stored.key()
     assert re.search(r"controller\s+two_sensor of order 3", summary(storage, "acc", "c2"))
+
+
+def test_coefficients_of_a_third_sensor_part():
+    """A multi-sensor controller with a sensor export does not know (here a
+    motor velocity) gets its part named after the sensor, not a KeyError."""
+    from types import SimpleNamespace
+
+    from objectives.controller import MultiSensorController
+    from tuner.export import coefficients_text, part_name
+
+    specs = {"motor": pid(),
+             "tool_acceleration": {"type": "tf", "num": [0.0099, 0.0099], "den": [1.0, -0.985]},
+             "motor_velocity": {"type": "tf", "num": [0.5, -0.25], "den": [1.0, -0.5]}}
+    parts = {name: from_dict(spec) for name, spec in specs.items()}
+    controller = MultiSensorController({"type": "three_sensor", **specs}, parts)
+    study = SimpleNamespace(study_name="three")
+    trial = SimpleNamespace(number=4, user_attrs={"source": "sampled", "V": 70.0})
+    text = coefficients_text("three", "c2", "sqlite:///three.db",
+                             {"C2": (study, trial, controller)})
+    assert "# u = C_m(e_m) + C_a(e_a) + C_motor_velocity(e_motor_velocity):" in text
+    assert ("# motor_velocity part: tf (order 1), e_motor_velocity = -(motor velocity delayed)"
+            " -> u [Nm]") in text
+    for name, part in parts.items():
+        num, den = part.transfer_function()
+        suffix = part_name(name)[0]
+        assert ast.literal_eval(re.search(rf"^num_{suffix} = (\[.*\])$", text, re.M).group(1)) == num.tolist()
+        assert ast.literal_eval(re.search(rf"^den_{suffix} = (\[.*\])$", text, re.M).group(1)) == den.tolist()
+    assert part_name("motor") == ("m", "e_m = -(motor angle qm delayed) [rad]")
+    assert part_name("odd-name")[0] == "odd_name"    # an identifier for Python and Matlab

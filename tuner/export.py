@@ -306,9 +306,20 @@ def _repr_list(values: np.ndarray) -> str:
 
 
 #: How a multi-sensor controller's parts are named in ``coefficients.txt``: the suffix
-#: of their num/den lines and what they map to u [Nm].
+#: of their num/den lines and what they map to u [Nm]. Any other part: :func:`part_name`.
 PART_NAMES = {"motor": ("m", "e_m = -(motor angle qm delayed) [rad]"),
               "tool_acceleration": ("a", "e_a = -(tool acceleration a delayed) [m/s^2]")}
+
+
+def part_name(sensor: str) -> tuple[str, str]:
+    """The suffix of a part's num/den lines and what the part maps to u, for
+    the part of sensor ``sensor``: :data:`PART_NAMES`' for the benchmark's two
+    sensors, else the sensor's name as an identifier (``motor_velocity``:
+    ``num_motor_velocity``, ``e_motor_velocity``)."""
+    if sensor in PART_NAMES:
+        return PART_NAMES[sensor]
+    suffix = c_identifier(sensor)
+    return suffix, f"e_{suffix} = -({sensor.replace('_', ' ')} delayed)"
 
 
 def _tf_lines(controller: Controller, suffix: str = "",
@@ -336,7 +347,8 @@ def coefficients_text(name: str, target: str, storage: str,
     A motor-only controller is one ``num``/``den`` pair. A multi-sensor one
     (``two_sensor``, BENCHMARK.md §9) has a pair per part, ``num_m``/``den_m``
     (motor angle, e_m -> u) and ``num_a``/``den_a`` (tool acceleration, e_a -> u),
-    with ``u = C_m(e_m) + C_a(e_a)``.
+    with ``u = C_m(e_m) + C_a(e_a)``; the part of any other sensor is named by
+    :func:`part_name`.
     """
     lines = [f"# tuner export of {name!r} (target {target}) from {storage}",
              "# Each controller as a discrete transfer function in powers of z^-1,",
@@ -364,11 +376,13 @@ def coefficients_text(name: str, target: str, storage: str,
         if not isinstance(controller, MultiSensorController):
             lines += _tf_lines(controller, checks=by_part.get(role))
             continue
-        lines.append("# u = C_m(e_m) + C_a(e_a): one transfer function per part, summed")
-        for part_name, part in controller.parts.items():
-            suffix, what = PART_NAMES[part_name]
-            lines += [f"# {part_name} part: {part.structure} (order {part.order}), {what} -> u [Nm]"]
-            lines += _tf_lines(part, f"_{suffix}", by_part.get(f"{role}.{part_name}"))
+        names = {sensor: part_name(sensor) for sensor in controller.parts}
+        total = " + ".join(f"C_{suffix}(e_{suffix})" for suffix, _ in names.values())
+        lines.append(f"# u = {total}: one transfer function per part, summed")
+        for sensor, part in controller.parts.items():
+            suffix, what = names[sensor]
+            lines += [f"# {sensor} part: {part.structure} (order {part.order}), {what} -> u [Nm]"]
+            lines += _tf_lines(part, f"_{suffix}", by_part.get(f"{role}.{sensor}"))
     if set(exported) == set(ROLES):
         c1, c2 = exported["C1"][1], exported["C2"][1]
         lines += ["", f"# total V = {bm.BETA_NOM} * V_nom(C1 trial {c1.number}) "
