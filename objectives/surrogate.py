@@ -139,7 +139,14 @@ from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
 N = bm.N_SAMPLES
 #: Names of the per-model soft measures, in the order of their vectors.
 SOFT_MEASURE_NAMES: tuple[str, ...] = bm.MEASURE_NAMES + ("limit_cycle_um",)
-_LIMIT_CYCLE = len(bm.MEASURE_NAMES)
+# Columns of a soft-measure vector: e1.., Ts1.. (one per window, consecutive),
+# T_NOISE, T_MAX, T_RMS and the limit cycle.
+_PEAK_TO_PEAK = SOFT_MEASURE_NAMES.index("e1")
+_SETTLING = SOFT_MEASURE_NAMES.index("Ts1")
+_T_NOISE = SOFT_MEASURE_NAMES.index("T_NOISE")
+_T_MAX = SOFT_MEASURE_NAMES.index("T_MAX")
+_T_RMS = SOFT_MEASURE_NAMES.index("T_RMS")
+_LIMIT_CYCLE = SOFT_MEASURE_NAMES.index("limit_cycle_um")
 OBJECTIVES = ("V_nom", "V1", "V2", "V_C2", "V") + bm.MEASURE_NAMES
 #: The objectives only role C2 has (they need the model sets M1 and M2).
 C2_OBJECTIVES = ("V1", "V2", "V_C2", "V")
@@ -625,31 +632,32 @@ def soft_measures_of(z: np.ndarray, u: np.ndarray, band_mm: float, settings: Sur
     first, end = bm.LIMIT_CYCLE_WINDOW
     end = min(end, n)
     if end - first >= 2:
-        values[15], g = smooth_ptp(z[first:end] * 1e6, s.limit_cycle_temperature_um)
-        parts[15].append(("z", first, g * 1e6))
+        values[_LIMIT_CYCLE], g = smooth_ptp(z[first:end] * 1e6, s.limit_cycle_temperature_um)
+        parts[_LIMIT_CYCLE].append(("z", first, g * 1e6))
     if limit_cycle_only:
         return SoftRun(values, parts, n)
     for i, first in enumerate(bm.WINDOW_STARTS):
         end = min(first + bm.WINDOW_SAMPLES, n)
         if end - first >= 2:
-            values[i], g = smooth_ptp(z_mm[first:end], s.window_temperature_mm)
-            parts[i].append(("z", first, g * 1e3))
+            j = _PEAK_TO_PEAK + i
+            values[j], g = smooth_ptp(z_mm[first:end], s.window_temperature_mm)
+            parts[j].append(("z", first, g * 1e3))
         if i < bm.SETTLING_WINDOWS and end - first > bm.FINAL_VALUE_SAMPLES:
-            j = 8 + i
+            j = _SETTLING + i
             values[j], g = soft_settling_time(z_mm[first:end], band_mm, s.band_temperature_mm,
                                               s.time_temperature_s, s.band_offset)
             parts[j].append(("z", first, g * 1e3))
     first, end = bm.NOISE_WINDOW
     end = min(end, n)
     if end - first >= 2:
-        values[12], g = smooth_ptp(u[first:end], s.torque_temperature_nm)
-        parts[12].append(("u", first, g))
-    values[13], g = smooth_max(np.concatenate([u, -u]), s.torque_temperature_nm)
-    parts[13].append(("u", 0, g[:n] - g[n:]))
+        values[_T_NOISE], g = smooth_ptp(u[first:end], s.torque_temperature_nm)
+        parts[_T_NOISE].append(("u", first, g))
+    values[_T_MAX], g = smooth_max(np.concatenate([u, -u]), s.torque_temperature_nm)
+    parts[_T_MAX].append(("u", 0, g[:n] - g[n:]))
     residual = u - disturbances().static_torque[:n]
-    values[14] = math.sqrt(np.mean(residual ** 2))
-    if values[14] > 0:
-        parts[14].append(("u", 0, residual / (n * values[14])))
+    values[_T_RMS] = math.sqrt(np.mean(residual ** 2))
+    if values[_T_RMS] > 0:
+        parts[_T_RMS].append(("u", 0, residual / (n * values[_T_RMS])))
     return SoftRun(values, parts, n)
 
 
@@ -976,9 +984,9 @@ class Surrogate:
         for row, run in enumerate(self.runs):
             if run.settling_checked:
                 for i in range(bm.SETTLING_WINDOWS):
-                    add("settling time", row, 8 + i, bm.SETTLING_LIMIT_S[run.model.set_name])
+                    add("settling time", row, _SETTLING + i, bm.SETTLING_LIMIT_S[run.model.set_name])
             if run.regular:
-                add("T_NOISE", row, 12, bm.T_NOISE_LIMIT)
+                add("T_NOISE", row, _T_NOISE, bm.T_NOISE_LIMIT)
             if has_limit_cycle:
                 add("limit cycle", row, _LIMIT_CYCLE, bm.LIMIT_CYCLE_LIMIT_UM)
         return float(objective), V, penalties, seeds
