@@ -29,8 +29,9 @@ Parameters
 Notes
 -----
 The score CMA-ES minimizes is ``V_C2`` for a feasible design, ``V_C2 + 50 +
-10 * (number of violations)`` for an infeasible one and ``1e4`` if a run
-diverged (``V_C2`` is None): the penalty the tuner gives its own CMA-ES.
+10 * (number of violations)`` for an infeasible one and
+:data:`tuner.records.DIVERGED_VALUE` (1e4) if a run diverged (``V_C2`` is
+None): the penalty the tuner gives its own CMA-ES.
 Unlike the tuner's studies, the script does not evaluate the reference PID
 itself (only CMA-ES's samples around it), has no search-space bounds and
 stops every evaluation only when it is complete. It also stops early if
@@ -60,12 +61,13 @@ sys.path.insert(0, str(ROOT))  # run as a script from anywhere
 
 from objectives.controller import ControllerError, from_dict, load  # noqa: E402
 from objectives.evaluate import Evaluator  # noqa: E402
+from tuner.records import DIVERGED_VALUE  # noqa: E402
 
 PARAMETERS = ("Kp", "Ki", "Kd", "Tf")
 REFERENCE = ROOT / "studies" / "reference_pid.json"
 SIGMA = 0.15
 SEED = 1
-DIVERGED_SCORE = 1e4
+DIVERGED_SCORE = DIVERGED_VALUE  # what the tuner's own CMA-ES is told for a diverged design
 PENALTY_BASE = 50.0
 PENALTY_PER_VIOLATION = 10.0
 COLUMNS = ("elapsed_s", "evaluation", "V_C2", "V", "feasible")

@@ -45,11 +45,11 @@ from tuner.ccode import c_identifier, write_c
 from tuner.deploy import FORMS_FILE, TABLE_FILE, FormCheck, verdict_lines, verdicts_in, write_forms
 from tuner.forms import sos_of
 from tuner.provenance import provenance
-# is_diverged and ExportError: also imported from here (tuner.search, the tests).
+# ExportError: also imported from here (the tests).
 from tuner.records import (ROLES, ExportError, StoredStudy, UnknownSchema, as_float, best_of,
-                           cannot_open, criteria_from, definition_of, from_optuna, is_diverged,
-                           is_feasible, missing_study, no_storage, non_dominated,
-                           objective_names_from, pareto_count, read_sqlite, study_role)
+                           cannot_open, criteria_from, definition_of, from_optuna, is_feasible,
+                           missing_study, no_storage, non_dominated, objective_names_from,
+                           pareto_count, read_sqlite, study_role)
 from tuner.storage_url import sqlite_path
 from tuner.study import study_names
 

@@ -47,7 +47,7 @@ from tuner.storage_url import SQLITE_TIMEOUT_S, sqlite_path
 if TYPE_CHECKING:
     import optuna
 
-__all__ = ["ROLES", "SINGLE_OBJECTIVE_CRITERIA", "STATES", "ExportError", "StoredStudy",
+__all__ = ["DIVERGED_VALUE", "ROLES", "SINGLE_OBJECTIVE_CRITERIA", "STATES", "ExportError", "StoredStudy",
            "StoredTrial", "UnknownSchema", "as_float", "best_of", "cannot_open", "criteria_from",
            "from_optuna", "is_diverged", "is_feasible", "missing_study", "no_storage",
            "non_dominated", "objective_names_from", "pareto_count", "read_sqlite", "role_from",
@@ -58,6 +58,13 @@ ROLES = ("C1", "C2")
 STATES = ("RUNNING", "COMPLETE", "PRUNED", "FAIL", "WAITING")
 #: Pareto criteria of a single-objective study, per role (all minimized).
 SINGLE_OBJECTIVE_CRITERIA = {"C2": ("V_nom", "V1", "V2")}
+#: The stand-in value of a diverged design, which has no V: what the tuner's
+#: in-memory CMA-ES is told for one (so it ranks last, :func:`tuner.search.add_finished`).
+#: Studies written before commit e769642 stored it as a diverged trial's value
+#: (and capped lower bounds at it); none does now (:func:`is_diverged` reads
+#: the ``stopped`` attribute), and a report's history panel leaves out values
+#: at or above it. Not refine's penalty of a diverged step (``tuner.refine``).
+DIVERGED_VALUE = 1e4
 
 
 class ExportError(InputError):

@@ -44,9 +44,11 @@ _STEP = 1e-6
 #: Scale of the search variables: a unit step changes log-parameters by this
 #: much (about 10 %), so L-BFGS-B's first steps stay near the start.
 _SCALE = 0.1
-#: Surrogate value standing in for a diverged rollout during the search; the
-#: line search then backs off.
-_DIVERGED = 1e6
+#: The penalty L-BFGS-B gets, as the surrogate value, for a step whose rollout
+#: diverged (far above any finite surrogate value), so the line search backs
+#: off; never stored. Not the stored stand-in of a diverged design
+#: (:data:`tuner.records.DIVERGED_VALUE`).
+_DIVERGED_PENALTY = 1e6
 #: The study objectives the surrogate smooths and a trial stores as an attribute.
 _COST_OBJECTIVES = {"C1": ("V_nom",), "C2": ("V_nom", "V1", "V2", "V_C2", "V")}
 
@@ -143,7 +145,7 @@ class _Problem:
                                          else "the gradient is not finite")
             self.diverged += 1  # a step too far: a high value makes the line search back off
             self._show(None)
-            return _DIVERGED, np.zeros_like(u)
+            return _DIVERGED_PENALTY, np.zeros_like(u)
         if self.best is None or value < self.best[0]:
             self.best = (float(value), u.copy())
         self._show(value)

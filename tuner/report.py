@@ -67,7 +67,7 @@ from objectives.sensors import loop_of
 from tuner.errors import InputError
 from tuner.export import (V_COLUMNS, best_trial, load_studies, objective_names, pareto_criteria,
                           pareto_frame, trials_frame)
-from tuner.search import DIVERGED_VALUE
+from tuner.records import DIVERGED_VALUE
 from tuner.storage import storage_backend
 from tuner.study import load_study_file
 

@@ -46,7 +46,8 @@ from objectives.evaluate import (OBJECTIVE_SETS, Evaluation, Evaluator, Penalty,
 from tuner import ahead
 from tuner.budget import SIMULATED_RUNS, Budget
 from tuner.errors import InputError
-from tuner.export import best_trial, is_diverged, measure_key, plural, summary
+from tuner.export import best_trial, measure_key, plural, summary
+from tuner.records import DIVERGED_VALUE, is_diverged
 from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
 from tuner.spaces import suggest
 from tuner.storage import (TrialLimitReached, TunerStorage, fail_orphaned_trials,
@@ -55,8 +56,6 @@ from tuner.study import LoadedStudy, Study, StudyFileError
 
 log = logging.getLogger("tuner.run")
 
-#: What CMA-ES ranks a diverged design by (it has no V); never stored as a value.
-DIVERGED_VALUE = 1e4
 #: What a sampler without constraints (CMA-ES) sees for an infeasible design:
 #: V + this penalty of its violations, so the ranking prefers the nearly feasible.
 PENALTY = Penalty(base=50.0, per_violation=10.0, per_excess=0.0)
