@@ -17,6 +17,11 @@ from tuner.spaces import SpaceError, get_structure
 #: A feasible point found by studies/lqg.toml (V_C2 about 96.7, docs/lqg.md).
 GOOD = {"tool_weight": 0.2252, "velocity_weight": 0.0245, "motor_noise": 0.01926,
         "tool_noise": 2.659, "drift_noise": 0.101}
+#: A point whose controller is stable (V_C2 about 122, feasible). Not every LQG
+#: controller is: GOOD's has a pair at |z| = 1.004, the default middle's at 1.0002
+#: (their closed loops are stable).
+STABLE = {"tool_weight": 0.0179, "velocity_weight": 0.1728, "motor_noise": 0.0222,
+          "tool_noise": 0.5052, "drift_noise": 0.0096}
 
 
 def middle(space):
@@ -27,7 +32,8 @@ def middle(space):
 def test_controller_has_the_augmented_order_and_an_integrator():
     structure = get_structure("lqg")
     space = structure.validate_space({})
-    controller = structure.controller(middle(space), space)
+    assert structure.controller(middle(space), space).order == 10
+    controller = structure.controller(STABLE, space)
     assert structure.order == lqg.ORDER == 10 == controller.order
     assert controller.structure == "ss"
     poles = np.linalg.eigvals(controller.A)

@@ -928,8 +928,8 @@ class LQGStructure(Structure):
     order = 8 + bm.DELAY_SAMPLES + 1
 
     def default_space(self):
-        return {"tool_weight": [1e-3, 10.0], "velocity_weight": [1e-3, 10.0],
-                "motor_noise": [1e-2, 10.0], "tool_noise": [1e-2, 10.0],
+        return {"tool_weight": [1e-4, 100.0], "velocity_weight": [1e-4, 100.0],
+                "motor_noise": [1e-4, 10.0], "tool_noise": [1e-3, 100.0],
                 "drift_noise": [1e-4, 1.0], "slope": "mid"}
 
     def parameter_keys(self, space):
