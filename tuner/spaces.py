@@ -25,6 +25,10 @@ Structures:
     ``K (1/s) prod(zero factors)/prod(pole factors)`` with ``n`` poles (the
     optional integrator counting as one) and ``n`` zeros, as complex pairs
     ``s^2/w^2 + 2 zeta s/w + 1`` plus one real factor ``s/w + 1`` when odd.
+``lqg``
+    A Kalman filter and LQR gain of the nominal plant linearized at one gear
+    slope (:mod:`objectives.lqg`), with log-uniform weights; an order-10
+    ``ss`` controller (:class:`LQGStructure`).
 
 The transfer-function structures are continuous prototypes in time-constant
 form, with every ``w = 2 pi f > 0`` and ``zeta > 0``, mapped to discrete time
