@@ -37,10 +37,10 @@ import scipy.linalg
 from objectives import benchmark as bm
 from objectives.constraints import discrete_plant, linear_output
 from objectives.models import NOMINAL
-from objectives.plant import linearize
+from objectives.plant import N_STATES, linearize
 
 #: The controller order: 8 plant states, the delay line and the disturbance.
-ORDER = 8 + bm.DELAY_SAMPLES + 1
+ORDER = N_STATES + bm.DELAY_SAMPLES + 1
 #: Scales of the LQR weights: the tool position in mm, the motor velocity in rad/s.
 TOOL_SCALE_M = 1e-3
 VELOCITY_SCALE = 1.0
