@@ -694,24 +694,26 @@ class LaneRollout:
         """
         if not 1 <= len(params) <= self.lanes:
             raise ValueError(f"1..{self.lanes} runs per call, got {len(params)}")
-        runs = [np.ascontiguousarray(p, dtype=float) for p in params]
-        lanes = np.ascontiguousarray(np.stack(runs + [runs[0]] * (self.lanes - len(runs))))
-        tables = np.ascontiguousarray(np.stack([discretization(p[:N_PARAMETERS]) for p in lanes]))
+        lanes, tables = self.stacked(params)
         inputs = np.ascontiguousarray(inputs, dtype=float)
         n = inputs.shape[0]
         z, u = np.empty((self.lanes, n)), np.empty((self.lanes, n))
         states = np.zeros(self.n_state * self.lanes)
-        fallbacks = np.zeros(self.lanes, dtype=np.int_)
-        status = self._function(lanes.ctypes.data, tables.ctypes.data, inputs.ctypes.data, n,
-                                states.ctypes.data, z.ctypes.data, u.ctypes.data, n,
-                                fallbacks.ctypes.data)
-        if status:
-            raise RuntimeError(f"the compiled lockstep rollout reported an error ({status})")
-        return [(z[l], u[l], int(fallbacks[l])) for l in range(len(runs))]
+        fallbacks = self.bind(lanes, tables, inputs, states, z, u)(0, n)
+        return [(z[l], u[l], int(fallbacks[l])) for l in range(len(params))]
+
+    def stacked(self, params: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """The lanes' params and :func:`discretization` tables, one C-contiguous row
+        per lane; fewer runs than lanes fill the free lanes with copies of the first."""
+        runs = [np.ascontiguousarray(p, dtype=float) for p in params]
+        lanes = np.ascontiguousarray(np.stack(runs + [runs[0]] * (self.lanes - len(runs))))
+        tables = np.ascontiguousarray(np.stack([discretization(p[:N_PARAMETERS]) for p in lanes]))
+        return lanes, tables
 
     def bind(self, params: np.ndarray, tables: np.ndarray, inputs: np.ndarray, states: np.ndarray,
-             z: np.ndarray, u: np.ndarray) -> Callable[[int, int], None]:
-        """``advance(first, end)``: every lane over samples ``first..end``, in place.
+             z: np.ndarray, u: np.ndarray) -> Callable[[int, int], np.ndarray]:
+        """``advance(first, end)``: every lane over samples ``first..end``, in place;
+        it returns each lane's RK4 fallbacks in that call.
 
         ``params`` and ``tables`` are :attr:`lanes` rows (C-contiguous),
         ``states`` the lanes' loop states (lane-minor, :attr:`n_state` x
@@ -724,11 +726,12 @@ class LaneRollout:
         fallbacks = np.zeros(self.lanes, dtype=np.int_)
         counted = fallbacks.ctypes.data
 
-        def advance(first: int, end: int) -> None:
+        def advance(first: int, end: int) -> np.ndarray:
             status = function(p, t, w + 8 * n_inputs * first, end - first, x, zs + 8 * first,
                               us + 8 * first, stride, counted)
             if status:
                 raise RuntimeError(f"the compiled lockstep rollout reported an error ({status})")
+            return fallbacks
 
         return advance
 
@@ -746,11 +749,8 @@ class LaneSimulation:
                  controller: Controller | MultiSensorController):
         if not 1 <= len(cases) <= lanes.lanes:
             raise ValueError(f"1..{lanes.lanes} runs, got {len(cases)}")
-        runs = [loop_parameters(m, controller, g, d) for m, g, d in cases]
-        runs += [runs[0]] * (lanes.lanes - len(runs))
-        self._params = np.ascontiguousarray(np.stack(runs), dtype=float)
-        self._tables = np.ascontiguousarray(
-            np.stack([discretization(p[:N_PARAMETERS]) for p in self._params]))
+        self._params, self._tables = lanes.stacked(
+            [loop_parameters(m, controller, g, d) for m, g, d in cases])
         self._inputs = run_inputs(lanes.sensors)
         self.n_samples = self._inputs.shape[0]
         self.tool_position = np.empty((lanes.lanes, self.n_samples))
