@@ -95,3 +95,37 @@ def test_an_error_raised_while_handling_a_storage_failure_is_that_failure():
         message = storage_failure(exc)
     assert message is not None and "database or disk is full" in message
     assert storage_failure(AssertionError("a bug of ours")) is None
+
+
+def test_a_storage_failure_in_a_background_thread_is_one_warning_line(capsys):
+    """Optuna's heartbeat thread meets a full disk before the main thread
+    does (seen in CI): one warning line, no traceback; other errors in a
+    thread keep Python's traceback."""
+    import threading
+
+    import optuna
+
+    from tuner import cli
+
+    def heartbeat():
+        try:
+            raise sqlite3.OperationalError("database or disk is full")
+        except sqlite3.OperationalError as exc:
+            raise optuna.exceptions.StorageInternalError("commit failed") from exc
+
+    def bug():
+        raise ZeroDivisionError("a bug")
+
+    previous = threading.excepthook
+    threading.excepthook = cli._quiet_storage_failures
+    try:
+        for target in (heartbeat, bug):
+            thread = threading.Thread(target=target)
+            thread.start()
+            thread.join()
+    finally:
+        threading.excepthook = previous
+    err = capsys.readouterr().err
+    first, *rest = err.splitlines()
+    assert first == "warning: a background write failed: the study's storage failed: database or disk is full"
+    assert "Traceback" in rest[1] and "ZeroDivisionError: a bug" in err

@@ -247,7 +247,9 @@ def test_a_bad_study_file_with_workers_is_still_one_line_exit_2(tmp_path):
                              extra="workers = 2\nn_jobs_typo = 1")
     ran = subprocess.run([sys.executable, "-m", "tuner", "run", str(study_file)], cwd=tmp_path,
                          env=ENV, capture_output=True, text=True, timeout=120)
-    assert ran.returncode == 2
-    [line] = ran.stderr.splitlines()
+    assert ran.returncode == 2, ran.stderr
+    lines = ran.stderr.splitlines()
+    assert len(lines) == 1, ran.stderr
+    [line] = lines
     assert line.startswith(f"python -m tuner run: error: {study_file}: field 'n_jobs_typo': "
                            "unknown key (allowed: name, "), line

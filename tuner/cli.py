@@ -10,6 +10,7 @@ import argparse
 import os
 import shutil
 import sys
+import threading
 import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -450,6 +451,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
 
+def _quiet_storage_failures(hook: threading.ExceptHookArgs) -> None:
+    """A storage failure in a background thread (Optuna's trial heartbeat,
+    when the disk is full) is one warning line: the main thread meets the
+    same failure at its next write and reports it as the error."""
+    message = storage_failure(hook.exc_value) if hook.exc_value is not None else None
+    if message is None:
+        threading.__excepthook__(hook)
+    else:
+        print(f"warning: a background write failed: {message.split(' (')[0]}", file=sys.stderr)
+
+
 def _command(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -458,6 +470,7 @@ def _command(argv: Sequence[str] | None) -> int:
         print(f"{parser.prog} {args.command}: error: TUNER_LANES={lanes!r}: use 4 (runs side by "
               "side, the default) or 1 (one run at a time)", file=sys.stderr)
         return EXIT_INPUT_ERROR
+    threading.excepthook = _quiet_storage_failures
     try:
         return args.handler(args)
     except InputError as exc:

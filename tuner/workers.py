@@ -146,11 +146,15 @@ def prestart(workers: int) -> None:
 
 
 def release(now: bool = False) -> None:
-    """End the processes :func:`prestart` started (``now``: kill them)."""
+    """End the processes :func:`prestart` started (``now``: kill them).
+
+    Either way this waits for loky's manager thread, which frees the pool's
+    queues: a process that exits before it does leaves loky's resource
+    tracker to warn about leaked semaphores, a stray line after the error."""
     pool = _prestarted.pop("pool", None)
     _prestarted.clear()
     if pool is not None:
-        pool.shutdown(wait=not now, kill_workers=now)
+        pool.shutdown(wait=True, kill_workers=now)
 
 
 class _Executor:
