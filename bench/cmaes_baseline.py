@@ -18,6 +18,12 @@ Parameters
     180 when ``--evaluations`` is not given either).
 --evaluations N : int
     Stop after N evaluations; with ``--seconds``, whichever comes first.
+--budget R : float
+    Stop once the evaluations simulated R run-equivalents (27 s of closed
+    loop each, the tuner's ``budget`` unit); with the others, whichever
+    comes first. ``bench/search_quality.py`` gives it a study's budget.
+--seed S : int
+    CMA-ES's seed (default 1).
 --jobs J : int
     Threads per evaluation (``Evaluator(n_jobs=J)``; default: all cores).
 --out FILE.csv : path
@@ -73,21 +79,23 @@ PENALTY_PER_VIOLATION = 10.0
 COLUMNS = ("elapsed_s", "evaluation", "V_C2", "V", "feasible")
 
 
-def score(evaluator: Evaluator, x: np.ndarray) -> tuple[float, float | None, float | None, bool]:
-    """CMA-ES's score of one point (logs of Kp, Ki, Kd, Tf), and V_C2, V, feasibility."""
+def score(evaluator: Evaluator, x: np.ndarray) -> tuple[float, float | None, float | None, bool, float]:
+    """CMA-ES's score of one point (logs of Kp, Ki, Kd, Tf), and V_C2, V,
+    feasibility and the run-equivalents simulated."""
     spec = {"type": "pid", **{k: float(math.exp(v)) for k, v in zip(PARAMETERS, x)}}
     try:
         controller = from_dict(spec)
     except ControllerError:  # exp overflowed: not a controller
-        return DIVERGED_SCORE, None, None, False
+        return DIVERGED_SCORE, None, None, False, 0.0
     evaluation = evaluator.evaluate_role(controller, "C2")
+    simulated = evaluation.simulated_runs
     v_c2 = evaluation.V_C2
     if v_c2 is None or not math.isfinite(v_c2):
-        return DIVERGED_SCORE, None, evaluation.V, False
+        return DIVERGED_SCORE, None, evaluation.V, False, simulated
     if evaluation.feasible:
-        return v_c2, v_c2, evaluation.V, True
+        return v_c2, v_c2, evaluation.V, True, simulated
     penalty = PENALTY_BASE + PENALTY_PER_VIOLATION * len(evaluation.violations)
-    return v_c2 + penalty, v_c2, evaluation.V, False
+    return v_c2 + penalty, v_c2, evaluation.V, False, simulated
 
 
 def _cell(value: float | None) -> str:
@@ -98,33 +106,38 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, help="wall-time budget (default 180)")
     parser.add_argument("--evaluations", type=int, help="evaluation budget")
+    parser.add_argument("--budget", type=float, help="budget in simulated run-equivalents")
+    parser.add_argument("--seed", type=int, default=SEED, help=f"CMA-ES's seed (default {SEED})")
     parser.add_argument("--jobs", type=int, default=None, help="threads per evaluation")
     parser.add_argument("--out", type=Path, required=True, help="CSV file, one line per evaluation")
     args = parser.parse_args(argv)
-    if args.seconds is None and args.evaluations is None:
+    if args.seconds is None and args.evaluations is None and args.budget is None:
         args.seconds = 180.0
-    if (args.seconds is not None and args.seconds <= 0) or (
-            args.evaluations is not None and args.evaluations < 1):
-        parser.error("--seconds and --evaluations must be positive")
+    if any(value is not None and value <= 0 for value in (args.seconds, args.evaluations, args.budget)):
+        parser.error("--seconds, --evaluations and --budget must be positive")
     if args.jobs is not None and args.jobs < 1:
         parser.error("--jobs must be at least 1")
 
     reference = load(REFERENCE).spec
     mean = np.log([reference[k] for k in PARAMETERS])
-    optimizer = CMA(mean=mean, sigma=SIGMA, seed=SEED)
+    optimizer = CMA(mean=mean, sigma=SIGMA, seed=args.seed)
     evaluator = Evaluator(n_jobs=args.jobs)
     print(f"plain CMA-ES over log(Kp, Ki, Kd, Tf) from {REFERENCE.name}: sigma {SIGMA}, "
-          f"seed {SEED}, population {optimizer.population_size}, {evaluator.n_jobs} thread(s), "
+          f"seed {args.seed}, population {optimizer.population_size}, {evaluator.n_jobs} thread(s), "
           f"budget {args.seconds if args.seconds is not None else '-'} s / "
-          f"{args.evaluations if args.evaluations is not None else '-'} evaluations", flush=True)
+          f"{args.evaluations if args.evaluations is not None else '-'} evaluations / "
+          f"{args.budget if args.budget is not None else '-'} run-equivalents", flush=True)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     best: tuple[float, float | None, np.ndarray] | None = None  # V_C2, V, x of the best feasible
     n = 0
+    simulated = 0.0
     start = time.monotonic()
 
     def budget_left() -> bool:
         if args.evaluations is not None and n >= args.evaluations:
+            return False
+        if args.budget is not None and simulated >= args.budget:
             return False
         return args.seconds is None or time.monotonic() - start < args.seconds
 
@@ -138,8 +151,9 @@ def main(argv: list[str] | None = None) -> int:
                 if not budget_left():
                     break
                 x = optimizer.ask()
-                value, v_c2, v, feasible = score(evaluator, x)
+                value, v_c2, v, feasible, runs = score(evaluator, x)
                 n += 1
+                simulated += runs
                 writer.writerow((f"{time.monotonic() - start:.3f}", n, _cell(v_c2), _cell(v),
                                  int(feasible)))
                 handle.flush()
@@ -156,11 +170,13 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.monotonic() - start
     stopped = "CMA-ES converged" if optimizer.should_stop() else "budget used"
     if best is None:
-        print(f"{stopped}: {n} evaluations in {elapsed:.1f} s, nothing feasible")
+        print(f"{stopped}: {n} evaluations ({simulated:.0f} run-equivalents) in {elapsed:.1f} s, "
+              "nothing feasible")
     else:
         params = ", ".join(f"{k} = {math.exp(v):.6g}" for k, v in zip(PARAMETERS, best[2]))
         v_text = "-" if best[1] is None else f"{best[1]:.4f}"
-        print(f"{stopped}: {n} evaluations in {elapsed:.1f} s; best feasible V_C2 = "
+        print(f"{stopped}: {n} evaluations ({simulated:.0f} run-equivalents) in {elapsed:.1f} s; "
+              f"best feasible V_C2 = "
               f"{best[0]:.4f} (V = {v_text} with C1 = C2) at {params}")
     print(f"(evaluations in {args.out})")
     return 0
