@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import optuna
 import pytest
 
@@ -110,3 +111,39 @@ def test_cmaes_restart_from_the_start_is_a_new_run_that_stops_above_its_own_best
 def test_an_unknown_restart_is_refused():
     with pytest.raises(ValueError, match="unknown restart 'nowhere'"):
         WarmStartCmaEs(DISTRIBUTIONS, None, sigma0=0.05, restart="nowhere")
+
+
+def test_cmaes_basins_alternates_exploring_runs_and_local_runs_at_the_best_distinct_ends():
+    """restart="basins": after an exploring run, local runs (cmaes' default
+    population, a smaller step) start at a finished run's best point and stop
+    above its value, until they have had as many trials as the exploring runs;
+    two ends within sigma0 of each other are one basin."""
+    start = {"a": 2.0, "b": 0.0}
+    sampler = WarmStartCmaEs(DISTRIBUTIONS, start, sigma0=0.05, seed=3, restart="basins",
+                             population=20, patience=2)
+    sampler.tell(start, 3.0, True)
+    kinds = []
+    for _ in range(3000):
+        params = sampler.ask()
+        x = sampler._to_unit(params)
+        value = float(((x - 0.7) ** 2).sum()) + 0.3 * math.cos(40 * x[0])   # many basins
+        before = sampler.restarts
+        sampler.tell(params, value, True)
+        if sampler.restarts != before:
+            kinds.append(sampler._local)
+            if sampler._local:   # a local run: at a known run end, stopped above its value
+                ends = [v for v, y in sampler.basins() if np.array_equal(y, sampler._run_best_x)]
+                assert ends and sampler.threshold == ends[0]
+                assert sampler._cma.population_size < 20
+                assert np.linalg.norm(sampler._cma.mean - sampler._run_best_x) < 1e-12
+            else:
+                assert max(abs(sampler._cma.mean - sampler._to_unit(start))) < 1e-12
+                assert sampler._cma.population_size == 20
+    assert True in kinds and False in kinds[1:]
+    local, exploring = sampler._trials[True], sampler._trials[False]
+    assert 0.5 < local / exploring < 2.0
+    basins = sampler.basins()
+    assert basins == sorted(basins, key=lambda end: end[0])
+    assert all(np.linalg.norm(x - y) > 0.05 for i, (_, x) in enumerate(basins)
+               for _, y in basins[i + 1:])
+    assert sampler._best[0] <= basins[0][0]

@@ -61,13 +61,14 @@ class SamplerKind:
 
 
 #: Where a stalled CMA-ES restarts (:class:`tuner.samplers.WarmStartCmaEs`).
-RESTARTS = ("best", "start")
+RESTARTS = ("best", "start", "basins")
 
 
 SAMPLERS: dict[str, SamplerKind] = {kind.name: kind for kind in (
     SamplerKind("cmaes", "CMA-ES, warm-started at the best stored or enqueued trial, "
                          "step sigma0 a fraction of each range, restarted when it stalls (restart: "
-                         "at the best or from the start)", True, False, True),
+                         "at the best, from the start, or basins: from the start and locally "
+                         "at the best few basins in turn)", True, False, True),
     SamplerKind("tpe", "multivariate TPE with the constant liar", False, True, False),
     SamplerKind("gp", "Gaussian-process Bayesian optimization, slow past ~1000 trials, "
                       "needs PyTorch (pip install '.[gp]')",

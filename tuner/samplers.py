@@ -22,8 +22,12 @@ from optuna.trial import TrialState
 
 from tuner.sampler_kinds import RESTARTS, SAMPLERS, SamplerKind, sampler_help
 
-__all__ = ["FACTORIES", "RESTARTS", "SamplerKind", "SAMPLERS", "WarmStartCmaEs", "make_sampler",
+__all__ = ["BASINS", "FACTORIES", "RESTARTS", "SamplerKind", "SAMPLERS", "WarmStartCmaEs", "make_sampler",
            "sampler_help"]
+
+
+#: How many of the best distinct run ends ``restart="basins"`` restarts local runs at.
+BASINS = 3
 
 
 class WarmStartCmaEs(optuna.samplers.BaseSampler):
@@ -49,6 +53,16 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
       on ``c2_best`` (population 48): IPOP restarts at the best seldom
       improved a converged run, while runs from the start with other seeds
       end in other basins (94.15, 94.18, 95.12; README *Search progress*).
+    * ``restart="basins"``: BIPOP-style, runs of two kinds in turn, each
+      kind given about half of the trials. An exploring run is a run from
+      the start, as ``"start"``'s. A local run starts at one of the
+      :data:`BASINS` best distinct run ends (the best point of a finished
+      run; two ends closer than ``sigma0`` are one basin), with a step of
+      ``sigma0 * 10**(-2u)``, ``u`` uniform on [0, 1], and cmaes' default
+      population: it refines a basin an exploring run found, at the cost
+      of a few hundred trials, where an IPOP restart at the best spends
+      thousands. Trials are stopped early above the run's own best, the
+      basin's value for a local run.
 
     Why not Optuna's ``CmaEsSampler``: it re-reads, and with pruned trials
     deep-copies, every trial at every sample and stores its state in the
@@ -81,6 +95,10 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         self._start_point = mean
         self._start_value = math.inf     # the objective at x0, once told
         self._run_best = math.inf        # the best feasible value of the current run
+        self._run_best_x = mean          # and its point
+        self._ends: list[tuple[float, np.ndarray]] = []   # finished runs' bests ("basins")
+        self._local = False              # the current run is a local one ("basins")
+        self._trials = {False: 0, True: 0}   # points told, exploring and local runs
         self.restarts = 0
         self._start(mean)
 
@@ -106,14 +124,18 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
             params[name] = float(min(max(value, d.low), d.high))
         return params
 
-    def _start(self, mean: np.ndarray) -> None:
+    def _start(self, mean: np.ndarray, sigma: float | None = None, local: bool = False) -> None:
+        """A new CMA-ES run at ``mean``: step ``sigma`` (default ``sigma0``),
+        the study's population, or cmaes' default for a ``local`` run."""
         bounds = np.tile([0.0, 1.0], (len(self._names), 1))
         import cmaes
 
-        self._cma = cmaes.CMA(mean=mean, sigma=self._sigma0, bounds=bounds,
-                              seed=int(self._rng.integers(1, 2**31 - 2)),
-                              population_size=self._population)
-        self._population = self._cma.population_size
+        self._cma = cmaes.CMA(mean=mean, sigma=self._sigma0 if sigma is None else sigma,
+                              bounds=bounds, seed=int(self._rng.integers(1, 2**31 - 2)),
+                              population_size=None if local else self._population)
+        if not local:
+            self._population = self._cma.population_size
+        self._local = local
         self._told: list[tuple[np.ndarray, float]] = []
         self._stalled = 0
         self._generation_best = self._run_best
@@ -124,7 +146,7 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         early (its run's best), or None for the study's incumbent: a run
         from the start ranks its trials by their values, not by bounds
         above a better run's best."""
-        if self._restart == "start" and math.isfinite(self._run_best):
+        if self._restart in ("start", "basins") and math.isfinite(self._run_best):
             return self._run_best
         return None
 
@@ -141,7 +163,8 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         run's best, and the start's value (a run from the start begins there)."""
         if value < self._best[0]:
             self._best = (value, x)
-        self._run_best = min(self._run_best, value)
+        if value < self._run_best:
+            self._run_best, self._run_best_x = value, x
         if np.array_equal(x, self._start_point):
             self._start_value = min(self._start_value, value)
 
@@ -165,6 +188,7 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
         if feasible:
             self._feasible(x, value)
         self._told.append((x, value))
+        self._trials[self._local] += 1
         if len(self._told) < self._cma.population_size:
             return
         self._cma.tell(self._told)
@@ -183,6 +207,9 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
             self._run_best = self._start_value
             self._start(self._start_point)
             return
+        if self._restart == "basins":
+            self._restart_basins(log)
+            return
         # IPOP: each restart samples more widely around the best.
         self._population = min(int(self._population * self._growth), self._max_population)
         log.info("cmaes: restart %d at the best point (value %.4f) after %d generations "
@@ -190,6 +217,34 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
                  self._stalled, self._population)
         self._run_best = self._best[0]
         self._start(self._best[1])
+
+    def basins(self) -> list[tuple[float, np.ndarray]]:
+        """The :data:`BASINS` best distinct ends of the finished runs, best
+        first: an end within ``sigma0`` (unit-cube distance) of a better one
+        is the same basin."""
+        distinct: list[tuple[float, np.ndarray]] = []
+        for value, x in sorted(self._ends, key=lambda end: end[0]):
+            if all(np.linalg.norm(x - y) > self._sigma0 for _, y in distinct):
+                distinct.append((value, x))
+        return distinct[:BASINS]
+
+    def _restart_basins(self, log: logging.Logger) -> None:
+        if math.isfinite(self._run_best):
+            self._ends.append((self._run_best, self._run_best_x))
+        basins = self.basins()
+        if basins and self._trials[True] < self._trials[False]:
+            value, x = basins[int(self._rng.integers(len(basins)))]
+            sigma = self._sigma0 * 10.0 ** (-2.0 * self._rng.random())
+            log.info("cmaes: restart %d, a local run at a basin of value %.4f (%d known), step "
+                     "%.4f; best of all %.4f", self.restarts, value, len(basins), sigma,
+                     self._best[0])
+            self._run_best, self._run_best_x = value, x
+            self._start(x, sigma, local=True)
+            return
+        log.info("cmaes: restart %d from the start, an exploring run (population %d); best of "
+                 "all %.4f", self.restarts, self._population, self._best[0])
+        self._run_best, self._run_best_x = self._start_value, self._start_point
+        self._start(self._start_point)
 
     # --- Optuna's sampler interface ---
     def infer_relative_search_space(self, study, trial):
