@@ -80,3 +80,16 @@ def test_readme_is_short_and_shows_the_study_format_early() -> None:
     headings = [i for i, line in enumerate(lines[:100], 1)
                 if re.match(r"^#{1,4}\s+study[- ]files?\b", line, re.I)]
     assert headings, "README.md has no 'Study files' heading in its first 100 lines"
+
+
+def test_study_file_keys_documented() -> None:
+    """docs/study-files.md's table of keys names exactly the keys of the study-file
+    model (tuner.study.Study)."""
+    from tuner.study import Study
+
+    text = (ROOT / "docs" / "study-files.md").read_text(encoding="utf-8")
+    table = text.split("## Every key", 1)[1].split("\n## ", 1)[0]
+    documented = set(re.findall(r"^\| `([a-z_0-9]+)` \|", table, re.M))
+    assert documented == set(Study.model_fields), (
+        f"undocumented: {sorted(set(Study.model_fields) - documented)}; "
+        f"not keys: {sorted(documented - set(Study.model_fields))}")
