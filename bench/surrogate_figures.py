@@ -1,4 +1,4 @@
-"""Figures of the differentiable surrogate (objectives.surrogate), for the README.
+"""Figures of the differentiable surrogate (objectives.surrogate), for docs/measurements/refine.md.
 
 1. Time (medians, interleaved in one process) and memory of one surrogate
    value_and_gradient for role C2 (21 models and the 2 robustness runs, 54,000

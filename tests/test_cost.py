@@ -25,7 +25,7 @@ TABLE_II = {
 # printed one by the rounding of the inputs propagated through the weights,
 # plus the rounding of the printed result: that bound is what a gap may be.
 # BENCHMARK.md quotes 0.05 (Table I) and 0.02 (Table II); measured, the
-# largest gaps are 0.051 (Table I, D) and 0.06 (Table II, B): see README.
+# largest gaps are 0.051 (Table I, D) and 0.06 (Table II, B): see docs/reconstruction.md.
 # The tests check each gap against the measured gap plus a margin (tight, so
 # a change to the cost shows), and that margin against the rounding bound (so
 # the tight tolerance stays explained by the rounding of the printed tables).

@@ -5,8 +5,8 @@ from :data:`SAMPLERS`; :func:`tuner.samplers.make_sampler` makes each one.
 This table needs no Optuna, so that reading a study file (``show``, ``run
 --help``) does not import it.
 
-Why these defaults (measured on the shipped studies, see README *Search
-progress*): CMA-ES started at the reference PID, embedded in the structure,
+Why these defaults (measured on the shipped studies, see
+docs/measurements/cmaes-settings.md): CMA-ES started at the reference PID, embedded in the structure,
 with a small step and restarts at the best finds the designs next to it
 fastest (on the PID); on the 15 parameters of ``c2_best`` a population four
 times cmaes' default and restarts from the start as new runs end lower (a

@@ -52,7 +52,7 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
       as the first run did; the study keeps the best of all runs. Measured
       on ``c2_best`` (population 48): IPOP restarts at the best seldom
       improved a converged run, while runs from the start with other seeds
-      end in other basins (94.15, 94.18, 95.12; README *Search progress*).
+      end in other basins (94.15, 94.18, 95.12; docs/measurements/cmaes-settings.md).
     * ``restart="basins"``: BIPOP-style, runs of two kinds in turn, each
       kind given about half of the trials. An exploring run is a run from
       the start, as ``"start"``'s. A local run starts at one of the
