@@ -38,6 +38,8 @@ MAX_ORDER = 40
 MAX_MAGNITUDE = 1e50
 #: The largest controller file read, bytes (an order-40 ss file is ~40 kB).
 MAX_FILE_BYTES = 1_000_000
+#: The longest ``name`` or ``description`` accepted, characters.
+MAX_TEXT_CHARS = 10_000
 _REQUIRED = {"pid": ("Kp", "Ki", "Kd", "Tf"), "tf": ("num", "den"), "ss": ("A", "B", "C", "D")}
 _OPTIONAL = ("type", "Ts", "name", "description", "provenance")
 #: The key of a controller file's provenance (:class:`Provenance`): the
@@ -336,9 +338,44 @@ def _bounded(array: np.ndarray) -> bool:
         return bool(np.max(np.abs(array)) <= MAX_MAGNITUDE)
 
 
+def _text(spec: dict, key: str) -> str:
+    """The checked ``name`` or ``description`` of a file: a string of at most
+    :data:`MAX_TEXT_CHARS` characters that can be written as UTF-8."""
+    value = spec[key]
+    if not isinstance(value, str):
+        raise ControllerError(f"'{key}' must be a string, got {_shown(value)}")
+    if len(value) > MAX_TEXT_CHARS:
+        raise ControllerError(f"'{key}' has {len(value):,} characters; at most "
+                              f"{MAX_TEXT_CHARS:,} are allowed (shorten it)")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ControllerError(f"'{key}' holds a lone surrogate ({_shown(value)}); "
+                              "write it as valid Unicode text") from None
+    return value
+
+
+def _texts(spec: dict) -> dict[str, str]:
+    """The checked ``name`` and ``description`` of a file, those present."""
+    return {key: _text(spec, key) for key in ("name", "description") if key in spec}
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object's keys and values (``object_pairs_hook``); a key given
+    twice is refused (JSON would keep the last one silently)."""
+    obj: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in obj:
+            raise ControllerError(f"key {json.dumps(key)} appears twice in one object "
+                                  "(keep one)")
+        obj[key] = value
+    return obj
+
+
 def from_dict(spec: Any) -> Controller | MultiSensorController:
     """Validate a controller description (the file's JSON object)."""
-    if isinstance(spec, dict) and spec.get("type") in MULTI_SENSOR_TYPES:
+    if isinstance(spec, dict) and isinstance(spec.get("type"), str) \
+            and spec["type"] in MULTI_SENSOR_TYPES:
         return _multi_sensor_from_dict(spec)
     return _single_from_dict(spec)
 
@@ -370,10 +407,7 @@ def _multi_sensor_from_dict(spec: dict) -> MultiSensorController:
         except ControllerError as exc:
             raise ControllerError(f"'{name}': {exc}") from None
     _check_order(sum(p.order for p in parts.values()))
-    clean = {"type": kind, **{name: part.spec for name, part in parts.items()}}
-    for key in ("name", "description"):
-        if key in spec:
-            clean[key] = spec[key]
+    clean = {"type": kind, **{name: part.spec for name, part in parts.items()}, **_texts(spec)}
     if PROVENANCE in spec:
         clean[PROVENANCE] = _provenance(spec[PROVENANCE])
     return MultiSensorController(clean, parts)
@@ -393,6 +427,8 @@ def _single_from_dict(spec: Any) -> Controller:
     kind = spec.get("type")
     if kind is None:
         raise ControllerError(f"missing key 'type' (one of {types})")
+    if not isinstance(kind, str):
+        raise ControllerError(f"'type' must be a string, one of {types}; got {_shown(kind)}")
     if kind in MULTI_SENSOR_TYPES:
         raise ControllerError(f"type '{kind}' cannot be a part of another controller "
                               f"(use one of {', '.join(STRUCTURES)})")
@@ -426,14 +462,20 @@ def _single_from_dict(spec: Any) -> Controller:
         _check_order(max(num.size, den.size) - 1)
         with np.errstate(over="ignore"):
             num, den = num / den[0], den / den[0]
-        if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+        if not (_bounded(num) and _bounded(den)):   # the cap holds after the division too
             raise ControllerError(f"'den[0]' = {spec['den'][0]!r} is too small to divide the "
-                                  "coefficients by (write den = [1, a1, .., an])")
+                                  f"coefficients by: they would exceed {MAX_MAGNITUDE:g} in "
+                                  "magnitude (write den = [1, a1, .., an])")
         clean = {"type": "tf", "num": num.tolist(), "den": den.tolist()}
         A, B, C, D = tf_state_space(num, den)
     else:
         A = _array(spec, "A")
-        B, C, D_arr = _array(spec, "B").ravel(), _array(spec, "C").ravel(), _array(spec, "D")
+        B, C, D_arr = _array(spec, "B"), _array(spec, "C"), _array(spec, "D")
+        for key, array in (("B", B), ("C", C)):   # one input, one output
+            if array.ndim > 1:
+                raise ControllerError(f"'{key}' must be a list of numbers (one per state), "
+                                      f"got shape {'x'.join(map(str, array.shape))}")
+        B, C = B.ravel(), C.ravel()
         n = B.size
         _check_order(n)
         if A.size == 0 and n == 0:
@@ -447,9 +489,7 @@ def _single_from_dict(spec: Any) -> Controller:
             raise ControllerError(f"'D' must be a single number, got {json.dumps(spec['D'])}")
         D = float(D_arr.ravel()[0])
         clean = {"type": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": D}
-    for key in ("name", "description"):
-        if key in spec:
-            clean[key] = spec[key]
+    clean.update(_texts(spec))
     if PROVENANCE in spec:
         clean[PROVENANCE] = _provenance(spec[PROVENANCE])
     return Controller(clean, np.ascontiguousarray(A, dtype=float), np.asarray(B, dtype=float),
@@ -475,7 +515,9 @@ def load(path: str | Path) -> Controller | MultiSensorController:
         raise ControllerFileError(path, "not a text file (expected a JSON controller)") from None
     try:
         # Integers as floats: no digit limit, and a too large one becomes inf.
-        spec = json.loads(text, parse_int=float)
+        spec = json.loads(text, parse_int=float, object_pairs_hook=_unique_keys)
+    except ControllerError as exc:   # a key given twice
+        raise ControllerFileError(path, str(exc)) from None
     except json.JSONDecodeError as exc:
         raise ControllerFileError(path, f"not valid JSON ({exc.msg} at line {exc.lineno}, "
                                   f"column {exc.colno})") from None

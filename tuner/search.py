@@ -437,11 +437,21 @@ def warm_start(study: optuna.Study, loaded: LoadedStudy) -> dict[str, float] | N
     if best is not None and set(best.params) == set(distributions):
         return dict(best.params)
     for _, controller in loaded.enqueued:
-        params = loaded.structure.params_of(controller, loaded.space)
-        if params is not None and all(d.low <= params[k] <= d.high
-                                      for k, d in distributions.items()):
+        params = _params_in_space(loaded, controller)
+        if params is not None:
             return params
     return None
+
+
+def _params_in_space(loaded: LoadedStudy, controller: Controller) -> dict[str, float] | None:
+    """The structure's parameters of ``controller`` if they lie inside the
+    study's space, else None (not a point of the structure, or outside a
+    narrowed range)."""
+    params = loaded.structure.params_of(controller, loaded.space)
+    distributions = loaded.structure.distributions(loaded.space)
+    if params is None or not all(d.low <= params[k] <= d.high for k, d in distributions.items()):
+        return None
+    return params
 
 
 def study_sampler(study: optuna.Study, loaded: LoadedStudy, seed: int | None = None
@@ -628,8 +638,9 @@ class _StopOnInterrupt:
 def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
              starts: Sequence[tuple[str, dict[str, float]]] = ()) -> None:
     """Evaluate the study file's controllers, then ``starts`` (label, the
-    structure's parameters), first (once, when the study is new)."""
-    files = [(entry, controller, loaded.structure.params_of(controller, loaded.space))
+    structure's parameters), first (once, when the study is new). A controller
+    outside the space is evaluated and stored without parameters."""
+    files = [(entry, controller, _params_in_space(loaded, controller))
              for entry, controller in loaded.enqueued]
     for entry, controller, params in [*files, *((e, None, p) for e, p in starts)]:
         source = f"enqueued: {entry}"
@@ -641,8 +652,8 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
         if params is not None:
             study.enqueue_trial(params, user_attrs={"source": source}, skip_if_exists=True)
             continue
-        # Not expressible in this structure's parameters: stored as a finished
-        # trial without parameters, so it still counts as a result.
+        # Not expressible in this structure's parameters, or outside the space:
+        # stored as a finished trial without parameters, so it still counts as a result.
         values, attrs = objective.values(controller)
         attrs["source"] = source
         if values is None:

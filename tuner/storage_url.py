@@ -16,6 +16,8 @@ __all__ = ["SQLITE_TIMEOUT_S", "resolve_sqlite_url", "sqlite_path", "storage_pro
 
 #: How long an SQLite connection waits for another process's lock (seconds).
 SQLITE_TIMEOUT_S = 60
+#: The first 16 bytes of every SQLite database file.
+SQLITE_HEADER = b"SQLite format 3\x00"
 
 
 def sqlite_path(url: str) -> Path | None:
@@ -40,6 +42,12 @@ def storage_problem(url: str) -> str | None:
     if "://" not in url:
         return f"{url!r} is not a database URL (e.g. sqlite:///results/NAME.db)"
     database = sqlite_path(url)
+    if url.startswith("sqlite:") and ("?" in url or any(
+            part.startswith("file:") for part in (database.parts if database else ()))):
+        # SQLite's URI form (file:..?mode=memory&uri=true) would create a
+        # file with that literal name, or keep nothing.
+        return ("an sqlite URL takes a plain file path, without '?' options or a 'file:' URI "
+                "(e.g. sqlite:///results/NAME.db)")
     if database is None:
         if url.startswith("sqlite:"):
             return ("an in-memory SQLite database keeps nothing after the run; name a file, "
@@ -53,7 +61,21 @@ def storage_problem(url: str) -> str | None:
         return f"cannot write {folder} (check the path and its permissions)"
     if database.exists() and (not database.is_file() or not os.access(database, os.R_OK | os.W_OK)):
         return f"cannot write {database}"
+    if database.exists() and not _sqlite_or_empty(database):
+        return (f"{database} exists and is not an SQLite database (name another file, or move "
+                "that one away)")
     return None
+
+
+def _sqlite_or_empty(database: Path) -> bool:
+    """Whether ``database`` starts as an SQLite database does, or is empty
+    (optuna-dashboard started first leaves a 0-byte file: an empty database)."""
+    try:
+        with open(database, "rb") as file:
+            head = file.read(len(SQLITE_HEADER))
+    except OSError:
+        return False
+    return head in (b"", SQLITE_HEADER)
 
 
 def _can_create(folder: Path) -> bool:

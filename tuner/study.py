@@ -34,6 +34,8 @@ DEFAULT_SIGMA0 = 0.04
 OBJECTIVES = {"C1": ("V_nom",) + bm.MEASURE_NAMES,
               "C2": ("V_C2", "V", "V_nom", "V1", "V2") + bm.MEASURE_NAMES}
 DEFAULT_OBJECTIVE = {"C1": "V_nom", "C2": "V_C2"}
+#: The largest seed a study file may give: every sampler takes 0 .. 2**32 - 1.
+MAX_SEED = 2**32 - 1
 
 
 def study_names(name: str, target: str) -> dict[str, str]:
@@ -94,6 +96,13 @@ class Study(BaseModel):
     def _storage_given(cls, value: str | None) -> str | None:
         if value is not None and not value.strip():
             raise ValueError("empty; remove the key for the default sqlite:///results/NAME.db")
+        return value
+
+    @field_validator("seed")
+    @classmethod
+    def _seed_in_range(cls, value: int | None) -> int | None:
+        if value is not None and not 0 <= value <= MAX_SEED:
+            raise ValueError(f"must be from 0 to {MAX_SEED} (2**32 - 1), got {value}")
         return value
 
     @field_validator("structure")
