@@ -11,6 +11,8 @@ API and on the page rendered by headless Chromium.
 
 from __future__ import annotations
 
+import http.client
+import importlib.util
 import json
 import math
 import os
@@ -19,6 +21,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 import urllib.request
 import wsgiref.simple_server
 
@@ -228,3 +231,45 @@ def test_dashboard_command_errors_are_one_line(tmp_path):
     assert done.returncode == 2
     assert done.stderr.strip().count("\n") == 0 and "no study stored yet" in done.stderr
     assert f"python -m tuner run {study_file}" in done.stderr
+
+
+def _bench(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_dashboard_serves_a_team_with_an_idle_connection_open(tmp_path):
+    """``python -m tuner dashboard`` (waitress): 8 concurrent clients and one
+    connection that sent a request line and stays open; every request is
+    answered in time (the single-threaded wsgiref server stalled them all
+    behind the idle one), and bad client input gets a 4xx."""
+    bench = _bench("dashboard_requests")
+    study_file = bench.make_study(tmp_path, trials=40)
+    started = time.monotonic()
+    with bench.dashboard(study_file) as base:
+        answers = bench.measure(base, clients=8, idle=1, rounds=3, timeout=30)
+    assert time.monotonic() - started < 120
+    assert len(answers) == 8 * 3 * len(bench.REQUESTS)
+    for path, bad, status, _ in answers:
+        assert (400 <= status < 500) if bad else status == 200, (path, status)
+    assert max(seconds for *_, seconds in answers) < 30
+
+
+@pytest.mark.parametrize("path", ["/api/studies/1?after=zz", "/api/studies/1?after=-1",
+                                  "/api/studies/1?after=%C2%B2", "/static/../..",
+                                  "/static/..%2f..", "/static/nothing", "/favicon.ico"])
+def test_bad_client_input_is_4xx_not_500(truth_study, dashboard, path):
+    # Sent without an Accept-Encoding header (as curl sends): static files failed on it.
+    connection = http.client.HTTPConnection(dashboard.removeprefix("http://"), timeout=30)
+    try:
+        connection.putrequest("GET", path, skip_accept_encoding=True)
+        connection.endheaders()
+        status = connection.getresponse().status
+    finally:
+        connection.close()
+    if path == "/favicon.ico":
+        assert status == 200
+    else:
+        assert 400 <= status < 500, (path, status)

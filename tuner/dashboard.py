@@ -13,6 +13,11 @@ with its bound as value, as Optuna's own pruned trials have. Everything else
 is optuna-dashboard's own: the constraints the tuner stores (the
 ``constraints`` system attribute) make it draw infeasible trials gray in the
 history and slice plots.
+
+It is served by waitress, whose threads answer the requests of many clients
+at once: a client that sent half a request and stays idle holds no thread,
+and is closed after :data:`IDLE_TIMEOUT_S`. Bad client input is a 4xx answer
+(:func:`client_errors`), never a 500.
 """
 
 from __future__ import annotations
@@ -20,10 +25,12 @@ from __future__ import annotations
 import abc
 import copy
 import functools
+import json
+import logging
 import math
-import wsgiref.simple_server
-from collections.abc import Callable, Container
+from collections.abc import Callable, Container, Iterable
 from typing import Any
+from urllib.parse import parse_qs
 
 import optuna
 from optuna.storages import BaseStorage
@@ -34,10 +41,16 @@ from tuner.errors import InputError
 from tuner.storage import sqlite_path
 from tuner.study import LoadedStudy
 
-__all__ = ["FeasibleBestStorage", "bound_as_value", "dashboard_app", "serve"]
+__all__ = ["FeasibleBestStorage", "bound_as_value", "client_errors", "dashboard_app", "serve"]
 
 #: The dashboard's study view, whose ``best_trials`` it reads for the Best Trial box.
 STUDY_VIEW = "/api/studies/<study_id:int>"
+#: Threads answering requests: one per watcher of a team, and more.
+THREADS = 8
+#: Seconds after which a connection that sends nothing is closed.
+IDLE_TIMEOUT_S = 30
+#: Query parameters optuna-dashboard reads as whole numbers >= 0.
+COUNT_PARAMETERS = ("after",)
 
 
 def _feasible(trial: FrozenTrial) -> bool:
@@ -128,9 +141,30 @@ def _only_feasible_best(view: Callable) -> Callable:
     return wrapped
 
 
-def dashboard_app(storage_url: str):
+def client_errors(app: Callable) -> Callable:
+    """``app`` answering 400 to the bad client input optuna-dashboard answers
+    500 to: a count parameter (``?after=zz``) that is not a whole number >= 0.
+    A request without an ``Accept-Encoding`` header is served as one that
+    accepts only the identity encoding (optuna-dashboard's static files read
+    the header and failed without it)."""
+
+    def checked(environ: dict, start_response: Callable) -> Iterable[bytes]:
+        environ.setdefault("HTTP_ACCEPT_ENCODING", "identity")
+        query = parse_qs(environ.get("QUERY_STRING", ""), keep_blank_values=True)
+        for name in COUNT_PARAMETERS:
+            if any(not value.isascii() or not value.isdigit() for value in query.get(name, ())):
+                body = json.dumps({"reason": f"'{name}' must be a whole number >= 0"}).encode()
+                start_response("400 Bad Request", [("Content-Type", "application/json"),
+                                                   ("Content-Length", str(len(body)))])
+                return [body]
+        return app(environ, start_response)
+
+    return checked
+
+
+def dashboard_app(storage_url: str) -> Callable:
     """The optuna-dashboard WSGI app (a Bottle app) of ``storage_url``, best
-    trials feasible."""
+    trials feasible, bad client input answered 4xx (:func:`client_errors`)."""
     import optuna_dashboard
 
     app = optuna_dashboard.wsgi(FeasibleBestStorage(optuna.storages.get_storage(storage_url)))
@@ -142,12 +176,7 @@ def dashboard_app(storage_url: str):
     else:  # a dashboard release that renamed its view: fail loudly, not silently wrong
         raise RuntimeError(f"optuna-dashboard has no view {STUDY_VIEW}; tuner's dashboard "
                            "needs a matching optuna-dashboard release")
-    return app
-
-
-class _QuietHandler(wsgiref.simple_server.WSGIRequestHandler):
-    def log_message(self, format: str, *args: Any) -> None:  # one line per request is noise
-        pass
+    return client_errors(app)
 
 
 def serve(loaded: LoadedStudy, host: str = "127.0.0.1", port: int = 8080,
@@ -163,15 +192,21 @@ def serve(loaded: LoadedStudy, host: str = "127.0.0.1", port: int = 8080,
     if database is not None and not database.exists():
         raise InputError(f"{loaded.path}: no study stored yet ({database} does not exist); "
                          f"run: python -m tuner run {loaded.path}")
+    import waitress
+
     storage = optuna.storages.get_storage(url)
     stored = {s.study_name for s in storage.get_all_studies()}
+    # Waitress warns of a queue of requests waiting for a thread: a moment's load, not news.
+    logging.getLogger("waitress.queue").setLevel(logging.ERROR)
     try:
-        server = wsgiref.simple_server.make_server(host, port, dashboard_app(url),
-                                                   handler_class=_QuietHandler)
+        server = waitress.create_server(dashboard_app(url), host=host, port=port,
+                                        threads=THREADS, channel_timeout=IDLE_TIMEOUT_S)
     except OSError as exc:
         raise InputError(f"cannot listen on {host}:{port} ({exc.strerror or exc}); "
                          "choose another --port") from None
-    base = f"http://{host}:{server.server_port}/dashboard"
+    # Several addresses (e.g. localhost: IPv4 and IPv6): the first one's port.
+    listening = getattr(server, "effective_port", None) or server.effective_listen[0][1]
+    base = f"http://{host}:{listening}/dashboard"
     print(f"optuna-dashboard of {url} (best trials: feasible only)")
     for role in settings.roles:
         name = settings.study_name(role)
@@ -182,8 +217,8 @@ def serve(loaded: LoadedStudy, host: str = "127.0.0.1", port: int = 8080,
     if ready is not None:
         ready(base)
     try:
-        server.serve_forever()
+        server.run()
     except KeyboardInterrupt:
         pass
     finally:
-        server.server_close()
+        server.close()
