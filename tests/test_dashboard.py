@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 import wsgiref.simple_server
 
@@ -273,3 +274,33 @@ def test_bad_client_input_is_4xx_not_500(truth_study, dashboard, path):
         assert status == 200
     else:
         assert 400 <= status < 500, (path, status)
+
+
+def _post(base: str, path: str, body: bytes, content_type: str | None) -> int:
+    request = urllib.request.Request(base + path, data=body, method="POST")
+    if content_type is not None:
+        request.add_header("Content-Type", content_type)
+    try:
+        with urllib.request.urlopen(request, timeout=30) as response:
+            return response.status
+    except urllib.error.HTTPError as exc:
+        return exc.code
+
+
+def test_post_body_not_a_json_object_is_400(tmp_path):
+    url = f"sqlite:///{(tmp_path / 'post.db').as_posix()}"
+    study = optuna.create_study(study_name="post", storage=url)
+    study.add_trial(optuna.trial.create_trial(value=1.0))
+    server = wsgiref.simple_server.make_server("127.0.0.1", 0, dashboard_app(url))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    base = f"http://127.0.0.1:{server.server_port}"
+    try:
+        for body, kind in ((b"abc", None), (b"abc", "application/json"), (b"[]", "application/json"),
+                           (b"\xff", "application/json")):
+            assert _post(base, "/api/studies", body, kind) == 400, body
+        assert _post(base, "/api/trials/1/tell", b"", None) == 400     # empty: {}, no "state"
+        assert _post(base, "/api/studies", b'{"study_name": "new", "directions": ["minimize"]}',
+                     "application/json") == 201
+    finally:
+        server.shutdown()
+        server.server_close()

@@ -25,6 +25,7 @@ from __future__ import annotations
 import abc
 import copy
 import functools
+import io
 import json
 import logging
 import math
@@ -141,22 +142,51 @@ def _only_feasible_best(view: Callable) -> Callable:
     return wrapped
 
 
+def _bad_request(start_response: Callable, reason: str) -> list[bytes]:
+    body = json.dumps({"reason": reason}).encode()
+    start_response("400 Bad Request", [("Content-Type", "application/json"),
+                                       ("Content-Length", str(len(body)))])
+    return [body]
+
+
+def _json_object_body(environ: dict) -> str | None:
+    """Why the body of a POST or PUT is not a JSON object (None if it is),
+    read and put back as ``application/json``; an empty body is ``{}``
+    (optuna-dashboard's views read ``request.json`` as an object)."""
+    try:
+        length = int(environ.get("CONTENT_LENGTH") or 0)
+    except ValueError:
+        return "Content-Length must be a whole number"
+    body = (environ["wsgi.input"].read(length) if length > 0 else b"") or b"{}"
+    try:
+        parsed = json.loads(body)
+    except ValueError:   # not JSON, or not UTF-8
+        parsed = None
+    if not isinstance(parsed, dict):
+        return "the request's body must be a JSON object"
+    environ.update({"wsgi.input": io.BytesIO(body), "CONTENT_LENGTH": str(len(body)),
+                    "CONTENT_TYPE": "application/json"})
+    return None
+
+
 def client_errors(app: Callable) -> Callable:
     """``app`` answering 400 to the bad client input optuna-dashboard answers
-    500 to: a count parameter (``?after=zz``) that is not a whole number >= 0.
-    A request without an ``Accept-Encoding`` header is served as one that
-    accepts only the identity encoding (optuna-dashboard's static files read
-    the header and failed without it)."""
+    500 to: a count parameter (``?after=zz``) that is not a whole number >= 0,
+    and a POST or PUT whose body is not a JSON object. A request without an
+    ``Accept-Encoding`` header is served as one that accepts only the identity
+    encoding (optuna-dashboard's static files read the header and failed
+    without it)."""
 
     def checked(environ: dict, start_response: Callable) -> Iterable[bytes]:
         environ.setdefault("HTTP_ACCEPT_ENCODING", "identity")
         query = parse_qs(environ.get("QUERY_STRING", ""), keep_blank_values=True)
         for name in COUNT_PARAMETERS:
             if any(not value.isascii() or not value.isdigit() for value in query.get(name, ())):
-                body = json.dumps({"reason": f"'{name}' must be a whole number >= 0"}).encode()
-                start_response("400 Bad Request", [("Content-Type", "application/json"),
-                                                   ("Content-Length", str(len(body)))])
-                return [body]
+                return _bad_request(start_response, f"'{name}' must be a whole number >= 0")
+        if environ.get("REQUEST_METHOD") in ("POST", "PUT"):
+            problem = _json_object_body(environ)
+            if problem is not None:
+                return _bad_request(start_response, problem)
         return app(environ, start_response)
 
     return checked
