@@ -12,9 +12,13 @@ must all be 0.
 Faults: kill -9 at a random moment of a new and of an old study; three
 workers on a new study; a 0-byte database file; optuna-dashboard started
 first on the new study's file and read while the run creates it; SIGTERM and
-SIGHUP mid-run; the disk full mid-run (a 3 MB tmpfs, where this user may
-mount one; the run must end with one line and exit code 2); a truncated, a
-garbage and an empty compiled rollout in the cache.
+SIGHUP mid-run; SIGTERM to three workers (no process may be left); the
+database file removed mid-run (one line, exit 2, and the same command starts
+anew); the results folder read-only mid-run (a read-only bind mount); the
+disk full mid-run (a 3 MB tmpfs, where this user may mount one; the run must
+end with one line and exit code 2); a truncated, a garbage and an empty
+compiled rollout in the cache; the database's folder read-only mid-run. A
+PostgreSQL server stopped mid-run is a test (tests/test_faults_midrun.py).
 """
 
 from __future__ import annotations
@@ -184,6 +188,78 @@ def disk_full(folder: Path) -> dict[int, float] | None:
     return completed(folder)
 
 
+def _mid_run(folder: Path, n_trials: int = 100_000, *args: str) -> subprocess.Popen:
+    """A run of the tiny study, once it has 3 complete trials."""
+    write_study(folder, n_trials=n_trials)
+    process = run(folder, *args)
+    while len(completed(folder)) < 3 and process.poll() is None:
+        time.sleep(0.05)
+    return process
+
+
+def _one_line_exit_2(label: str, process: subprocess.Popen, err: str) -> None:
+    errors = [line for line in err.splitlines() if "error:" in line]
+    if process.returncode != 2 or "Traceback" in err or len(errors) != 1:
+        raise RuntimeError(f"{label}: exit {process.returncode}: {err.strip()[-300:]}")
+
+
+def database_removed(folder: Path) -> dict[int, float]:
+    """The database file deleted mid-run: one line, exit 2; its trials went
+    with it (nothing to keep), and the same command starts the study anew."""
+    process = _mid_run(folder)
+    for suffix in ("", "-wal", "-shm"):
+        (folder / f"tiny.db{suffix}").unlink(missing_ok=True)
+    _, err = process.communicate(timeout=600)
+    _one_line_exit_2("database removed", process, err)
+    return {}
+
+
+def _read_only(path: Path) -> bool:
+    """``path`` made read-only for root too (a read-only bind mount); False
+    where this user cannot mount."""
+    if os.geteuid() != 0 or subprocess.run(["mount", "--bind", str(path), str(path)],
+                                           capture_output=True).returncode != 0:
+        return False
+    subprocess.run(["mount", "-o", "remount,ro,bind", str(path)], check=True)
+    return True
+
+
+def read_only_mid_run(folder: Path, part: str) -> dict[int, float] | None:
+    """The database's folder or the results folder made read-only mid-run
+    (a run's open files stay writable): the run ends cleanly or in one line
+    with exit 2; the mount is undone before the check."""
+    target = folder / part
+    target.mkdir(exist_ok=True)
+    process = _mid_run(folder, 60)
+    if not _read_only(target):
+        process.kill()
+        process.wait()
+        return None
+    try:
+        _, err = process.communicate(timeout=600)
+        if process.returncode != 0:
+            _one_line_exit_2(f"{part} read-only", process, err)
+        return completed(folder)
+    finally:
+        subprocess.run(["umount", "--lazy", str(target)], check=True)
+
+
+def workers_sigterm(folder: Path) -> dict[int, float]:
+    """SIGTERM to a run of three workers: exit 143, and no process of it left."""
+    import psutil
+
+    process = _mid_run(folder, 100_000, "--workers", "3")
+    time.sleep(2.0)
+    family = psutil.Process(process.pid).children(recursive=True)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    _, alive = psutil.wait_procs(family, timeout=30)
+    if process.returncode != 128 + signal.SIGTERM or "Traceback" in err or alive:
+        raise RuntimeError(f"SIGTERM to three workers: exit {process.returncode}, "
+                           f"{len(alive)} processes left: {err.strip()[-200:]}")
+    return completed(folder)
+
+
 def damaged_cache(folder: Path, damage: str) -> dict[int, float]:
     cache = folder / "cache"
     write_study(folder, n_trials=2)
@@ -209,7 +285,11 @@ def main() -> None:
                ("dashboard first, new study", dashboard_first, None),
                ("disk full mid-run", disk_full, None),
                ("SIGTERM mid-run", lambda f: signal_mid_run(f, signal.SIGTERM), None),
-               ("SIGHUP mid-run", lambda f: signal_mid_run(f, signal.SIGHUP), None)]
+               ("SIGHUP mid-run", lambda f: signal_mid_run(f, signal.SIGHUP), None),
+               ("SIGTERM, three workers", workers_sigterm, None),
+               ("database removed mid-run", database_removed, None),
+               ("results read-only mid-run", lambda f: read_only_mid_run(f, "results"), None),
+               ("database folder read-only", lambda f: read_only_mid_run(f, "."), None)]
     faults += [(f"{damage} compiled rollout", lambda f, d=damage: damaged_cache(f, d), damage)
                for damage in ("truncated", "garbage", "empty")]
     faults = [fault for fault in faults if args.only in fault[0]]
@@ -222,7 +302,7 @@ def main() -> None:
                 before = inject(folder)
                 if before is None:
                     skipped += 1
-                    print(f"{label:<28} skipped: this user cannot mount a tmpfs here")
+                    print(f"{label:<28} skipped: this user cannot mount here")
                     continue
                 lost, usable = check(folder, before, env)
             except Exception as exc:  # noqa: BLE001 - counted and shown

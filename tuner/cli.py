@@ -286,7 +286,7 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         # argparse prints the whole usage (several lines for run) before the message.
-        self.exit(EXIT_INPUT_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(EXIT_INPUT_ERROR, f"{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n")
 
 
 def _examples(*commands: str) -> str:
@@ -464,6 +464,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
 
+def one_line(message: str) -> str:
+    """``message`` with its control characters escaped (a path given with a
+    carriage return or newline in it), so that an error stays one line."""
+    return "".join(c if c.isprintable() or c == " " else repr(c)[1:-1] for c in message)
+
+
 def _quiet_storage_failures(hook: threading.ExceptHookArgs) -> None:
     """A storage failure in a background thread (Optuna's trial heartbeat,
     when the disk is full) is one warning line: the main thread meets the
@@ -487,13 +493,14 @@ def _command(argv: Sequence[str] | None) -> int:
     try:
         return args.handler(args)
     except InputError as exc:
-        print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{parser.prog} {args.command}: error: {one_line(str(exc))}", file=sys.stderr)
         return EXIT_INPUT_ERROR
     except BrokenPipeError:   # stdout's reader went away: see main
         raise
     except OSError as exc:  # a path the user gave cannot be written or read
         where = f"{exc.filename}: " if exc.filename else ""
-        print(f"{parser.prog} {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        print(f"{parser.prog} {args.command}: error: {one_line(f'{where}{exc.strerror or exc}')}",
+              file=sys.stderr)
         return EXIT_INPUT_ERROR
     except KeyboardInterrupt:
         print(f"{parser.prog} {args.command}: interrupted", file=sys.stderr)
@@ -502,5 +509,5 @@ def _command(argv: Sequence[str] | None) -> int:
         message = storage_failure(exc)
         if message is None:
             raise
-        print(f"{parser.prog} {args.command}: error: {message}", file=sys.stderr)
+        print(f"{parser.prog} {args.command}: error: {one_line(message)}", file=sys.stderr)
         return EXIT_INPUT_ERROR

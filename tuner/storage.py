@@ -16,6 +16,7 @@ import copy
 import datetime
 import json
 import math
+import os
 import random
 import sqlite3
 import time
@@ -35,6 +36,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 # The URL checks, which need no database package, are tuner.storage_url's; here
 # for the modules that open storages.
+from tuner.errors import DatabaseFileGone
 from tuner.storage_url import SQLITE_TIMEOUT_S, resolve_sqlite_url, sqlite_path, storage_problem
 
 __all__ = ["TrialLimitReached", "TunerStorage", "fail_orphaned_trials", "has_optuna_tables",
@@ -114,6 +116,25 @@ class TunerStorage(RDBStorage):
         #: The number of the trial this process created last (``add_trial``
         #: returns none; with several workers it is not the local count).
         self.last_number: int | None = None
+        #: An SQLite database's file and its identity (device, inode) once
+        #: opened: a file removed under a run would otherwise take its
+        #: trials into the unlinked inode, or into a new empty file.
+        self._file = sqlite_path(self.url)
+        self._file_id = self._identity()
+
+    def _identity(self) -> tuple[int, int] | None:
+        try:
+            stat = os.stat(self._file) if self._file is not None else None
+        except FileNotFoundError:
+            return None
+        return None if stat is None else (stat.st_dev, stat.st_ino)
+
+    def _check_file(self) -> None:
+        """Raise Optuna's storage error if the database file is gone or replaced."""
+        if self._file is not None and self._file_id is not None \
+                and self._identity() != self._file_id:
+            raise optuna.exceptions.StorageInternalError(
+                f"{self._file}: removed or replaced during the run") from DatabaseFileGone(self._file)
 
     def _create_new_trial(self, study_id: int, template_trial: FrozenTrial | None = None
                           ) -> FrozenTrial:
@@ -128,6 +149,7 @@ class TunerStorage(RDBStorage):
         Without a template (``ask``), or on a database other than SQLite and
         PostgreSQL, Optuna's path (with the limit check).
         """
+        self._check_file()
         statements = self._fast_statements()
         if template_trial is None or not statements:
             return super()._create_new_trial(study_id, template_trial)
