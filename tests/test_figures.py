@@ -30,6 +30,7 @@ from conftest import ROOT
 import tuner.report as rp
 from objectives import benchmark as bm
 from objectives import constraints
+from objectives import linear_analysis as la
 from objectives.controller import load
 from objectives.disturbances import disturbances
 from objectives.models import NOMINAL
@@ -86,7 +87,7 @@ def stopped_study(tmp_path_factory):
 
 def test_c2_best_is_conditionally_stable_with_both_margins_in_the_legend():
     controller = load(C2_BEST)
-    analysis = rp.analyze_loop(NOMINAL, controller, "low")
+    analysis = la.analyze_loop(NOMINAL, controller, "low")
     m = analysis.margins
     # The numbers: lower GM 0.476 (the legend said only "GM -6.4 dB").
     assert m.lower_gain == pytest.approx(0.4763, abs=5e-4)
@@ -99,7 +100,7 @@ def test_c2_best_is_conditionally_stable_with_both_margins_in_the_legend():
     assert radius(0.98 * m.lower_gain) > 1 > radius(1.02 * m.lower_gain)
     assert radius(0.98 * m.upper_gain) < 1 < radius(1.02 * m.upper_gain)
     assert analysis.conditionally_stable
-    label = rp.margin_label(analysis, rp.K1_VALUES["low"])
+    label = rp.margin_label(analysis, la.K1_VALUES["low"])
     assert "conditionally stable" in label
     assert "GM lower 0.476 (-6.4 dB) at 26.4 Hz, upper 2.63 (+8.4 dB)" in label
 
@@ -110,7 +111,7 @@ def test_a_loop_without_a_lower_margin_is_plainly_stable():
 
     k = 600.0
     L = control.tf([k * bm.SAMPLE_TIME], [1.0, -1.0, 0.0], bm.SAMPLE_TIME)
-    m = rp.margins(L)
+    m = la.margins(L)
     assert np.isnan(m.lower_gain)
     assert m.upper_gain == pytest.approx(1 / (k * bm.SAMPLE_TIME), rel=1e-8)
     assert rp.gain_margins_text(m, at=False) == f"GM lower none, upper {m.upper_gain:.3g} " \

@@ -18,7 +18,9 @@ from conftest import ROOT
 import tuner.report as rp
 from objectives import benchmark as bm
 from objectives import constraints
+from objectives import linear_analysis as la
 from objectives.controller import from_dict, load
+from objectives.evaluate import Evaluator
 from objectives.models import NOMINAL
 
 REFERENCE = ROOT / "studies" / "reference_pid.json"
@@ -136,7 +138,7 @@ def test_margins_agree_with_python_control_on_a_known_loop(k):
     Ts = bm.SAMPLE_TIME
     L = control.tf([k * Ts], [1.0, -1.0, 0.0], Ts)
     gm, pm, sm, wpc, wgc, _ = control.stability_margins(L, method="poly")
-    m = rp.margins(L)
+    m = la.margins(L)
     assert m.gain == pytest.approx(gm, rel=1e-8)
     assert m.phase_deg == pytest.approx(pm, rel=1e-8)
     assert 2 * np.pi * m.gain_hz == pytest.approx(wpc, rel=1e-8)
@@ -157,7 +159,7 @@ def test_margins_agree_with_python_control_on_a_known_loop(k):
 def test_loop_margins_agree_with_the_benchmark_stability_check(slope):
     """The loop gain's margins predict the spectral radius of the repo's own closed loop."""
     controller = load(REFERENCE)
-    m = rp.margins(rp.loop_gain(NOMINAL.parameter_vector, controller, slope))
+    m = la.margins(la.loop_gain(NOMINAL.parameter_vector, controller, slope))
     radius = lambda **kw: constraints.spectral_radius(NOMINAL.parameters, controller, slope, **kw)
     assert radius(gain=0.99 * m.gain) < 1 < radius(gain=1.01 * m.gain)
     extra = int(np.floor(m.delay_samples))
@@ -175,9 +177,9 @@ def test_controller_system_is_the_transfer_function():
         size = max(len(num), len(den))
         tf = control.tf(np.pad(num, (0, size - len(num))), np.pad(den, (0, size - len(den))),
                         bm.SAMPLE_TIME)
-        f = rp.frequency_grid_hz(0.1, points=50)
-        got = rp.frequency_response(rp.controller_system(c), f)
-        want = rp.frequency_response(tf, f)
+        f = la.frequency_grid_hz(0.1, points=50)
+        got = la.frequency_response(la.controller_system(c), f)
+        want = la.frequency_response(tf, f)
         np.testing.assert_allclose(got.magnitude, want.magnitude, rtol=1e-9)
         np.testing.assert_allclose(got.phase_deg, want.phase_deg, atol=1e-7)
 
@@ -327,7 +329,7 @@ def test_compare_puts_designs_side_by_side(tmp_path, reference):
     reference_row = rows["reference PID (BENCHMARK.md test vector)"]
     V_C2 = reference["V1"] + bm.BETA_2 * reference["V2"]
     assert reference_row[2:7] == ["77.68", "80.82", "79.97", "151.42", f"{V_C2:.2f}"]
-    tuned_V = rp.Evaluator().evaluate(load(tuned)).V
+    tuned_V = Evaluator().evaluate(load(tuned)).V
     assert rows["tuned PID"][5] == f"{tuned_V:.2f}"
     # Table I side by side: one column per design.
     assert len(rows["e1"]) == 1 + 2

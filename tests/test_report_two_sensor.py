@@ -15,6 +15,7 @@ from test_report import check_page
 import tuner.report as rp
 from objectives import benchmark as bm
 from objectives import constraints
+from objectives import linear_analysis as la
 from objectives.controller import from_dict, load
 from objectives.models import NOMINAL
 from objectives.plant import linearize_output
@@ -54,9 +55,9 @@ def test_channel_loop_gains_match_a_direct_computation(slope):
     ZOH plant (objectives.constraints.discrete_plant) and the parts' z^-1 transfer functions."""
     controller = from_dict(ACC40)
     phi, gamma = constraints.discrete_plant(NOMINAL.parameters, slope)
-    channels = rp.channel_loop_gains(NOMINAL.parameter_vector, controller, slope)
+    channels = la.channel_loop_gains(NOMINAL.parameter_vector, controller, slope)
     assert list(channels) == ["motor", "tool_acceleration"]
-    total = rp.loop_gain(NOMINAL.parameter_vector, controller, slope)
+    total = la.loop_gain(NOMINAL.parameter_vector, controller, slope)
     f_hz = np.array([0.7, 5.3, 12.0, 47.0, 310.0])
     largest_a = 0.0
     for f in f_hz:
@@ -73,7 +74,7 @@ def test_channel_loop_gains_match_a_direct_computation(slope):
         assert complex(total(z)) == pytest.approx(sum(direct.values()), rel=1e-7)
         largest_a = max(largest_a, abs(direct["tool_acceleration"]))
     # The analysis shows the same numbers: the total's and each channel's magnitude.
-    analysis = rp.analyze_loop(NOMINAL, controller, slope, f_hz)
+    analysis = la.analyze_loop(NOMINAL, controller, slope, f_hz)
     z = np.exp(2j * np.pi * f_hz * bm.SAMPLE_TIME)
     for name in channels:
         np.testing.assert_allclose(analysis.channels[name].magnitude,
@@ -87,7 +88,7 @@ def test_channel_loop_gains_match_a_direct_computation(slope):
 def test_zero_acceleration_part_gives_the_motor_only_loop():
     motor_only, zero = load(REFERENCE), from_dict(ACC0)
     for slope in ("low", "high"):
-        want, got = rp.analyze_loop(NOMINAL, motor_only, slope), rp.analyze_loop(NOMINAL, zero, slope)
+        want, got = la.analyze_loop(NOMINAL, motor_only, slope), la.analyze_loop(NOMINAL, zero, slope)
         np.testing.assert_allclose(got.loop.magnitude, want.loop.magnitude, rtol=1e-9)
         np.testing.assert_allclose(got.loop.phase_deg, want.loop.phase_deg, atol=1e-7)
         np.testing.assert_allclose(got.sensitivity.magnitude, want.sensitivity.magnitude, rtol=1e-9)
@@ -102,14 +103,14 @@ def test_zero_acceleration_part_gives_the_motor_only_loop():
 
 def test_controller_system_has_one_input_per_part():
     controller = from_dict(ACC40)
-    system = rp.controller_system(controller)
+    system = la.controller_system(controller)
     assert (system.ninputs, system.noutputs, system.nstates) == (2, 1, 3)
     z = np.exp(2j * np.pi * 20.0 * bm.SAMPLE_TIME)
     response = np.asarray(system(z)).reshape(-1)
     for j, part in enumerate(controller.parts.values()):
-        assert response[j] == pytest.approx(complex(rp.controller_system(part)(z)), rel=1e-12)
+        assert response[j] == pytest.approx(complex(la.controller_system(part)(z)), rel=1e-12)
     # A motor-only controller keeps its SISO system.
-    siso = rp.controller_system(load(REFERENCE))
+    siso = la.controller_system(load(REFERENCE))
     assert (siso.ninputs, siso.noutputs) == (1, 1)
 
 
@@ -149,7 +150,7 @@ def test_two_sensor_report_writes_the_figures_and_names_both_parts(acc40_report)
     # Margins: the total per slope (as report.margins), then each channel alone.
     margins = {(r[0], r[1]): r for r in rows if r[1].startswith("k1_")}
     for slope in ("low", "high"):
-        k1 = f"k1_{slope} = {rp.K1_VALUES[slope]:g}"
+        k1 = f"k1_{slope} = {la.K1_VALUES[slope]:g}"
         total = margins[("C1 = C2: L = L_m + L_a", k1)]
         assert total[2] == f"{report.margins[('C1=C2', slope)].gain:.3f}"
         assert total[14].split(" (")[0] in ("stable", "conditionally stable")

@@ -24,15 +24,16 @@ from matplotlib.figure import Figure
 from objectives import benchmark as bm
 from objectives.controller import ControllerFileError, load, provenance_of
 from objectives.evaluate import Evaluation, Evaluator
+from objectives.linear_analysis import (K1_VALUES, LOOP_SLOPES, AnyController, LoopAnalysis,
+                                        analyze_loop, is_multi_sensor)
 from objectives.models import NOMINAL
 from tuner.errors import InputError
 from tuner.provenance import describe
-from tuner.report import (K1_VALUES, LOOP_SLOPES, SET_TITLES, AnyController, Block, FigureRef,
-                          Heading, LoopAnalysis, Paragraph, Report, Table, TimeRun, _fmt, _prepare,
-                          analyze_loop, channel_figure, controller_bode_figure, controller_name,
-                          controllers_blocks, disturbance_panel, gain_margins_text, is_multi_sensor,
-                          margins_table, save, shade_windows, simulate_runs, stability_text,
-                          structure_text, write_pages)
+from tuner.report import (SET_TITLES, Block, FigureRef, Heading, Paragraph, Report, Table, TimeRun,
+                          channel_figure, controller_bode_figure, controller_name,
+                          controllers_blocks, disturbance_panel, fmt, gain_margins_text,
+                          margins_table, prepare_out_dir, save, shade_windows, simulate_runs,
+                          stability_text, structure_text, write_pages)
 
 __all__ = ["COMPARE_FIGURES", "Design", "compare_files", "draw_time_overlay", "evaluate_designs",
            "summary_line"]
@@ -136,11 +137,11 @@ def loop_overlay_figure(designs: Sequence[Design], path: Path) -> Path:
             label = f"{d.label}, k1_{a.slope}"
             f = a.loop.f_hz
             ax_m.semilogx(f, a.loop.magnitude_db,
-                          label=f"{label}: {stability_text(a)}, PM {_fmt(a.margins.phase_deg, 1)}°,"
+                          label=f"{label}: {stability_text(a)}, PM {fmt(a.margins.phase_deg, 1)}°,"
                                 f"\n{gain_margins_text(a.margins, at=False)}", **style)
             ax_p.semilogx(f, a.loop.phase_deg, label=label, **style)
             ax_s.semilogx(f, a.sensitivity.magnitude_db,
-                          label=f"{label}: Ms {_fmt(a.margins.ms, 2)}", **style)
+                          label=f"{label}: Ms {fmt(a.margins.ms, 2)}", **style)
     title = "Loop gain L = P(z)·z⁻¹·C(z) of Mnom and sensitivity S = 1/(1+L)"
     if any(is_multi_sensor(d.controller) for d in designs):
         title += "\n(two-sensor designs: L = L_m + L_a, L_m = C_m·z⁻¹·G_qm, L_a = C_a·z⁻¹·G_a)"
@@ -179,8 +180,8 @@ def cost_comparison_table(designs: Sequence[Design]) -> Table:
     rows = []
     for d in designs:
         e = d.evaluation
-        rows.append([d.label, design_structure(d.controller), str(d.controller.order), _fmt(e.V_nom, 2),
-                     _fmt(e.V1, 2), _fmt(e.V2, 2), _fmt(e.V, 2), _fmt(e.V_C2, 2),
+        rows.append([d.label, design_structure(d.controller), str(d.controller.order), fmt(e.V_nom, 2),
+                     fmt(e.V1, 2), fmt(e.V2, 2), fmt(e.V, 2), fmt(e.V_C2, 2),
                      "yes" if e.feasible else f"no ({len(e.violations)} violations)"])
     return Table(["design", "structure", "order", "V_nom", "V1", "V2",
                   f"V = {bm.BETA_NOM} V_nom + V1 + {bm.BETA_2} V2", "V_C2", "feasible"], rows,
@@ -193,7 +194,7 @@ def measures_comparison_table(designs: Sequence[Design], set_name: str) -> Table
         cells = [name, bm.MEASURE_UNITS[name]]
         for d in designs:
             table = d.evaluation.measures.get(set_name)
-            cells.append("-" if table is None else _fmt(table[name]))
+            cells.append("-" if table is None else fmt(table[name]))
         rows.append(cells)
     title = {"nom": "Mnom", "M1": "M1 (worst over the set)", "M2": "M2 (worst over the set)"}
     return Table(["measure", "unit"] + [d.label for d in designs], rows,
@@ -218,7 +219,7 @@ def summary_line(design: Design) -> str:
     """One line of a design's V's and feasibility, e.g. ``"reference PID: V 151.42,
     V_nom 77.68, V1 80.82, V2 79.97, V_C2 104.82, feasible yes"``."""
     e = design.evaluation
-    cells = ", ".join(f"{name} {_fmt(getattr(e, name), 2)}" for name in ("V", "V_nom", "V1", "V2", "V_C2"))
+    cells = ", ".join(f"{name} {fmt(getattr(e, name), 2)}" for name in ("V", "V_nom", "V1", "V2", "V_C2"))
     feasible = "yes" if e.feasible else \
         f"no ({len(e.violations)} violation{'s' if len(e.violations) != 1 else ''})"
     record = provenance_of(design.controller)
@@ -237,7 +238,7 @@ def compare_files(paths: Sequence[str | Path], out_dir: str | Path | None = None
         controllers = [load(p) for p in paths]
     except ControllerFileError as exc:
         raise InputError(str(exc)) from None
-    out = _prepare(Path(out_dir) if out_dir else Path("results") / "compare")
+    out = prepare_out_dir(Path(out_dir) if out_dir else Path("results") / "compare")
     designs = evaluate_designs(paths, controllers, evaluator)
 
     report = Report(out, summary=[summary_line(d) for d in designs])
