@@ -204,12 +204,12 @@ def test_soft_measure_columns_follow_the_names():
     """The columns soft_measures_of fills and the penalties read are the named
     measures' (e1.. and Ts1.. consecutive, one per window)."""
     names = S.SOFT_MEASURE_NAMES
-    assert [names[S._PEAK_TO_PEAK + i] for i in range(len(bm.WINDOW_STARTS))] == [
+    assert [names[S.E1_COLUMN + i] for i in range(len(bm.WINDOW_STARTS))] == [
         f"e{i + 1}" for i in range(len(bm.WINDOW_STARTS))]
-    assert [names[S._SETTLING + i] for i in range(bm.SETTLING_WINDOWS)] == [
+    assert [names[S.TS1_COLUMN + i] for i in range(bm.SETTLING_WINDOWS)] == [
         f"Ts{i + 1}" for i in range(bm.SETTLING_WINDOWS)]
-    assert [names[j] for j in (S._T_NOISE, S._T_MAX, S._T_RMS, S._LIMIT_CYCLE)] == [
-        "T_NOISE", "T_MAX", "T_RMS", "limit_cycle_um"]
+    columns = (S.T_NOISE_COLUMN, S.T_MAX_COLUMN, S.T_RMS_COLUMN, S.LIMIT_CYCLE_COLUMN)
+    assert [names[j] for j in columns] == ["T_NOISE", "T_MAX", "T_RMS", "limit_cycle_um"]
 
 
 def test_objective_choices(pid):
