@@ -22,9 +22,10 @@ Two ways to advance the plant, both derived from the same expressions:
 
 The rollout over all samples runs the sample Function as C: CasADi generates
 the code, the system C compiler builds it once per controller order and
-method into a shared library cached on disk, and ctypes calls it (releasing
-the GIL, so threads run rollouts in parallel). Without a working compiler the
-same Function runs in CasADi's virtual machine, slower, with the same results.
+method into a shared library cached on disk (:mod:`objectives.compiled`), and
+ctypes calls it (releasing the GIL, so threads run rollouts in parallel). Without
+a working compiler the same Function runs in CasADi's virtual machine, slower,
+with the same results.
 
 Loop state ``[x (8), xc (order), delay line (4) per sensor]``; the motor's
 delay line holds ``qm`` at the previous four samples, so ``y_k = qm(t_k - d Ts)
@@ -37,15 +38,8 @@ acceleration; every function here takes the loop's sensors.
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import importlib.resources
 import logging
-import os
-import shutil
-import subprocess
-import tempfile
 import threading
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +49,7 @@ import numpy as np
 import scipy.linalg
 
 from objectives import benchmark as bm
+from objectives.compiled import cache_dir, compile_library, fill_template, load_symbol
 from objectives.controller import Controller, MultiSensorController
 from objectives.disturbances import disturbances
 from objectives.kernels import KERNEL_FLAGS, KernelError, zoh_kernel
@@ -65,7 +60,6 @@ from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
 log = logging.getLogger(__name__)
 
 DELAY_LINE = 4  # taps: enough for Td = 2 ms
-_COMPILE_FLAGS = ("-fPIC", "-shared", "-Wl,-Bsymbolic")   # after the optimization flags
 METHODS = ("exact", "rk4")
 
 #: Gear segments, from the most negative deflection: slopes kh, km, kl, km, kh.
@@ -358,117 +352,6 @@ def exact_step_function(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY) ->
 
 # --- Compiled rollout ----------------------------------------------------------
 
-def cache_dir() -> Path:
-    """Where compiled rollouts live: ``$TUNER_CACHE_DIR`` or ``~/.cache/tuner``."""
-    root = os.environ.get("TUNER_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "tuner")
-    return Path(root)
-
-
-def fill_template(file: str, /, **values) -> str:
-    """The C template ``objectives/drivers/<file>`` (package data) with each
-    ``{key}`` placeholder replaced by ``values[key]`` (positional-only: a
-    template may have a placeholder called ``name``)."""
-    template = importlib.resources.files("objectives").joinpath("drivers").joinpath(file).read_text()
-    for key, value in values.items():
-        template = template.replace("{" + key + "}", str(value))
-    return template
-
-
-def compile_library(name: str, functions: list[ca.Function], driver: str,
-                    symbols: Sequence[str] | None = None,
-                    optimize: Sequence[str] = ("-O2",)) -> Path | None:
-    """Build ``functions`` and a rollout driver into a cached shared library.
-
-    ``driver`` is the C source of the library's entry points, ``symbols``
-    (default ``<name>_rollout``). A cached library is used only if its
-    checksum matches the one written beside it when it was built and it
-    names those symbols; otherwise
-    (truncated, garbage, empty, another library under the name) it is built
-    again: loading a truncated library crashes the process (SIGBUS).
-    """
-    compiler = os.environ.get("CC") or "cc"
-    if os.environ.get("TUNER_NO_COMPILE") or shutil.which(compiler) is None:
-        return None
-    symbols = tuple(symbols or (f"{name}_rollout",))
-    flags = (*optimize, *_COMPILE_FLAGS)
-    with tempfile.TemporaryDirectory() as tmp:
-        generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        for function in functions:
-            generator.add(function)
-        generator.generate(tmp + os.sep)
-        works = ", ".join(f"{f.name()}_work" for f in functions)
-        source = ("#include <stdlib.h>\n#include <string.h>\n"
-                  + Path(tmp, f"{name}.c").read_text()
-                  + fill_template("alloc.c", prefix=name, works=works) + driver)
-        digest = hashlib.sha256((source + compiler + " ".join(flags)).encode()).hexdigest()
-        target = cache_dir() / f"{name}_{digest[:16]}.so"
-        checksum = target.with_suffix(".sha256")
-        if _verified(target, checksum, symbols):
-            return target
-        if target.exists():
-            log.warning("the cached rollout %s cannot be verified (no checksum, or another "
-                        "one); building it again", target.name)
-        Path(tmp, "rollout.c").write_text(source)
-        partial = None
-        try:
-            target.parent.mkdir(parents=True, exist_ok=True)
-            _remove_stale_parts(target.parent)
-            partial = Path(tempfile.mkstemp(dir=target.parent, suffix=".so.part")[1])
-            subprocess.run([compiler, *flags, str(Path(tmp, "rollout.c")), "-o", str(partial)],
-                           check=True, capture_output=True, text=True)
-            for symbol in symbols:   # a compiler that wrote nothing usable (CC=/bin/true) fails here
-                _load(partial, symbol)
-            _write_atomically(checksum, hashlib.sha256(partial.read_bytes()).hexdigest())
-            os.replace(partial, target)  # atomic: concurrent builders never see half a file
-        except (OSError, AttributeError, subprocess.CalledProcessError) as exc:
-            detail = getattr(exc, "stderr", "") or str(exc)
-            log.warning("compiling the rollout failed, using CasADi's VM (slower): %s",
-                        detail.strip().splitlines()[-1] if detail.strip() else exc)
-            return None
-        finally:
-            if partial is not None:
-                partial.unlink(missing_ok=True)
-    return target
-
-
-def _load(library: Path, symbol: str):
-    """The exported rollout of ``library``; OSError or AttributeError if it has none."""
-    return getattr(ctypes.CDLL(str(library)), symbol)
-
-
-def _verified(library: Path, checksum: Path, symbols: Sequence[str]) -> bool:
-    """Whether ``library`` is the one built here: its checksum matches and it
-    names ``symbols``. Not loaded to find out: a process keeps the first
-    library it loaded from a path, even after the file is replaced."""
-    try:
-        data = library.read_bytes()
-        return (checksum.read_text().strip() == hashlib.sha256(data).hexdigest()
-                and all(symbol.encode() in data for symbol in symbols))
-    except OSError:
-        return False
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    partial = path.with_name(f"{path.name}.{os.getpid()}.part")
-    partial.write_text(text)
-    os.replace(partial, path)
-
-
-#: Build leftovers older than this are a killed build's (a build takes seconds).
-_STALE_PART_S = 3600.0
-
-
-def _remove_stale_parts(folder: Path) -> None:
-    now = time.time()
-    for part in folder.glob("*.part"):
-        try:
-            if now - part.stat().st_mtime > _STALE_PART_S:
-                part.unlink()
-        except OSError:
-            pass   # another process removed or is writing it
-
-
 def _compile_rollout(order: int, method: str,
                      sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> tuple[Path, str] | None:
     """The cached library and exported symbol of one loop's rollout."""
@@ -529,7 +412,7 @@ class Rollout:
         function = None
         if built is not None:
             try:
-                function = _load(*built)
+                function = load_symbol(*built)
             except (OSError, AttributeError) as exc:   # verified, yet not loadable here
                 log.warning("loading the rollout failed, using CasADi's VM (slower): %s", exc)
         self.compiled = function is not None
@@ -677,7 +560,7 @@ class LaneRollout:
                  library: Path, symbol: str):
         self.order, self.sensors, self.lanes = order, sensors, lanes
         self.n_state = step_function(order, sensors=sensors).size1_in(0)
-        function = _load(library, symbol)
+        function = load_symbol(library, symbol)
         function.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] + [ctypes.c_void_p] * 3 + [
             ctypes.c_long, ctypes.c_void_p]
         function.restype = ctypes.c_int
@@ -929,7 +812,7 @@ def simulate(model_parameters: np.ndarray, controller: Controller | MultiSensorC
 
 
 __all__ = ["DISCRETIZATION_SIZE", "LANES", "LaneRollout", "LaneRun", "LaneSimulation", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout", "Simulation",
-           "benchmark_inputs", "cache_dir", "discretization", "exact_step_function",
-           "gear_segment", "loop_parameters", "loop_symbols", "plant_rhs", "rollout", "run_inputs",
+           "benchmark_inputs", "cache_dir", "compile_library", "discretization", "exact_step_function",
+           "fill_template", "gear_segment", "loop_parameters", "loop_symbols", "plant_rhs", "rollout", "run_inputs",
            "lane_rollout", "segment_function", "simulate", "simulate_many", "step_function",
            "zoh_function"]

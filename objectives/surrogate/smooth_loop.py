@@ -1,6 +1,6 @@
 """The smooth closed loop: one sample with the softplus gear, its transposed
 Jacobian, and :class:`Engine`, which rolls them out forward and backward
-(compiled C through :mod:`objectives.loop`'s build layer, else CasADi's VM).
+(compiled C through :mod:`objectives.compiled`, else CasADi's VM).
 The mathematics: ``docs/surrogate.md``.
 """
 
@@ -14,6 +14,7 @@ import numpy as np
 
 from objectives import benchmark as bm
 from objectives import loop
+from objectives.compiled import compile_library, fill_template
 from objectives.plant import N_PARAMETERS, plant_rhs, rk4_step
 from objectives.sensors import MOTOR_ONLY, Sensor, loop_tag
 from objectives.surrogate.realizations import realization_size
@@ -78,7 +79,7 @@ class Engine:
     """Forward rollouts and reverse sweeps of the smooth loop for one controller
     order and one loop's sensors.
 
-    Compiled to C when possible (cached in :func:`objectives.loop.cache_dir`),
+    Compiled to C when possible (cached in :func:`objectives.compiled.cache_dir`),
     else run in CasADi's virtual machine.
     """
 
@@ -96,12 +97,12 @@ class Engine:
         self.name = f"tuner_surrogate_n{order}{loop_tag(sensors)}"
         library = None
         if compiled:
-            driver = loop.fill_template("surrogate.c", name=self.name,
-                                        step=self.step.name(), adjoint=self.adjoint_step.name(),
-                                        ns=self.n_state, ni=self.n_inputs, nr=self.n_real,
-                                        zbound=repr(float(bm.Z_BOUND)))
-            library = loop.compile_library(self.name, [self.step, self.adjoint_step], driver,
-                                           (f"{self.name}_forward", f"{self.name}_adjoint"))
+            driver = fill_template("surrogate.c", name=self.name,
+                                   step=self.step.name(), adjoint=self.adjoint_step.name(),
+                                   ns=self.n_state, ni=self.n_inputs, nr=self.n_real,
+                                   zbound=repr(float(bm.Z_BOUND)))
+            library = compile_library(self.name, [self.step, self.adjoint_step], driver,
+                                      (f"{self.name}_forward", f"{self.name}_adjoint"))
         self.compiled = library is not None
         if self.compiled:
             lib = ctypes.CDLL(str(library))
