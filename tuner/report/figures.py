@@ -21,7 +21,8 @@ from objectives.linear_analysis import (AnyController, LoopAnalysis, acceleratio
                                         controller_parts, controller_system, decibels,
                                         frequency_grid_hz, frequency_response)
 from objectives.models import Model
-from tuner.report.labels import CHANNELS, SET_TITLES, channel_names, gain_margins_text, stability_text
+from tuner.report.labels import (CHANNELS, SET_TITLES, channel_names, gain_margins_text,
+                                 stability_text)
 from tuner.report.runs import TimeRun, run_cost
 
 __all__ = ["BODE_RANGE_DB", "CHANNEL_COLOR", "CHANNEL_STYLE", "DPI", "SLOPE_STYLE",
@@ -34,7 +35,6 @@ DPI = 100
 SLOPE_STYLE = {"low": dict(color="C1", linestyle="--"), "high": dict(color="C0", linestyle="-")}
 WINDOW_SHADES = ("#eef2f7", "#dde4ee")
 _LABEL_BOX = dict(boxstyle="round,pad=0.15", facecolor="white", edgecolor="none", alpha=0.85)
-
 
 
 def save(fig: Figure, path: Path) -> Path:
@@ -251,13 +251,11 @@ def _degree_locator():
     return MaxNLocator(nbins=9, steps=[1, 1.5, 3, 4.5, 9, 10])
 
 
-
 # --- 3. Loop gain, margins, sensitivity ------------------------------------------
 
 
 def _interp_log(f_hz: np.ndarray, values: np.ndarray, at_hz: float) -> float:
     return float(np.interp(math.log10(at_hz), np.log10(f_hz), values))
-
 
 
 def margin_label(loop: LoopAnalysis, k1_value: float) -> str:
@@ -343,7 +341,6 @@ def loop_figure(title: str, analyses: Sequence[LoopAnalysis], k1_values: dict[st
     for ax in (ax_m, ax_p, ax_s):
         ax.grid(True, which="both", alpha=0.35)
     return save(fig, path)
-
 
 
 #: Colour of each loop gain in a one-design channel figure (the total: ``"total"``).

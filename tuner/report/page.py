@@ -158,10 +158,9 @@ def render_html(title: str, blocks: Sequence[Block]) -> str:
             f"<h1>{html.escape(title)}</h1>\n{nav}\n" + "\n".join(body) + "\n</body>\n</html>\n")
 
 
-
+#: The HTML page and the Markdown tables a report writes in its folder.
 INDEX = "index.html"
 TABLES = "tables.md"
-
 
 
 @dataclass
@@ -185,7 +184,6 @@ class Report:
         return self.out_dir / INDEX
 
 
-
 def prepare_out_dir(out_dir: Path) -> Path:
     """Create ``out_dir`` and check that it can be written: an :class:`InputError`
     before any work, not a traceback after it."""
@@ -199,7 +197,6 @@ def prepare_out_dir(out_dir: Path) -> Path:
         raise InputError(f"{out_dir}: cannot write the report there "
                          f"({exc.strerror or exc})") from None
     return out_dir
-
 
 
 def write_pages(report: Report, title: str, blocks: list[Block]) -> None:

@@ -47,7 +47,6 @@ FIGURE_FILES = {
 }
 
 
-
 def design_report(out_dir: Path, c2: AnyController, c1: AnyController | None,
                   names: dict[str, str], comparisons: list[tuple[str, AnyController]] = (),
                   report: Report | None = None,
@@ -156,7 +155,6 @@ def design_report(out_dir: Path, c2: AnyController, c1: AnyController | None,
     return report, blocks
 
 
-
 def report_controller_files(c2_path: str | Path, c1_path: str | Path | None = None,
                             out_dir: str | Path | None = None,
                             evaluator: Evaluator | None = None) -> Report:
@@ -192,15 +190,12 @@ def report_study_file(study_path: str | Path, out_dir: str | Path | None = None,
     return study_report(Path(study_path), out_dir, evaluator)
 
 
-
 #: Study figure files per role; the suffix is "" for one study, "_c1"/"_c2" for target both.
 STUDY_FIGURES = ("history{}.png", "pareto{}.png", "importance{}.png")
 
 
-
 def _suffix(role: str, n_studies: int) -> str:
     return "" if n_studies == 1 else f"_{role.lower()}"
-
 
 
 def optimization_blocks(studies: dict[str, optuna.Study], out: Path, report: Report) -> list[Block]:

@@ -30,7 +30,6 @@ __all__ = ["HISTORY_KINDS", "MAX_PAIRS", "best_so_far", "draw_history", "draw_pa
 MAX_PAIRS = 6
 
 
-
 def _elapsed_s(frame: pd.DataFrame) -> np.ndarray:
     """Completion time of each trial [s] since the first trial started."""
     start = pd.to_datetime(frame["datetime_start"])

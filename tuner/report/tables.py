@@ -22,8 +22,8 @@ __all__ = ["PARETO_ROWS", "SET_COLUMNS", "best_trials_table", "controllers_block
            "structure_text", "study_table", "violations_table"]
 
 
+#: The column title of each set in Table I and the shown-models table.
 SET_COLUMNS = {"nom": "Mnom", "M1": "worst of M1", "M2": "worst of M2"}
-
 
 
 def fmt(value: float | None, digits: int = 3) -> str:
@@ -36,7 +36,6 @@ def fmt(value: float | None, digits: int = 3) -> str:
     if math.isinf(value):
         return "∞" if value > 0 else "-∞"
     return f"{value:.{digits}f}"
-
 
 
 def measures_table(evaluation: Evaluation, column_roles: dict[str, str]) -> Table:
@@ -171,16 +170,18 @@ def controllers_blocks(controllers: list[tuple[str, AnyController]]) -> list[Blo
             Code("\n\n".join(code))]
 
 
-
+#: Most rows of a Pareto table.
 PARETO_ROWS = 25
+#: The trial states the study table counts, in its order.
 _STATES = (("complete", optuna.trial.TrialState.COMPLETE), ("failed", optuna.trial.TrialState.FAIL),
            ("running", optuna.trial.TrialState.RUNNING), ("pruned", optuna.trial.TrialState.PRUNED),
            ("waiting", optuna.trial.TrialState.WAITING))
 
 
-
 def study_table(loaded, studies: dict[str, optuna.Study],
-                   best: dict[str, optuna.trial.FrozenTrial | None]) -> Table:
+                best: dict[str, optuna.trial.FrozenTrial | None]) -> Table:
+    """One row per study: structure, sampler, objectives, trial counts by state,
+    the feasible share and the best feasible trial (``loaded``: the study file)."""
     rows = []
     for role, study in studies.items():
         trials = study.get_trials(deepcopy=False)
@@ -201,7 +202,9 @@ def study_table(loaded, studies: dict[str, optuna.Study],
                   "best feasible"], rows, "Study", "llllllrl")
 
 
-def best_trials_table(studies, best) -> Table:
+def best_trials_table(studies: dict[str, optuna.Study],
+                      best: dict[str, optuna.trial.FrozenTrial | None]) -> Table:
+    """The V's each study's best feasible trial stored."""
     rows = []
     for role, study in studies.items():
         trial = best[role]
@@ -215,6 +218,7 @@ def best_trials_table(studies, best) -> Table:
 
 
 def pareto_table(study: optuna.Study) -> Table:
+    """The first :data:`PARETO_ROWS` trials of the Pareto set over the export criteria."""
     criteria, _ = pareto_criteria(study)
     frame = pareto_frame(study)
     extra = [c for c in ("V_nom", "V1", "V2", "V") if c not in criteria]
