@@ -12,8 +12,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-#: Links to documents written on another branch (issue 22); checked once they exist.
-PENDING = {ROOT / "docs" / "surrogate.md"}
 
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
 FENCED = re.compile(r"^[ \t]*(```|~~~).*?^[ \t]*\1[^\n]*$", re.M | re.S)
@@ -59,8 +57,6 @@ def test_relative_links_resolve(path: Path) -> None:
         if not is_relative(target):
             continue
         resolved = (path.parent / target.split("#", 1)[0]).resolve()
-        if resolved in PENDING and not resolved.exists():
-            continue
         if not resolved.exists():
             broken.append(f"{path.relative_to(ROOT)}:{number}: {target}")
         elif "#" in target and resolved.suffix == ".md" \
