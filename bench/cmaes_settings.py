@@ -33,7 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 from objectives.evaluate import Evaluator  # noqa: E402
 from tuner.samplers import WarmStartCmaEs  # noqa: E402
-from tuner.search import Objective, add_finished  # noqa: E402
+from tuner.objective import Objective  # noqa: E402
+from tuner.search import add_finished  # noqa: E402
 from tuner.study import load_study_file  # noqa: E402
 
 

@@ -17,7 +17,7 @@ from optuna.trial import TrialState
 from conftest import ROOT
 from tuner.cli import PROG, build_parser, main
 from tuner.eta import remaining_seconds
-from tuner.search import Progress
+from tuner.runtime import Progress
 
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)   # the trials n_trials counts

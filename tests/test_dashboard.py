@@ -29,7 +29,7 @@ from optuna.trial import TrialState
 from conftest import ROOT
 from objectives import benchmark as bm
 from tuner.dashboard import FeasibleBestStorage, dashboard_app
-from tuner.search import CONSTRAINTS_KEY, Objective
+from tuner.objective import CONSTRAINTS_KEY, Objective
 from tuner.study import load_study_file
 from objectives.evaluate import Evaluator
 
@@ -171,7 +171,7 @@ def test_rendered_page_shows_the_feasible_best(truth_study, dashboard):
 def test_trial_attributes_written_at_once(tmp_path):
     """TunerStorage.set_trial_attrs: the same stored attributes as one
     set_user_attr / set_trial_system_attr call each, in one statement."""
-    from tuner.search import _set_attrs
+    from tuner.objective import _set_attrs
     from tuner.storage import TunerStorage
 
     storage = TunerStorage(f"sqlite:///{(tmp_path / 'attrs.db').as_posix()}")

@@ -30,7 +30,7 @@ def neighbours(n, seed, structure="pid+notch"):
 
 
 def penalized(evaluation, objective, cost):
-    """What a search with ``violation_cost = cost`` ranks (tuner.search's rule)."""
+    """What a search with ``violation_cost = cost`` ranks (tuner.objective's rule)."""
     value = getattr(evaluation, objective)
     if value is None or cost is None or evaluation.feasible:
         return value
@@ -83,7 +83,7 @@ def test_lower_bound_grows_to_the_value(evaluator):
 
 def test_a_threshold_above_the_incumbent_stops_fewer_trials_and_changes_no_value(evaluator):
     # What a CMA-ES run from the start does: it stops trials only above its own best.
-    from tuner.search import Objective
+    from tuner.objective import Objective
     from tuner.study import load_study_file
 
     loaded = load_study_file(ROOT / "studies" / "c2_best.toml")
@@ -103,7 +103,8 @@ def test_the_cmaes_loop_stops_a_run_from_the_start_above_that_run_s_best(evaluat
     import optuna
 
     from tuner.samplers import WarmStartCmaEs
-    from tuner.search import Objective, add_finished, optimize_in_memory
+    from tuner.objective import Objective
+    from tuner.search import add_finished, optimize_in_memory
     from tuner.study import load_study_file
 
     loaded = load_study_file(ROOT / "studies" / "c2_pid.toml")

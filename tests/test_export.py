@@ -35,7 +35,7 @@ def measures(scale):
 
 def add(study, objectives, V_nom, V1, V2, feasible=True, controller=None, source="sampled",
         role="C2"):
-    """Add one COMPLETE trial following the tuner.search contract."""
+    """Add one COMPLETE trial following the tuner.objective contract."""
     controller = controller or pid(Kp=10 + V_nom)
     attrs = {"V_nom": V_nom, "V1": V1, "V2": V2, "V": 0.6 * V_nom + V1 + 0.3 * V2,
              "V_C2": V1 + 0.3 * V2}

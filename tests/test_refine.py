@@ -11,7 +11,7 @@ from optuna.trial import TrialState
 
 from test_run import load, tuner
 from tuner.refine import refine_trial
-from tuner.search import Objective
+from tuner.objective import Objective
 from objectives.evaluate import Evaluator
 from tuner.study import load_study_file
 

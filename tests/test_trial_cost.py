@@ -239,7 +239,7 @@ def test_samples_evaluated_ahead_in_processes_are_the_one_process_trials(tmp_pat
 
 def test_evaluating_ahead_goes_on_in_this_process_when_its_workers_die(tmp_path, caplog):
     from tuner.ahead import Ahead
-    from tuner.search import Objective
+    from tuner.objective import Objective
     from tuner.study import load_study_file
 
     loaded = load_study_file(budget_study(tmp_path, 60))
@@ -272,7 +272,7 @@ def test_evaluating_ahead_without_processes_evaluates_here(tmp_path, caplog, mon
     """Where no process can be started (a process limit, a sandbox), the search
     goes on in this process with the same outcomes."""
     from tuner import ahead
-    from tuner.search import Objective
+    from tuner.objective import Objective
     from tuner.study import load_study_file
 
     def refused():

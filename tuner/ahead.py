@@ -43,14 +43,14 @@ MAX_PROCESSES = 4
 
 
 class Evaluates(Protocol):
-    """What the workers hold a copy of (:class:`tuner.search.Objective`)."""
+    """What the workers hold a copy of (:class:`tuner.objective.Objective`)."""
 
     def evaluate(self, params: dict[str, float], against: Any, ahead: int | None = None) -> Any:
         ...
 
 
 class Against(Protocol):
-    """What an evaluation depends on besides the sample (:class:`tuner.search.Against`)."""
+    """What an evaluation depends on besides the sample (:class:`tuner.objective.Against`)."""
 
     def same(self, other: Any) -> bool:
         ...
@@ -61,7 +61,7 @@ def _serve(connection: multiprocessing.connection.Connection) -> None:
     ``("evaluate", params)`` answers ``(True, outcome)`` or ``(False, error)``;
     the parent's end closing ends it (also when the parent is killed)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
-    import tuner.search   # noqa: F401  (before the first sample: objectives.evaluate, spaces)
+    import tuner.objective   # noqa: F401  (before the first sample: objectives.evaluate, spaces)
 
     held: dict[str, Any] = {}
     while True:

@@ -52,6 +52,7 @@ from tuner.records import (ROLES, ExportError, StoredStudy, UnknownSchema, as_fl
                            pareto_count, read_sqlite, study_role)
 from tuner.storage_url import sqlite_path
 from tuner.study import study_names
+from tuner.text import plural
 
 if TYPE_CHECKING:
     import optuna
@@ -504,11 +505,6 @@ def export(storage: str, name: str, target: str, out_dir: Path,
 def _number(value: Any, digits: int = 4) -> str:
     value = as_float(value)
     return "-" if math.isnan(value) else f"{value:.{digits}f}"
-
-
-def plural(n: int, word: str, words: str | None = None) -> str:
-    """``1 trial``, ``2 trials``, ``1,500 trials``."""
-    return f"{n:,} {word if n == 1 else (words or word + 's')}"
 
 
 #: Why a run ended, as ``run`` stores it in the study's ``last_run`` attribute.

@@ -36,7 +36,7 @@ from objectives.controller import Controller, MultiSensorController
 from objectives.evaluate import Evaluator
 from tuner.errors import InputError
 from tuner.export import load_studies
-from tuner.search import Objective, constraint_attrs
+from tuner.objective import Objective, constraint_attrs
 from tuner.study import DEFAULT_OBJECTIVE, LoadedStudy
 
 #: Relative step of the central differences of the parameter-to-realization map.

@@ -1,15 +1,13 @@
-"""Running a study: Optuna search over a structure's parameters.
+"""One role's search: its Optuna study, sampler and trials.
 
-Each trial samples a controller, scores it with the full evaluation of its
-role (C1 or C2; the runs in parallel threads, the compiled rollout reused
-for every trial), and stores every measure, V, the violations and the
-controller as flat user attributes (``V_C2``, ``M1_e1``, .., numeric, so
-optuna-dashboard sorts them). Infeasible trials are kept with their
-constraint in the trial's system attribute ``constraints`` (the list form:
-Optuna's samplers and ``best_trial`` read it, and so does optuna-dashboard,
-which marks such trials infeasible). A design whose run diverged has no V:
-it is a PRUNED trial without a value, its reason stored, so it neither wins
-nor squashes the dashboard's plots.
+:func:`open_role` creates a role's study (its enqueued controllers
+evaluated first) or loads it, :func:`study_sampler` gives it the study
+file's sampler, and :func:`search_role` runs its trials, through Optuna's
+``optimize`` with the :class:`tuner.objective.Objective`, or for CMA-ES
+through the in-memory loop :func:`optimize_in_memory`, which stores each
+finished trial in one write. Running every role of a study file, on one
+process or many, is :mod:`tuner.run`'s; the signals, run log and progress
+around a search are :mod:`tuner.runtime`'s.
 
 Storage is any Optuna RDB URL, opened by :mod:`tuner.storage`; SQLite files
 get WAL journaling and a busy timeout so a dashboard can read the live file.
@@ -22,327 +20,38 @@ first heartbeat).
 
 from __future__ import annotations
 
-import collections
-import datetime
 import logging
-import math
 import os
-import signal
-import sys
-import threading
 import time
-from pathlib import Path
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
+import numpy as np
 import optuna
 from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, TrialState
 
-from objectives.controller import Controller, ControllerError, from_dict
-from objectives.evaluate import (OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Profile, Stopped,
-                                 worst_models)
+from objectives.evaluate import Evaluator
 from tuner import ahead
-from tuner.budget import SIMULATED_RUNS, Budget
-from tuner.errors import InputError
-from tuner.export import best_trial, measure_key, plural, summary
-from tuner.records import DIVERGED_VALUE, is_diverged
-from tuner.samplers import SAMPLERS, WarmStartCmaEs, make_sampler
-from tuner.spaces import suggest
-from tuner.storage import (TrialLimitReached, TunerStorage, fail_orphaned_trials,
-                           read_definitions, storage_backend, trial_counts)
-from tuner.study import LoadedStudy, Study, StudyFileError
+from tuner.budget import Budget
+from tuner.export import best_trial
+from tuner.objective import CONSTRAINT_ATTR, RANKED_AS, Against, Objective, constraint_attrs
+from tuner.records import DIVERGED_VALUE
+from tuner.runtime import (Progress, StopOnInterrupt, StopRequested, record_last_run, run_settings,
+                           stopped_by)
+from tuner.samplers import WarmStartCmaEs, make_sampler
+from tuner.storage import (TrialLimitReached, TunerStorage, fail_orphaned_trials, storage_backend,
+                           trial_counts)
+from tuner.study import LoadedStudy
+from tuner.text import plural
+
+__all__ = ["add_finished", "open_role", "optimize_in_memory", "run_role", "search_role",
+           "study_sampler", "warm_start", "worker_seed"]
 
 log = logging.getLogger("tuner.run")
 
-#: What a sampler without constraints (CMA-ES) sees for an infeasible design:
-#: V + this penalty of its violations, so the ranking prefers the nearly feasible.
-PENALTY = Penalty(base=50.0, per_violation=10.0, per_excess=0.0)
-_CONSTRAINT_ATTR = "violation"  # user attribute: the constraint value
-#: User attribute of a stopped trial: what CMA-ES ranked it by (never a value;
-#: see :class:`objectives.evaluate.Profile`).
-RANKED_AS = "ranked_as"
-#: Optuna's system attribute of a trial's constraints, in the list form that
-#: optuna-dashboard reads too (``Trial.set_constraint``'s keyed form it does not).
-CONSTRAINTS_KEY = "constraints"
 
-
-def existing_definitions(loaded: LoadedStudy) -> dict[str, dict | None]:
-    """Stored definitions of the file's studies by role (None: not stored yet),
-    read without writing anything."""
-    study = loaded.study
-    names = {role: study.study_name(role) for role in study.roles}
-    try:
-        stored = read_definitions(study.storage_url, list(names.values()))
-    except Exception as exc:  # noqa: BLE001 - any database failure is the user's storage
-        raise StudyFileError(f"{loaded.path}: field 'storage': cannot open "
-                             f"{study.storage_url} ({type(exc).__name__}: {exc})".splitlines()[0]) from None
-    return {role: stored[name] for role, name in names.items()}
-
-
-def check_resumable(loaded: LoadedStudy) -> None:
-    """A stored study must have been made by an equivalent study file."""
-    for role, stored in existing_definitions(loaded).items():
-        if stored is None:
-            continue
-        wanted = loaded.study.definition(role, loaded.space)
-        for key in ("target", "role", "structure", "space", "objectives"):
-            if stored.get(key) != wanted[key]:
-                field = "space" if key == "space" else ("target" if key == "role" else key)
-                raise StudyFileError(
-                    f"{loaded.path}: field '{field}': the stored study "
-                    f"'{loaded.study.study_name(role)}' in {loaded.study.storage_url} was made with "
-                    f"{key} = {stored.get(key)!r}, this file says {wanted[key]!r} (use another "
-                    "name or storage, or restore the file)")
-
-
-# --- Objective -------------------------------------------------------------------
-
-def objective_value(evaluation: Evaluation, name: str) -> float | None:
-    """One objective of an evaluation: a V, or a measure's worst over the scored sets."""
-    if name in ("V_nom", "V1", "V2", "V", "V_C2"):
-        return getattr(evaluation, name)
-    values = [m[name] for m in evaluation.measures.values() if m is not None]
-    scored_sets = [r.spec.model.set_name for r in evaluation.runs if r.spec.scored]
-    complete = len(values) == len({s for s in scored_sets})
-    return max(values) if values and complete else None
-
-
-def constraint_value(evaluation: Evaluation) -> float:
-    """<= 0 when feasible; else the summed relative excess of the violations."""
-    if evaluation.feasible:
-        return 0.0
-    return max(PENALTY.excess(evaluation.violations), 1e-9)
-
-
-def measure_attributes(measures: dict[str, dict[str, float] | None]) -> dict[str, float]:
-    """The measures as flat numbers: ``nom_e1``, .., ``M1_T_MAX``, .., ``M2_T_RMS``."""
-    return {measure_key(set_name, name): value for set_name, table in measures.items()
-            if table is not None for name, value in table.items()}
-
-
-def constraint_attrs(value: float) -> dict[str, list[float]]:
-    """A trial's system attributes for its constraint value (<= 0 when feasible)."""
-    return {CONSTRAINTS_KEY: [value]}
-
-
-def trial_attributes(evaluation: Evaluation, controller: Controller, role: str) -> dict[str, Any]:
-    """Everything a trial stores for the dashboard and ``export``: numbers as
-    flat attributes (a V that does not exist is left out, so every column
-    stays numeric and sortable), the violations and the controller as JSON."""
-    Vs = {"V_C2": evaluation.V_C2, "V_nom": evaluation.V_nom, "V1": evaluation.V1,
-          "V2": evaluation.V2, "V": evaluation.V}
-    return {**{k: v for k, v in Vs.items() if v is not None},
-            "feasible": evaluation.feasible, "n_violations": len(evaluation.violations),
-            **measure_attributes(evaluation.measures),
-            "violations": [v.to_dict() for v in evaluation.violations[:50]],
-            "controller": controller.to_dict(), "role": role}
-
-
-class Objective:
-    """The Optuna objective of one role: sample, evaluate, store.
-
-    With ``early_stopping`` (single objective V_*), a trial whose objective
-    is surely above the incumbent (the best feasible value stored) is
-    stopped as soon as its runs so far prove it, and recorded as PRUNED with
-    the lower bound as its intermediate value and the reason as user
-    attributes: never a made-up V. Completed trials are full evaluations.
-    """
-
-    def __init__(self, loaded: LoadedStudy, role: str, evaluator: Evaluator,
-                 study: optuna.Study | None = None):
-        self.loaded = loaded
-        self.role = role
-        self.evaluator = evaluator
-        self.names = loaded.study.objective_names(role)
-        self.distributions = loaded.structure.distributions(loaded.space)
-        self.penalize = SAMPLERS[loaded.study.sampler_name].penalized
-        self.early_stopping = (loaded.study.early_stopping_on and len(self.names) == 1
-                               and self.names[0] in OBJECTIVE_SETS)
-        self.incumbent: float | None = None
-        #: A higher value to stop above instead (a CMA-ES run's own best), or None.
-        self.threshold: float | None = None
-        self.first: tuple[str, ...] = ()  # the incumbent's worst models, run first
-        self.profile: Profile | None = None    # how the incumbent's bound grew
-        self._stored_best: dict | None = None  # its controller, for the profile
-        if study is not None:
-            best = best_trial(study)
-            if best is not None and best.user_attrs.get(self.names[0]) is not None:
-                self.incumbent = best.user_attrs[self.names[0]]
-                self.first = tuple(best.user_attrs.get("worst_models", ()))
-                self._stored_best = best.user_attrs.get("controller")
-
-    def values(self, controller: Controller) -> tuple[list[float] | None, dict]:
-        """Objective values (None if a run diverged) and trial attributes of
-        one controller (full evaluation)."""
-        return self._values(self.evaluator.evaluate_role(controller, self.role), controller)
-
-    def _values(self, evaluation: Evaluation, controller: Controller) -> tuple[list[float], dict]:
-        attrs = trial_attributes(evaluation, controller, self.role)
-        attrs[_CONSTRAINT_ATTR] = constraint_value(evaluation)
-        attrs[SIMULATED_RUNS] = evaluation.simulated_runs
-        if self.names[0] in OBJECTIVE_SETS:
-            attrs["worst_models"] = list(worst_models(evaluation, self.names[0])[:8])
-        values = []
-        for name in self.names:
-            value = objective_value(evaluation, name)
-            if value is None or not math.isfinite(value):
-                return None, attrs   # diverged: no value exists
-            if self.penalize and not evaluation.feasible:
-                value += PENALTY(evaluation.violations)
-            values.append(value)
-        return values, attrs
-
-    def against(self) -> Against | None:
-        """What the next trial is evaluated against (None without early
-        stopping): the incumbent, or this CMA-ES run's own higher best
-        (:attr:`threshold`), its worst models and its profile."""
-        if not self.early_stopping:
-            return None
-        if self.incumbent is not None and self.profile is None and self._stored_best:
-            self._profile_stored_best()
-        # Above the incumbent nothing can be the new best; above a higher
-        # threshold the same holds, and fewer trials stop.
-        limit = (math.inf if self.incumbent is None else self.incumbent
-                 if self.threshold is None else max(self.incumbent, self.threshold))
-        return Against(limit, self.first, self.profile)
-
-    def evaluate(self, params: dict[str, float], against: Against | None,
-                 ahead: int | None = None) -> Outcome:
-        """Evaluate one sample against :meth:`against`'s snapshot, changing nothing
-        (so several may run at once on threads; ``ahead``: see
-        :meth:`~objectives.evaluate.Evaluator.evaluate_role_until`)."""
-        started = datetime.datetime.now()
-        controller = self.loaded.structure.controller(params, self.loaded.space)
-        if against is not None:
-            # The incumbent's worst models first: they decide most trials.
-            result = self.evaluator.evaluate_role_until(
-                controller, self.role, self.names[0], against.stop_above, against.first,
-                PENALTY if self.penalize else None, against.profile, ahead)
-        else:
-            result = self.evaluator.evaluate_role(controller, self.role)
-        if isinstance(result, Stopped):
-            # Its controller follows from its parameters; few attributes, few writes.
-            attrs = {"stopped": result.reason, SIMULATED_RUNS: result.simulated_runs}
-            if result.ranking is not None:
-                attrs[RANKED_AS] = result.ranking
-            return Outcome(None, attrs, result, None, started, datetime.datetime.now())
-        values, attrs = self._values(result, controller)
-        if values is None:  # no V: kept as a result, infeasible, with the reason
-            diverged = [r.spec.model.name for r in result.runs if r.measures is None and r.spec.scored]
-            stopped = Stopped(math.inf, math.inf, len(result.runs), len(result.runs), diverged,
-                              simulated_runs=result.simulated_runs)
-            attrs["stopped"] = stopped.reason
-            return Outcome(None, attrs, stopped, None, started, datetime.datetime.now())
-        profile = result.profile if result.feasible else None
-        return Outcome(values, attrs, None, profile, started, datetime.datetime.now(),
-                       result.feasible)
-
-    def commit(self, outcome: Outcome) -> None:
-        """Take an evaluated trial's outcome in: a better feasible value is the new incumbent."""
-        if outcome.feasible and (self.incumbent is None or outcome.values[0] < self.incumbent):
-            self.incumbent = outcome.values[0]
-            self.first = tuple(outcome.attrs.get("worst_models", ()))
-            self.profile = outcome.profile
-
-    def result(self, params: dict[str, float]) -> tuple[list[float] | None, dict, Stopped | None]:
-        """Evaluate one sample: ``(values, attrs, None)``, or ``(None, attrs,
-        stopped)`` when early stopping proved it cannot beat the incumbent."""
-        outcome = self.evaluate(params, self.against())
-        self.commit(outcome)
-        return outcome.values, outcome.attrs, outcome.stopped
-
-    def _profile_stored_best(self) -> None:
-        """The stored incumbent's :class:`Profile` (one full evaluation; a
-        resumed search ranks its stopped trials as the first run did)."""
-        try:
-            controller = from_dict(self._stored_best)
-        except ControllerError:
-            self._stored_best = None
-            return
-        evaluation = self.evaluator.evaluate_role_until(controller, self.role, self.names[0],
-                                                        math.inf, self.first)
-        self._stored_best = None
-        if isinstance(evaluation, Evaluation) and evaluation.feasible:
-            self.profile = evaluation.profile
-
-    def __call__(self, trial: optuna.Trial) -> list[float] | float:
-        values, attrs, stopped = self.result(suggest(trial, self.distributions))
-        if stopped is not None:   # "stopped", and all of a diverged design's
-            _set_attrs(trial, attrs, {})
-            if math.isfinite(stopped.lower_bound):  # a diverged design gets no value at all
-                trial.report(stopped.lower_bound, step=stopped.samples)
-            raise optuna.TrialPruned(stopped.reason)
-        attrs["source"] = trial.user_attrs.get("source", "sampled")
-        # Feasible when <= 0; TPE and NSGA-II prefer feasible trials. Written as
-        # Optuna's own constraints_func handling writes it (no public setter of the list form).
-        _set_attrs(trial, attrs, constraint_attrs(attrs[_CONSTRAINT_ATTR]))
-        return values[0] if len(values) == 1 else values
-
-    def finished_trial(self, params: dict[str, float], outcome: Outcome | None = None
-                       ) -> FrozenTrial:
-        """One sample as a finished trial, for :func:`optimize_in_memory`: its
-        ``outcome`` (:meth:`evaluate`d against the current :meth:`against`),
-        else evaluated now; either way committed."""
-        if outcome is None:
-            outcome = self.evaluate(params, self.against())
-        self.commit(outcome)
-        values, attrs, stopped = outcome.values, outcome.attrs, outcome.stopped
-        common = {"params": params, "distributions": self.distributions}
-        if stopped is not None:
-            bound = stopped.lower_bound
-            trial = optuna.trial.create_trial(
-                state=TrialState.PRUNED, user_attrs=attrs, **common,
-                intermediate_values={stopped.samples: bound} if math.isfinite(bound) else None)
-        else:
-            attrs["source"] = "sampled"
-            trial = optuna.trial.create_trial(
-                values=values, user_attrs=attrs,
-                system_attrs=constraint_attrs(attrs[_CONSTRAINT_ATTR]), **common)
-        trial.datetime_start, trial.datetime_complete = outcome.started, outcome.completed
-        return trial
-
-
-@dataclass(frozen=True, eq=False)
-class Against:
-    """What a trial is evaluated against (:meth:`Objective.against`)."""
-
-    stop_above: float
-    first: tuple[str, ...]
-    profile: Profile | None
-
-    def same(self, other: Against | None) -> bool:
-        """Whether an evaluation against ``other`` would be this one's, bit for bit."""
-        return (other is not None and other.stop_above == self.stop_above
-                and other.first == self.first and other.profile is self.profile)
-
-
-class Outcome(NamedTuple):
-    """One evaluated sample (:meth:`Objective.evaluate`): objective values or
-    None, trial attributes, the stop (or divergence), and for a complete
-    feasible design its profile."""
-
-    values: list[float] | None
-    attrs: dict
-    stopped: Stopped | None
-    profile: Profile | None
-    started: datetime.datetime
-    completed: datetime.datetime
-    feasible: bool = False
-
-
-def _set_attrs(trial: optuna.Trial, user_attrs: dict, system_attrs: dict) -> None:
-    """A running trial's attributes, in one transaction on a :class:`TunerStorage`."""
-    backend = storage_backend(trial.storage)
-    if isinstance(backend, TunerStorage):
-        backend.set_trial_attrs(trial._trial_id, user_attrs, system_attrs)
-        return
-    for key, value in user_attrs.items():
-        trial.set_user_attr(key, value)
-    for key, value in system_attrs.items():
-        trial.storage.set_trial_system_attr(trial._trial_id, key, value)
-
+# --- The in-memory CMA-ES loop -----------------------------------------------------
 
 def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaEs,
                  number: int) -> FrozenTrial:
@@ -459,171 +168,16 @@ def study_sampler(study: optuna.Study, loaded: LoadedStudy, seed: int | None = N
     return sampler
 
 
-# --- Progress ----------------------------------------------------------------------
-
-class Progress:
-    """Terminal progress and the run log: trials, best feasible, rate,
-    simulation per trial (the bar counts the budget's run-equivalents when
-    there is one, else trials), and the ETA, the least of what ``total``
-    (the trials this run may add), the budget and ``timeout`` imply."""
-
-    def __init__(self, label: str, total: int | None, names: list[str], quiet: bool = False,
-                 budget: Budget | None = None, timeout: float | None = None):
-        from tuner.eta import EtaBar, trials_format
-
-        self.names = names
-        self.started = time.monotonic()
-        self.new = 0
-        self.total = total
-        self.simulated = 0.0   # run-equivalents of this run's trials
-        self.budget = budget
-        if budget is not None:
-            self.bar = EtaBar(total=math.ceil(budget.budget), initial=self._budget_used(),
-                              desc=label, disable=quiet, dynamic_ncols=True, timeout=timeout,
-                              bar_format="{desc}: {n_fmt}/{total_fmt} run-equivalents |{bar}| "
-                                         "{elapsed}<{left}{postfix}")
-        else:
-            self.bar = EtaBar(total=total, initial=0, desc=label, unit="trial", dynamic_ncols=True,
-                              disable=quiet, timeout=timeout,
-                              bar_format=trials_format(total, timeout))
-        self.best: list[float] | None = None
-        self.stopped = 0
-        self.diverged = 0
-
-    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
-        if trial.state == TrialState.COMPLETE:
-            feasible = trial.user_attrs.get("feasible", False)
-            if feasible and (self.best is None or trial.values[0] < self.best[0]):
-                self.best = list(trial.values)
-            log.info("trial %d: %s = %s, feasible %s, V = %s, violations %s, params %s",
-                     trial.number, "/".join(self.names),
-                     ", ".join(f"{v:.4f}" for v in trial.values), feasible,
-                     trial.user_attrs.get("V"), trial.user_attrs.get("n_violations"), trial.params)
-        elif trial.state == TrialState.PRUNED:
-            if is_diverged(trial):
-                self.diverged += 1
-            else:
-                self.stopped += 1
-            log.info("trial %d: %s", trial.number, trial.user_attrs.get("stopped", "pruned"))
-        else:
-            log.info("trial %d: %s", trial.number, trial.state.name.lower())
-        self.new += 1
-        self.simulated += trial.user_attrs.get(SIMULATED_RUNS, 0.0)
-        minutes = (time.monotonic() - self.started) / 60
-        best = "none yet" if self.best is None else ", ".join(f"{v:.2f}" for v in self.best)
-        stopped = (f", {self.stopped} stopped early" if self.stopped else "") + \
-            (f", {self.diverged} diverged" if self.diverged else "")
-        trials = f"{self.new:,} trials, " if self.budget is not None else ""
-        self.bar.set_postfix_str(f"best feasible {'/'.join(self.names)}: {best}, {trials}"
-                                 f"{self.new / max(minutes, 1e-9):.0f}/min, "
-                                 f"{self.simulated / self.new:.2f} runs/trial{stopped}",
-                                 refresh=False)
-        if self.budget is not None:
-            if self.total:   # n_trials bounds the run too
-                self.bar.limits = [(self.new, self.total)]
-            self.bar.update(self._budget_used() - self.bar.n)
-        else:
-            self.bar.update(1)
-
-    def _budget_used(self) -> int:
-        """The budget's whole run-equivalents charged so far (the bar's count)."""
-        return min(math.floor(self.budget.charged), math.ceil(self.budget.budget))
-
-    def close(self) -> None:
-        self.bar.close()
+def worker_seed(seed: int | None, worker: int) -> int | None:
+    """Worker ``worker``'s sampler seed: ``seed`` itself for worker 0,
+    distinct ones derived from it for the others. None stays None (every
+    process draws its own)."""
+    if seed is None or worker == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, worker]).generate_state(1)[0])
 
 
-class _RunLog(logging.FileHandler):
-    """The run log; a write that fails (disk full) is one line on stderr,
-    once, instead of logging's traceback per record, and the run goes on."""
-
-    failed = False
-
-    def handleError(self, record: logging.LogRecord) -> None:
-        if not self.failed:
-            self.failed = True
-            error = sys.exc_info()[1]
-            print(f"warning: cannot write the run log {self.baseFilename} ({error}); "
-                  "the run goes on without it", file=sys.stderr)
-
-    def close(self) -> None:
-        try:   # its last flush fails on a full disk: not the error to report
-            super().close()
-        except OSError as error:
-            self.stream = None
-            self.handleError(logging.makeLogRecord({"msg": str(error)}))
-
-
-def _setup_log(results_dir: Path, label: str | None = None) -> logging.Handler:
-    """The run log, ``results_dir/run.log`` (appended; ``label``: a worker's)."""
-    results_dir.mkdir(parents=True, exist_ok=True)
-    handler = _RunLog(results_dir / "run.log")
-    label_log(handler, label)
-    for name in ("tuner", "optuna", "objectives"):
-        logger = logging.getLogger(name)
-        logger.addHandler(handler)
-        logger.setLevel(logging.INFO)
-    # Optuna's per-trial lines go to the log file, not over the progress bar.
-    optuna.logging.disable_default_handler()
-    return handler
-
-
-def label_log(handler: logging.Handler, label: str | None) -> None:
-    """Mark the run log's lines from now on with ``label`` (a worker's), or not."""
-    handler.setFormatter(logging.Formatter(
-        "%(asctime)s %(levelname)s %(name)s" + (f" ({label})" if label else "") + ": %(message)s"))
-
-
-class _StopOnInterrupt:
-    """First Ctrl-C, SIGTERM or SIGHUP: finish the current trial, then stop.
-    A second one: stop now (the trial in flight is marked failed)."""
-
-    SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
-                    if hasattr(signal, name))
-
-    def __init__(self, quiet: bool = False):
-        self.requested = False
-        self.quiet = quiet   # a worker's: the process that started it speaks
-        self.signal: int | None = None   # the first one received
-        self._previous: dict[int, Any] = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():  # not in a Dask task's thread
-            for number in self.SIGNALS:
-                self._previous[number] = signal.signal(number, self._handle)
-        return self
-
-    def __exit__(self, *exc):
-        for number, previous in self._previous.items():
-            signal.signal(number, previous)
-
-    @property
-    def exit_code(self) -> int:
-        """128 + the signal's number, as a shell reports a process it stopped."""
-        return 128 + (self.signal or signal.SIGINT)
-
-    def _handle(self, signum, frame):
-        if self.requested:
-            for number in self.SIGNALS:
-                signal.signal(number, signal.default_int_handler if number == signal.SIGINT
-                              else signal.SIG_DFL)
-            raise KeyboardInterrupt
-        self.requested, self.signal = True, signum
-        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
-        try:   # after SIGHUP the terminal may be gone
-            if not self.quiet:
-                print(f"\n{name}: stopping after the current trial ({name} again to stop now)",
-                      flush=True)
-        except OSError:
-            pass
-        log.info("%s received: stopping after the current trial", name)
-
-    def callback(self, study: optuna.Study, trial: FrozenTrial) -> None:
-        if self.requested:
-            study.stop()
-
-
-# --- Run ---------------------------------------------------------------------------
+# --- One role's search -------------------------------------------------------------
 
 def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
              starts: Sequence[tuple[str, dict[str, float]]] = ()) -> None:
@@ -651,7 +205,7 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
             continue
         study.add_trial(optuna.trial.create_trial(
             values=values, user_attrs=attrs,
-            system_attrs=constraint_attrs(attrs[_CONSTRAINT_ATTR])))
+            system_attrs=constraint_attrs(attrs[CONSTRAINT_ATTR])))
 
 
 def open_role(loaded: LoadedStudy, role: str, storage: TunerStorage, evaluator: Evaluator,
@@ -666,8 +220,6 @@ def open_role(loaded: LoadedStudy, role: str, storage: TunerStorage, evaluator: 
     and seeds with the file's seed and its process id: runs started side by
     side on one study never draw the same samples.
     """
-    from tuner.workers import worker_seed
-
     settings = loaded.study
     names = settings.objective_names(role)
     study_name = settings.study_name(role)
@@ -694,7 +246,7 @@ def open_role(loaded: LoadedStudy, role: str, storage: TunerStorage, evaluator: 
 
 
 def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: Evaluator,
-                stopper: _StopOnInterrupt, quiet: bool = False,
+                stopper: StopOnInterrupt, quiet: bool = False,
                 callbacks: Sequence[Any] = ()) -> optuna.Study:
     """Optimize a role's study (from :func:`open_role`, with its sampler)
     until ``n_trials`` (the study's total), the timeout or a stop.
@@ -737,7 +289,7 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     stored_best = best_trial(study)
     if stored_best is not None:  # the enqueued start or an earlier run's best
         progress.best = list(stored_best.values)
-    asked = _StopRequested() if quiet else None
+    asked = StopRequested() if quiet else None
     callbacks = (([budget] if budget else []) + [progress, stopper.callback]
                  + ([asked] if asked else []) + list(callbacks))
     started = time.monotonic()
@@ -763,155 +315,15 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
     finally:
         progress.close()
         if not quiet:
-            _record_last_run(study, why, progress.new, time.monotonic() - started,
-                             run_settings(settings, evaluator.n_jobs))
+            record_last_run(study, why, progress.new, time.monotonic() - started,
+                            run_settings(settings, evaluator.n_jobs))
     return study
 
 
 def run_role(loaded: LoadedStudy, role: str, storage: TunerStorage, evaluator: Evaluator,
-             stopper: _StopOnInterrupt, starts: Sequence[tuple[str, dict[str, float]]] = ()
+             stopper: StopOnInterrupt, starts: Sequence[tuple[str, dict[str, float]]] = ()
              ) -> optuna.Study:
     """:func:`open_role`, then :func:`search_role`, in this process."""
     study, _ = open_role(loaded, role, storage, evaluator, starts)
     return search_role(loaded, role, study, evaluator, stopper)
 
-
-class _StopRequested:
-    """A worker's callback: stop once the process that started the workers
-    asked (a study system attribute, so that it reaches a cluster too)."""
-
-    #: Seconds between looks at the storage (a query per trial would cost
-    #: every worker's trials for a stop that comes once).
-    INTERVAL_S = 0.5
-
-    def __init__(self):
-        self.started = time.time()
-        self.looked = 0.0
-        self.requested = False
-
-    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
-        if time.monotonic() - self.looked < self.INTERVAL_S:
-            return
-        self.looked = time.monotonic()
-        asked = study._storage.get_study_system_attrs(study._study_id).get(STOP_KEY)
-        if asked is not None and asked >= self.started:
-            self.requested = True
-            study.stop()
-
-
-#: The study system attribute a stop request is written to (its time, s since the epoch).
-STOP_KEY = "tuner:stop_requested"
-
-
-def stopped_by(interrupted: bool, reached_n_trials: bool, timeout: float | None,
-               elapsed: float, reached_budget: bool = False) -> str:
-    """Why a search ended, a key of :data:`tuner.export.STOPPED_BY`."""
-    return ("interrupt" if interrupted
-            else "budget" if reached_budget
-            else "n_trials" if reached_n_trials
-            else "timeout" if timeout is not None and elapsed >= timeout
-            else "finished")
-
-
-def run_settings(settings: Study, n_jobs: int | None, workers: int = 1) -> dict[str, Any]:
-    """The limits and parallelism a run used (the study file's, or the ``run``
-    options' that override them), for the run log and the ``last_run`` record.
-    ``n_jobs``: the threads (or processes ahead) of each search process, None
-    for the default share of the cores."""
-    return {"n_trials": settings.n_trials, "timeout": settings.timeout,
-            "budget": settings.budget, "n_jobs": n_jobs, "workers": workers}
-
-
-def _record_last_run(study: optuna.Study, why: str, trials: int, seconds: float,
-                     used: dict[str, Any]) -> None:
-    """How the run ended, for ``show`` (keys: see :data:`tuner.export.STOPPED_BY`),
-    and ``used``, its :func:`run_settings`."""
-    try:
-        study.set_user_attr("last_run", {
-            "stopped_by": why, "trials": trials, "seconds": round(seconds, 1),
-            "ended": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "settings": used})
-    except Exception as exc:  # noqa: BLE001 - never hide the run's own outcome behind this
-        log.warning("could not record how the run ended: %s", exc)
-
-
-def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | None = None) -> int:
-    """Run (or continue) every search of a study file; returns the exit code.
-
-    ``workers`` processes (default: the file's ``workers``, 1) share each
-    search, on a Dask cluster at ``cluster`` if given (:mod:`tuner.workers`).
-    """
-    check_resumable(loaded)
-    settings = loaded.study
-    workers = workers or settings.workers
-    cluster = cluster or settings.cluster
-    handler = _setup_log(settings.results_dir)
-    try:
-        storage = settings.open_storage()
-        evaluator = Evaluator(n_jobs=settings.n_jobs)
-        if (workers == 1 and cluster is None and settings.sampler_name == "cmaes"
-                and settings.early_stopping_on
-                and any(len(settings.objective_names(role)) == 1 for role in settings.roles)):
-            ahead.prestart(evaluator.n_jobs)   # importing while the enqueued start is evaluated
-        # The limits used, the file's or the run options'; several workers'
-        # threads are their share of n_jobs (logged by tuner.workers).
-        used = run_settings(settings, evaluator.n_jobs if workers == 1 and cluster is None
-                            else settings.n_jobs, workers)
-        shown = {key: ("default" if key == "n_jobs" else "none") if value is None else value
-                 for key, value in used.items()}
-        log.info("run %s: target %s, structure %s, sampler %s, storage %s; %s", settings.name,
-                 settings.target, settings.structure, settings.sampler_name, settings.storage_url,
-                 ", ".join(f"{key} {value}" for key, value in shown.items()))
-        studies = {}
-        with _StopOnInterrupt() as stopper:
-            # Target both: C2 first, then C1 also from C2's best. C2's constraints
-            # include Mnom's, so its best is a feasible C1 too (measured on
-            # both_best: C1 from the reference PID stalled at V_nom 74.43; C2's
-            # best alone has 68.77).
-            for role in sorted(settings.roles, reverse=True):
-                best_c2 = best_trial(studies["C2"]) if role == "C1" and "C2" in studies else None
-                starts = [] if best_c2 is None or not best_c2.params else [
-                    (f"best of {studies['C2'].study_name}, trial {best_c2.number}",
-                     dict(best_c2.params))]
-                if workers == 1 and cluster is None:
-                    studies[role] = run_role(loaded, role, storage, evaluator, stopper, starts)
-                else:
-                    from tuner.workers import run_workers
-
-                    study, seed = open_role(loaded, role, storage, evaluator, starts)
-                    studies[role] = run_workers(loaded, role, study, seed, workers, cluster, stopper,
-                                                 handler)
-                if stopper.requested:
-                    break
-        _print_summary(loaded, studies)
-        if settings.refine_top and not stopper.requested:
-            from tuner.refine import refine_study
-
-            refine_study(loaded, top=settings.refine_top)
-        if stopper.requested:
-            print("interrupted: every completed trial is saved; run the same command to continue")
-            return stopper.exit_code
-        return 0
-    except KeyboardInterrupt:
-        print("\ninterrupted: completed trials are saved, the current one is marked failed; "
-              "run the same command to continue")
-        return 130
-    finally:
-        ahead.release()
-        for name in ("tuner", "optuna", "objectives"):
-            logging.getLogger(name).removeHandler(handler)
-        handler.close()
-
-
-def _print_summary(loaded: LoadedStudy, studies: dict[str, optuna.Study]) -> None:
-    settings = loaded.study
-    try:
-        print("\n" + summary(settings.storage_url, settings.name, settings.target,
-                             loaded.path, settings.results_dir))
-    except InputError:  # a search of target both not started yet (interrupted before it)
-        print(f"stored in {settings.storage_url}; run the same command to continue")
-
-
-__all__ = ["Objective", "check_resumable", "constraint_value", "existing_definitions",
-           "objective_value", "open_role", "run_role", "run_settings", "run_study", "search_role",
-           "study_sampler", "trial_attributes", "warm_start"]

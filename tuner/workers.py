@@ -28,22 +28,22 @@ from __future__ import annotations
 import logging
 import os
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-__all__ = ["worker_seed", "worker_threads", "run_workers", "prestart", "release"]
+# For the hints only: this module is imported first thing (prestart), so the
+# search's modules (optuna, SQLAlchemy, casadi) are imported where they run.
+if TYPE_CHECKING:
+    import optuna
+    from optuna.trial import FrozenTrial
+
+    from tuner.eta import EtaBar
+    from tuner.runtime import StopOnInterrupt
+    from tuner.storage import TunerStorage
+    from tuner.study import LoadedStudy
+
+__all__ = ["worker_threads", "run_workers", "prestart", "release"]
 
 log = logging.getLogger("tuner.run")
-
-
-def worker_seed(seed: int | None, worker: int) -> int | None:
-    """Worker ``worker``'s sampler seed: ``seed`` itself for worker 0,
-    distinct ones derived from it for the others. None stays None (every
-    process draws its own)."""
-    if seed is None or worker == 0:
-        return seed
-    import numpy as np   # (not at the top: prestart imports this module first thing)
-
-    return int(np.random.SeedSequence([seed, worker]).generate_state(1)[0])
 
 
 def worker_threads(n_jobs: int | None, workers: int, cores: int | None = None) -> int:
@@ -54,7 +54,7 @@ def worker_threads(n_jobs: int | None, workers: int, cores: int | None = None) -
     return max(1, (cores or os.cpu_count() or 1) // workers)
 
 
-def work(loaded: Any, role: str, seed: int | None, index: int, workers: int,
+def work(loaded: LoadedStudy, role: str, seed: int | None, index: int, workers: int,
          submitted: float | None = None) -> dict[str, Any]:
     """One worker: search the role's stored study until it is done (a task
     of the executor; every argument pickles, so it runs on a cluster too).
@@ -64,10 +64,11 @@ def work(loaded: Any, role: str, seed: int | None, index: int, workers: int,
     import optuna
 
     from objectives.evaluate import Evaluator
-    from tuner.search import _setup_log, _StopOnInterrupt, search_role, study_sampler
+    from tuner.runtime import StopOnInterrupt, close_log, setup_log
+    from tuner.search import search_role, study_sampler, worker_seed
 
     settings = loaded.study
-    handler = _setup_log(settings.results_dir, label=f"worker {index + 1}/{workers}")
+    handler = setup_log(settings.results_dir, label=f"worker {index + 1}/{workers}")
     try:
         storage = settings.open_storage()
         study = optuna.load_study(study_name=settings.study_name(role), storage=storage)
@@ -79,13 +80,11 @@ def work(loaded: Any, role: str, seed: int | None, index: int, workers: int,
                      "until the task began, %.1f s for storage, study and sampler)", os.getpid(),
                      time.time() - submitted, entered - submitted, time.time() - entered)
         started = time.monotonic()
-        with _StopOnInterrupt(quiet=True) as stopper:
+        with StopOnInterrupt(quiet=True) as stopper:
             search_role(loaded, role, study, evaluator, stopper, quiet=True)
         return {"worker": index, "seconds": time.monotonic() - started}
     finally:
-        for name in ("tuner", "optuna", "objectives"):
-            logging.getLogger(name).removeHandler(handler)
-        handler.close()
+        close_log(handler)
 
 
 def _warm_up() -> None:
@@ -100,7 +99,7 @@ def _warm_up() -> None:
         import sqlalchemy.dialects.sqlite   # noqa: F401
 
         import objectives.evaluate   # noqa: F401
-        import tuner.search   # noqa: F401  (tuner.study, spaces, samplers, storage, export)
+        import tuner.search   # noqa: F401  (objective, runtime, study, spaces, samplers, storage)
         # What RDBStorage imports when it opens a storage (its schema-version check).
         import alembic.command   # noqa: F401
         import alembic.migration   # noqa: F401
@@ -202,8 +201,9 @@ class _Executor:
             self._pool.close()
 
 
-def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: int,
-                cluster: str | None, stopper: Any, log_handler: logging.Handler | None = None) -> Any:
+def run_workers(loaded: LoadedStudy, role: str, study: optuna.Study, seed: int | None,
+                workers: int, cluster: str | None, stopper: StopOnInterrupt,
+                log_handler: logging.Handler | None = None) -> optuna.Study:
     """Run ``workers`` workers on the role's ``study`` (created and enqueued
     by :func:`tuner.search.open_role`, with its sampler) and show its
     progress until they end.
@@ -217,8 +217,8 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     """
     from objectives.evaluate import Evaluator
     from tuner.eta import EtaBar, trials_format
-    from tuner.search import (STOP_KEY, _record_last_run, label_log, run_settings, search_role,
-                              stopped_by)
+    from tuner.runtime import STOP_KEY, label_log, record_last_run, run_settings, stopped_by
+    from tuner.search import search_role
     from tuner.storage import storage_backend
 
     settings = loaded.study
@@ -275,8 +275,8 @@ def run_workers(loaded: Any, role: str, study: Any, seed: int | None, workers: i
     finished = watch.finished
     why = stopped_by(stopper.requested, remaining is not None and finished - initial >= remaining,
                      settings.timeout, elapsed)
-    _record_last_run(study, why, finished - initial, elapsed,
-                     run_settings(settings, threads, workers))
+    record_last_run(study, why, finished - initial, elapsed,
+                    run_settings(settings, threads, workers))
     return study
 
 
@@ -287,15 +287,15 @@ class _Watch:
 
     INTERVAL_S = 0.5
 
-    def __init__(self, study: Any, storage: Any, bar: Any, initial: int, started: float,
-                 stopper: Any, stop_key: str):
+    def __init__(self, study: optuna.Study, storage: TunerStorage, bar: EtaBar, initial: int,
+                 started: float, stopper: StopOnInterrupt, stop_key: str):
         self.study, self.storage, self.bar, self.stopper = study, storage, bar, stopper
         self.initial, self.started, self.stop_key = initial, started, stop_key
         self.finished = initial
         self.looked = 0.0
         self.asked = False
 
-    def __call__(self, study: Any, trial: Any) -> None:
+    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
         self.update()
 
     def update(self, force: bool = False) -> None:
