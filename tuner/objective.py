@@ -38,8 +38,8 @@ from tuner.storage import TunerStorage, storage_backend
 from tuner.study import LoadedStudy
 
 __all__ = ["CONSTRAINT_ATTR", "CONSTRAINTS_KEY", "PENALTY", "RANKED_AS", "Against", "Objective",
-           "Outcome", "constraint_attrs", "constraint_value", "measure_attributes", "objective_value",
-           "trial_attributes"]
+           "Outcome", "constraint_attrs", "constraint_value", "measure_attributes",
+           "objective_value", "trial_attributes"]
 
 #: What a sampler without constraints (CMA-ES) sees for an infeasible design:
 #: V + this penalty of its violations, so the ranking prefers the nearly feasible.
