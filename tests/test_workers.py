@@ -72,7 +72,7 @@ def test_many_runs_open_a_new_database_at_once(tmp_path, storage_url):
     """Each creates Optuna's tables if missing; the losers of the race see them."""
     import threading
 
-    from tuner.run import existing_definitions
+    from tuner.orchestration import existing_definitions
     from tuner.study import load_study_file
 
     loaded = load_study_file(write_study(tmp_path, storage_url, "tpe", n_trials=2))
@@ -102,7 +102,7 @@ def test_a_new_study_is_never_seen_without_its_definition(tmp_path, storage_url)
     import sqlalchemy.orm
 
     from objectives.evaluate import Evaluator
-    from tuner.run import check_resumable, existing_definitions
+    from tuner.orchestration import check_resumable, existing_definitions
     from tuner.search import open_role
     from tuner.study import load_study_file
 

@@ -406,7 +406,7 @@ def run(study: StudyLike, base_dir: str | Path = ".", *, n_trials: int | None = 
     Run
         The study, the exit code and the best trial per role.
     """
-    from tuner.run import run_study
+    from tuner.orchestration import run_study
 
     loaded = _with_overrides(load_study(study, base_dir), {
         "n_trials": n_trials, "timeout": timeout, "budget": budget, "n_jobs": n_jobs,

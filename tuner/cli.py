@@ -155,7 +155,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         local.prestart(workers)
     finished = False
     try:
-        from tuner.run import run_study
+        from tuner.orchestration import run_study
         from tuner.study import load_study_file
 
         loaded = load_study_file(args.study)

@@ -2,8 +2,8 @@
 
 What a run needs around its trials, shared by the one-process search
 (:mod:`tuner.search`), the workers (:mod:`tuner.workers`) and the
-orchestration (:mod:`tuner.run`): :class:`StopOnInterrupt` (Ctrl-C, SIGTERM,
-SIGHUP: finish the trial, then stop), :func:`setup_log` (``run.log``),
+orchestration (:mod:`tuner.orchestration`): :class:`StopOnInterrupt`
+(Ctrl-C, SIGTERM, SIGHUP: finish the trial, then stop), :func:`setup_log` (``run.log``),
 :class:`Progress` (the terminal's bar and the log's trial lines),
 :data:`STOP_KEY` and :class:`StopRequested` (a stop asked of every worker
 through the storage), and the ``last_run`` record (:func:`record_last_run`).

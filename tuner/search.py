@@ -6,8 +6,8 @@ file's sampler, and :func:`search_role` runs its trials, through Optuna's
 ``optimize`` with the :class:`tuner.objective.Objective`, or for CMA-ES
 through the in-memory loop :func:`optimize_in_memory`, which stores each
 finished trial in one write. Running every role of a study file, on one
-process or many, is :mod:`tuner.run`'s; the signals, run log and progress
-around a search are :mod:`tuner.runtime`'s.
+process or many, is :mod:`tuner.orchestration`'s; the signals, run log and
+progress around a search are :mod:`tuner.runtime`'s.
 
 Storage is any Optuna RDB URL, opened by :mod:`tuner.storage`; SQLite files
 get WAL journaling and a busy timeout so a dashboard can read the live file.

@@ -6,6 +6,9 @@ run log and the storage, and searches each role (C2 before C1 for target
 ``both``, C1 also from C2's best) in this process (:func:`tuner.search.run_role`)
 or on several workers (:func:`tuner.workers.run_workers`), prints the
 summary, and refines the best trials if the file asks (:mod:`tuner.refine`).
+
+(Not ``tuner/run.py``: importing a module of that name would bind it over
+the API's function ``tuner.run``.)
 """
 
 from __future__ import annotations
