@@ -1,5 +1,4 @@
-"""The import graph of tuner/ and objectives/: no cycle through the report, compare,
-linear-analysis, surrogate, loop and build modules, function-local imports
+"""The import graph of tuner/ and objectives/: no cycle, function-local imports
 included; objectives/ never imports tuner/; the split modules stay small.
 
 The graph is read from the source (``ast``), not by importing: every ``import``
@@ -17,9 +16,6 @@ from pathlib import Path
 from conftest import ROOT
 
 PACKAGES = ("tuner", "objectives")
-#: The modules this layout made or changed: none of them may be on a cycle.
-CHECKED_PREFIXES = ("tuner.report", "tuner.compare", "objectives.linear_analysis",
-                    "objectives.surrogate", "objectives.loop", "objectives.compiled")
 #: Where the split modules live; each stays under MAX_LINES.
 SPLIT = ("tuner/report", "objectives/surrogate", "objectives/linear_analysis.py",
          "objectives/compiled.py")
@@ -128,10 +124,6 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return sorted(found)
 
 
-def _checked(module: str) -> bool:
-    return any(module == p or module.startswith(p + ".") for p in CHECKED_PREFIXES)
-
-
 def test_the_graph_sees_function_local_imports():
     graph = import_graph()
     # tuner.cli imports the report inside its command handler only.
@@ -140,9 +132,8 @@ def test_the_graph_sees_function_local_imports():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
-def test_no_cycle_through_the_split_modules():
-    on_cycles = [c for c in cycles(import_graph()) if any(_checked(m) for m in c)]
-    assert on_cycles == []
+def test_no_import_cycle_in_tuner_or_objectives():
+    assert cycles(import_graph()) == []
 
 
 def test_objectives_never_imports_tuner():

@@ -167,7 +167,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         local.prestart(workers)
     finished = False
     try:
-        from tuner.search import run_study
+        from tuner.orchestration import run_study
         from tuner.study import load_study_file
 
         loaded = load_study_file(args.study)
