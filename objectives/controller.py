@@ -22,11 +22,14 @@ from typing import Any
 import numpy as np
 
 from objectives import benchmark as bm
+from objectives.sensors import loop_of
 
 STRUCTURES = ("pid", "tf", "ss")
 #: Multi-sensor file types: the sensors (:mod:`objectives.sensors`) whose
-#: parts they hold, in the order of the controller's inputs.
+#: parts they hold, in the order of the controller's inputs
+#: (:func:`register_controller_type` adds one).
 MULTI_SENSOR_TYPES: dict[str, tuple[str, ...]] = {"two_sensor": ("motor", "tool_acceleration")}
+_BUILTIN_TYPES = frozenset(MULTI_SENSOR_TYPES)
 #: The highest controller order accepted. The compiled loop's size and build
 #: time grow with it (order 60 takes 20 s to build, order 500 over 400 s and
 #: 3 GB); the benchmark's own designs are of order 3 to 13.
@@ -311,6 +314,37 @@ def state_space_controller(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: float
     if n == 0:
         A = np.zeros((0, 0))
     return Controller(spec, np.ascontiguousarray(A), B, C, D)
+
+
+def register_controller_type(kind: str, sensors: tuple[str, ...]) -> None:
+    """Make ``kind`` a controller-file type with one part per sensor of ``sensors``.
+
+    Parameters
+    ----------
+    kind : str
+        The file's ``type``, e.g. ``"three_sensor"``; not a structure's name.
+    sensors : tuple of str
+        Registered sensors (:func:`objectives.sensors.register_sensor`), in the
+        order of the controller's inputs; their names are the file's part keys.
+
+    Raises
+    ------
+    ValueError
+        If ``kind`` is taken by a structure or another file type, or a sensor
+        is unknown or given twice.
+    """
+    sensors = tuple(sensors)
+    if kind in STRUCTURES or MULTI_SENSOR_TYPES.get(kind, sensors) != sensors:
+        raise ValueError(f"controller type {kind!r} is taken")
+    loop_of(sensors)    # raises for an unknown or repeated sensor
+    MULTI_SENSOR_TYPES[kind] = sensors
+
+
+def unregister_controller_type(kind: str) -> None:
+    """Remove a file type added by :func:`register_controller_type` (``two_sensor`` stays)."""
+    if kind in _BUILTIN_TYPES:
+        raise ValueError(f"controller type {kind!r} is the benchmark's own")
+    MULTI_SENSOR_TYPES.pop(kind, None)
 
 
 def multi_sensor_controller(kind: str, parts: dict[str, Controller],

@@ -38,7 +38,7 @@ from objectives import constraints
 from objectives.controller import Controller, MultiSensorController
 from objectives.models import Model
 from objectives.plant import linearize, linearize_output
-from objectives.sensors import loop_of
+from objectives.sensors import SensorView, loop_of
 
 __all__ = ["AnyController", "CHANNEL_PHASE_FROM", "FrequencyResponse", "K1_VALUES",
            "LOOP_F_MAX_HZ", "LOOP_F_MIN_HZ", "LOOP_SLOPES", "LoopAnalysis", "MARGIN_F_MIN_HZ",
@@ -75,10 +75,11 @@ def frequency_grid_hz(f_min: float = 0.1, f_max: float | None = None,
 #: A motor-only or a multi-sensor (``two_sensor``) controller.
 AnyController = Controller | MultiSensorController
 
-#: Where each sensor channel's loop-gain phase starts (see :func:`frequency_response`): the
-#: motor channel holds the integrators of the total L (-360, as L); the acceleration
-#: does not see the rigid-body double integrator, so L_a starts near 0 deg.
-CHANNEL_PHASE_FROM = {"motor": -360.0, "tool_acceleration": -180.0}
+#: Where each sensor channel's loop-gain phase starts (see :func:`frequency_response`),
+#: its :attr:`Sensor.phase_from`: the motor channel holds the integrators of the total
+#: L (-360, as L); the acceleration does not see the rigid-body double integrator, so
+#: L_a starts near 0 deg (-180).
+CHANNEL_PHASE_FROM: SensorView[float] = SensorView(lambda sensor: sensor.phase_from)
 
 
 def controller_parts(controller: AnyController) -> dict[str, Controller]:

@@ -12,7 +12,8 @@ and the tool torque ``v`` [Nm]; the parameter vector follows
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -99,11 +100,51 @@ def motor_angle(x, motor_torque, tool_torque, p, smooth_width: float | None = No
     return x[0]
 
 
+#: An output function: ``f(x, motor_torque, tool_torque, p, smooth_width=None)``.
+OutputFunction = Callable[..., Any]
+
 #: The plant's outputs a sensor can measure, by name: ``f(x, motor_torque,
 #: tool_torque, p, smooth_width)`` at a sample instant with the inputs held
-#: over the sample. A new sensor's quantity is added here (and its sensor in
-#: :mod:`objectives.sensors`); everything else is derived from it.
-OUTPUTS = {"motor_angle": motor_angle, "tool_acceleration": tool_acceleration}
+#: over the sample. A new quantity is added by :func:`register_output` (and
+#: its sensor by :func:`objectives.sensors.register_sensor`); everything else
+#: is derived from it.
+OUTPUTS: dict[str, OutputFunction] = {"motor_angle": motor_angle,
+                                      "tool_acceleration": tool_acceleration}
+#: Every function a name was ever bound to: the compiled loops are cached by
+#: the output's name, so a name never changes its meaning within a process.
+_BOUND: dict[str, OutputFunction] = dict(OUTPUTS)
+_BUILTIN_OUTPUTS = frozenset(OUTPUTS)
+
+
+def register_output(name: str, output: OutputFunction) -> None:
+    """Make ``output`` measurable by sensors as ``name``.
+
+    Parameters
+    ----------
+    name : str
+        The output's key in :data:`OUTPUTS`, e.g. ``"motor_velocity"``.
+    output : callable
+        ``f(x, motor_torque, tool_torque, p, smooth_width=None)``, a CasADi
+        expression of the states :func:`plant_rhs` integrates (e.g. ``x[4]``,
+        the motor velocity); it must not restate the dynamics.
+
+    Raises
+    ------
+    ValueError
+        If ``name`` is, or once was, bound to another function in this process.
+    """
+    if not name.isidentifier():
+        raise ValueError(f"output name {name!r} must be an identifier")
+    if _BOUND.get(name, output) is not output:
+        raise ValueError(f"plant output {name!r} is already bound to another function")
+    _BOUND[name] = OUTPUTS[name] = output
+
+
+def unregister_output(name: str) -> None:
+    """Remove an output added by :func:`register_output` (the benchmark's stay)."""
+    if name in _BUILTIN_OUTPUTS:
+        raise ValueError(f"plant output {name!r} is the benchmark's own")
+    OUTPUTS.pop(name, None)
 
 
 def rhs_function(smooth_width: float | None = None) -> ca.Function:
@@ -135,13 +176,14 @@ def segment_deflection(params: np.ndarray, k1: Literal["low", "mid", "high"]) ->
     return {"low": 0.0, "mid": 0.75 * k1_pos, "high": 2.0 * k1_pos}[k1]
 
 
-_JACOBIANS: ca.Function | None = None
+#: :func:`_jacobians` by the outputs it covers (a registered output adds one).
+_JACOBIANS: dict[tuple[str, ...], ca.Function] = {}
 
 
 def _jacobians() -> ca.Function:
     """``(x, p) -> (A, B, Bv, E, then Cy, Dy, Dyv for each of OUTPUTS)``."""
-    global _JACOBIANS
-    if _JACOBIANS is None:
+    function = _JACOBIANS.get(tuple(OUTPUTS))
+    if function is None:
         x = ca.SX.sym("x", N_STATES)
         um = ca.SX.sym("um")
         v = ca.SX.sym("v")
@@ -152,11 +194,11 @@ def _jacobians() -> ca.Function:
         for output in OUTPUTS.values():
             y = output(x, um, v, p)
             outputs += [ca.jacobian(y, x), ca.jacobian(y, um), ca.jacobian(y, v)]
-        _JACOBIANS = ca.Function(
+        function = _JACOBIANS[tuple(OUTPUTS)] = ca.Function(
             "plant_jacobians", [x, p],
             [ca.jacobian(dx, x), ca.jacobian(dx, um), ca.jacobian(dx, v), ca.jacobian(z, x),
              *outputs])
-    return _JACOBIANS
+    return function
 
 
 def _linearized(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> list[np.ndarray]:

@@ -37,6 +37,7 @@ import numpy as np
 from objectives import benchmark as bm
 from objectives.controller import (PROVENANCE, Controller, ControllerError, MultiSensorController,
                                    from_dict, save)
+from objectives.sensors import SensorView
 # User attribute: simulated run-equivalents of a trial, simulated seconds / 27 s
 # (defined once, in tuner.budget, which the search charges by it; named here for
 # the tables and summaries).
@@ -306,16 +307,17 @@ def _repr_list(values: np.ndarray) -> str:
     return "[" + ", ".join(repr(float(v)) for v in values) + "]"
 
 
-#: How a multi-sensor controller's parts are named in ``coefficients.txt``: the suffix
-#: of their num/den lines and what they map to u [Nm]. Any other part: :func:`part_name`.
-PART_NAMES = {"motor": ("m", "e_m = -(motor angle qm delayed) [rad]"),
-              "tool_acceleration": ("a", "e_a = -(tool acceleration a delayed) [m/s^2]")}
+#: How a multi-sensor controller's parts are named in ``coefficients.txt``, from each
+#: registered :class:`Sensor`: the suffix of their num/den lines and what they map to
+#: u [Nm]. Any other part: :func:`part_name`.
+PART_NAMES: SensorView[tuple[str, str]] = SensorView(
+    lambda s: (s.symbol, f"e_{s.symbol} = -({s.label} delayed) [{s.unit}]"))
 
 
 def part_name(sensor: str) -> tuple[str, str]:
     """The suffix of a part's num/den lines and what the part maps to u, for
-    the part of sensor ``sensor``: :data:`PART_NAMES`' for the benchmark's two
-    sensors, else the sensor's name as an identifier (``motor_velocity``:
+    the part of sensor ``sensor``: :data:`PART_NAMES`' for a registered
+    sensor, else the sensor's name as an identifier (``motor_velocity``:
     ``num_motor_velocity``, ``e_motor_velocity``)."""
     if sensor in PART_NAMES:
         return PART_NAMES[sensor]

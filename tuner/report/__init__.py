@@ -33,8 +33,9 @@ from objectives.linear_analysis import (CHANNEL_PHASE_FROM, K1_VALUES, LOOP_SLOP
                                         loop_gain, margins, sensitivity)
 from tuner.report.figures import (BODE_RANGE_DB, CHANNEL_COLOR, CHANNEL_STYLE, DPI, SLOPE_STYLE,
                                   WINDOW_SHADES, channel_figure, controller_bode_figure,
-                                  disturbance_panel, loop_figure, margin_label, plant_figure, save,
-                                  shade_windows, time_response_figure)
+                                  disturbance_panel, loop_figure, margin_label, plant_figure,
+                                  register_channel, save, shade_windows, time_response_figure,
+                                  unregister_channel)
 from tuner.report.labels import (CHANNELS, SET_TITLES, axis_label, channel_names, controller_name,
                                  gain_margins_text, stability_text)
 from tuner.report.page import (INDEX, TABLES, Block, Code, FigureRef, Heading, Paragraph, Report,
@@ -63,8 +64,9 @@ __all__ = ["AnyController", "BODE_RANGE_DB", "Block", "CHANNELS", "CHANNEL_COLOR
            "gain_margins_text", "history_figure", "history_frame", "importance_figure",
            "importances", "is_multi_sensor", "loop_figure", "loop_gain", "margin_label", "margins",
            "margins_table", "markdown", "measures_table", "optimization_blocks", "padded_limits",
-           "pareto_figure", "pareto_table", "plant_figure", "prepare_out_dir", "render_html",
+           "pareto_figure", "pareto_table", "plant_figure", "prepare_out_dir", "register_channel",
+           "render_html",
            "report_controller_files", "report_study_file", "run_cost", "save", "scored_runs",
            "sensitivity", "shade_windows", "shown_models_table", "shown_runs", "simulate_runs",
            "stability_text", "structure_text", "study_report", "study_table",
-           "time_response_figure", "violations_table", "write_pages"]
+           "time_response_figure", "unregister_channel", "violations_table", "write_pages"]

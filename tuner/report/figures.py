@@ -21,14 +21,15 @@ from objectives.linear_analysis import (AnyController, LoopAnalysis, acceleratio
                                         controller_parts, controller_system, decibels,
                                         frequency_grid_hz, frequency_response)
 from objectives.models import Model
+from objectives.sensors import get_sensor
 from tuner.report.labels import (CHANNELS, SET_TITLES, channel_names, gain_margins_text,
                                  stability_text)
 from tuner.report.runs import TimeRun, run_cost
 
 __all__ = ["BODE_RANGE_DB", "CHANNEL_COLOR", "CHANNEL_STYLE", "DPI", "SLOPE_STYLE",
            "WINDOW_SHADES", "channel_figure", "controller_bode_figure", "disturbance_panel",
-           "loop_figure", "margin_label", "plant_figure", "save", "shade_windows",
-           "time_response_figure"]
+           "loop_figure", "margin_label", "plant_figure", "register_channel", "save",
+           "shade_windows", "time_response_figure", "unregister_channel"]
 
 
 DPI = 100
@@ -343,10 +344,29 @@ def loop_figure(title: str, analyses: Sequence[LoopAnalysis], k1_values: dict[st
     return save(fig, path)
 
 
-#: Colour of each loop gain in a one-design channel figure (the total: ``"total"``).
+#: Colour of each loop gain in a one-design channel figure (the total: ``"total"``;
+#: a sensor without one is drawn in ``"C2"``; :func:`register_channel` sets one).
 CHANNEL_COLOR = {"total": "0.15", "motor": "C0", "tool_acceleration": "C3"}
-#: Line style of each loop gain in a several-design channel figure.
+#: Line style of each loop gain in a several-design channel figure (default ``"--"``).
 CHANNEL_STYLE = {"total": "-", "motor": ":", "tool_acceleration": "-."}
+
+
+def register_channel(sensor: str, color: str | None = None, style: str | None = None) -> None:
+    """How a registered sensor's loop gain is drawn in the channel figures: its
+    matplotlib ``color`` (one design) and line ``style`` (several). Its names
+    (symbol, label, unit) come from the :class:`objectives.sensors.Sensor`."""
+    get_sensor(sensor)     # raises for an unknown sensor
+    for table, value in ((CHANNEL_COLOR, color), (CHANNEL_STYLE, style)):
+        if value is not None:
+            table[sensor] = value
+
+
+def unregister_channel(sensor: str) -> None:
+    """Forget :func:`register_channel`'s colour and style (the benchmark's stay)."""
+    if sensor in ("total", "motor", "tool_acceleration"):
+        raise ValueError(f"channel {sensor!r} is the benchmark's own")
+    CHANNEL_COLOR.pop(sensor, None)
+    CHANNEL_STYLE.pop(sensor, None)
 
 
 def channel_figure(title: str, designs: Sequence[tuple[str, Sequence[LoopAnalysis]]],

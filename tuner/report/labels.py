@@ -6,15 +6,17 @@ import math
 
 from objectives import benchmark as bm
 from objectives.linear_analysis import AnyController, LoopAnalysis, Margins, decibels
+from objectives.sensors import SensorView
 
 __all__ = ["CHANNELS", "SET_TITLES", "axis_label", "channel_names", "controller_name",
            "gain_margins_text", "stability_text"]
 
 
-#: How each sensor channel is shown: subscript of its part and loop gain (C_m, L_m),
-#: the plant output it measures, and the unit of its part's gain (e -> u).
-CHANNELS = {"motor": ("m", "motor angle qm", "Nm/rad"),
-            "tool_acceleration": ("a", "tool acceleration a", "Nm/(m/s²)")}
+#: How each sensor channel is shown, from its registered :class:`Sensor`: subscript of
+#: its part and loop gain (C_m, L_m), the plant output it measures, and the unit of its
+#: part's gain (e -> u).
+CHANNELS: SensorView[tuple[str, str, str]] = SensorView(
+    lambda sensor: (sensor.symbol, sensor.label, sensor.gain_unit))
 #: How the time-response figures name each set's run.
 SET_TITLES = {"nom": "Mnom", "M1": "the worst model of M1", "M2": "the worst model of M2"}
 
