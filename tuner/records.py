@@ -36,7 +36,7 @@ import sqlite3
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import closing
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -77,10 +77,18 @@ class ExportError(InputError):
 class Trial(Protocol):
     """What the helpers read of a trial: a :class:`StoredTrial` or an Optuna ``FrozenTrial``."""
 
-    number: int
-    values: Sequence[float] | None
-    params: Mapping[str, Any]
-    user_attrs: Mapping[str, Any]
+    # Read-only (properties), so that a frozen dataclass's fields satisfy them.
+    @property
+    def number(self) -> int: ...
+    @property
+    def values(self) -> Sequence[float] | None: ...
+    @property
+    def params(self) -> Mapping[str, Any]: ...
+    @property
+    def user_attrs(self) -> Mapping[str, Any]: ...
+
+
+TrialT = TypeVar("TrialT", bound=Trial)
 
 
 @dataclass(frozen=True)
@@ -209,7 +217,7 @@ def is_diverged(trial: Trial) -> bool:
     return str(trial.user_attrs.get("stopped", "")).startswith("diverged")
 
 
-def best_of(trials: Iterable[Trial], direction: str) -> Trial | None:
+def best_of(trials: Iterable[TrialT], direction: str) -> TrialT | None:
     """The best FEASIBLE trial by the first objective (``direction``:
     ``"MINIMIZE"`` or ``"MAXIMIZE"``), ``None`` if there is none.
 
@@ -225,7 +233,7 @@ def best_of(trials: Iterable[Trial], direction: str) -> Trial | None:
     return best
 
 
-def start_of(trials: Iterable[Trial]) -> Trial | None:
+def start_of(trials: Iterable[TrialT]) -> TrialT | None:
     """The first enqueued trial of ``trials`` (the search's start)."""
     for trial in trials:
         if str(trial.user_attrs.get("source", "")).startswith("enqueued"):
