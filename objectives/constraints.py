@@ -22,10 +22,10 @@ import scipy.linalg
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, MultiSensorController
-from objectives.plant import linearize, linearize_output
+from objectives.plant import Slope, linearize, linearize_output
 from objectives.sensors import loop_of
 
-GEAR_SLOPES = ("low", "mid", "high")
+GEAR_SLOPES: tuple[Slope, ...] = ("low", "mid", "high")
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ def violation(constraint: str, model: str, controller: str, case: str,
 
 
 @lru_cache(maxsize=256)
-def discrete_plant(parameters: tuple[float, ...], slope: str) -> tuple[np.ndarray, np.ndarray]:
+def discrete_plant(parameters: tuple[float, ...], slope: Slope) -> tuple[np.ndarray, np.ndarray]:
     """ZOH discretization (Phi, Gamma) from motor torque to state, at a gear slope."""
     A, B, _, _, _ = linearize(np.array(parameters), slope)
     n = A.shape[0]
@@ -71,7 +71,7 @@ def discrete_plant(parameters: tuple[float, ...], slope: str) -> tuple[np.ndarra
 
 
 def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
-                       slope: str, gain: float = 1.0,
+                       slope: Slope, gain: float = 1.0,
                        delay_samples: int = bm.DELAY_SAMPLES) -> np.ndarray:
     """Linear discrete closed loop, states ``[x (8), one delay line (d) per sensor, xc]``.
 
@@ -108,7 +108,7 @@ def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller | M
 
 
 @lru_cache(maxsize=256)
-def linear_output(parameters: tuple[float, ...], output: str, slope: str) -> tuple[np.ndarray, float]:
+def linear_output(parameters: tuple[float, ...], output: str, slope: Slope) -> tuple[np.ndarray, float]:
     """``(Cy, Dy)`` of a plant output at a gear slope (the motor angle: ``e_0``, 0)."""
     Cy, Dy, _ = linearize_output(np.array(parameters), output, slope)
     return Cy.ravel(), float(Dy.item())
@@ -120,7 +120,7 @@ def spectral_radius_name(slope: str) -> str:
 
 
 def spectral_radius(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
-                    slope: str, gain: float = 1.0,
+                    slope: Slope, gain: float = 1.0,
                     delay_samples: int = bm.DELAY_SAMPLES) -> float:
     """max |eig| of :func:`closed_loop_matrix` (inf if it has non-finite entries).
 

@@ -37,7 +37,7 @@ from objectives import benchmark as bm
 from objectives import constraints
 from objectives.controller import Controller, MultiSensorController
 from objectives.models import Model
-from objectives.plant import linearize, linearize_output
+from objectives.plant import Slope, linearize, linearize_output
 from objectives.sensors import loop_of
 
 __all__ = ["AnyController", "CHANNEL_PHASE_FROM", "FrequencyResponse", "K1_VALUES",
@@ -106,7 +106,7 @@ def controller_system(controller: AnyController) -> control.StateSpace:
     return control.ss(A.reshape(n, n), B.reshape(n, k), C.reshape(1, n), D.reshape(1, k), TS)
 
 
-def plant_system(parameters: np.ndarray, k1: str, output: str = "motor_angle") -> control.StateSpace:
+def plant_system(parameters: np.ndarray, k1: Slope, output: str = "motor_angle") -> control.StateSpace:
     """Continuous linearized plant at gear slope ``k1``: motor torque u [Nm] to a plant output.
 
     Parameters
@@ -131,13 +131,13 @@ def plant_system(parameters: np.ndarray, k1: str, output: str = "motor_angle") -
     return control.ss(A, B, Cy, Dy)
 
 
-def acceleration_system(parameters: np.ndarray, k1: str) -> control.StateSpace:
+def acceleration_system(parameters: np.ndarray, k1: Slope) -> control.StateSpace:
     """Continuous linearized plant at ``k1``: motor torque [Nm] to motor acceleration [rad/s^2]."""
     A, B, _, _, _ = linearize(np.asarray(parameters, dtype=float), k1)
     return control.ss(A, B, A[4:5, :], B[4:5, :])
 
 
-def discrete_plant(parameters: np.ndarray, k1: str, output: str = "motor_angle") -> control.StateSpace:
+def discrete_plant(parameters: np.ndarray, k1: Slope, output: str = "motor_angle") -> control.StateSpace:
     """:func:`plant_system` with a zero-order hold over Ts (a feedthrough stays: the
     acceleration at t_k with u_k held, BENCHMARK.md §9)."""
     return control.c2d(plant_system(parameters, k1, output), TS, "zoh")
@@ -149,7 +149,7 @@ def one_sample_delay() -> control.TransferFunction:
 
 
 def channel_loop_gains(parameters: np.ndarray, controller: AnyController,
-                       k1: str) -> dict[str, control.StateSpace]:
+                       k1: Slope) -> dict[str, control.StateSpace]:
     """The loop gain of each sensor channel, by sensor name (negative feedback).
 
     ``L_j(z) = G_j(z) z^-1 C_j(z)``: the part ``C_j`` of the controller behind
@@ -162,7 +162,7 @@ def channel_loop_gains(parameters: np.ndarray, controller: AnyController,
             * controller_system(parts[sensor.name]) for sensor in loop_of(controller.sensors)}
 
 
-def loop_gain(parameters: np.ndarray, controller: AnyController, k1: str) -> control.StateSpace:
+def loop_gain(parameters: np.ndarray, controller: AnyController, k1: Slope) -> control.StateSpace:
     """Loop gain of the linearized plant at ``k1``, broken at the plant input (negative feedback).
 
     ``L(z) = P(z) z^-1 C(z)`` for a motor-only controller; the sum of the
@@ -315,7 +315,7 @@ class LoopAnalysis:
     channel's loop gain ``L_j`` alone, by sensor name (empty for a motor-only one).
     """
 
-    slope: str
+    slope: Slope
     loop: FrequencyResponse
     sensitivity: FrequencyResponse
     margins: Margins
@@ -333,7 +333,7 @@ class LoopAnalysis:
         return self.stable and math.isfinite(self.margins.lower_gain)
 
 
-def analyze_loop(model: Model, controller: AnyController, slope: str,
+def analyze_loop(model: Model, controller: AnyController, slope: Slope,
                  f_hz: np.ndarray | None = None) -> LoopAnalysis:
     """Loop gain, sensitivity and margins of ``controller`` on ``model`` at ``slope``.
 

@@ -37,7 +37,7 @@ import scipy.linalg
 from objectives import benchmark as bm
 from objectives.constraints import discrete_plant, linear_output
 from objectives.models import NOMINAL
-from objectives.plant import N_STATES, linearize
+from objectives.plant import N_STATES, Slope, linearize
 
 #: The controller order: 8 plant states, the delay line and the disturbance.
 ORDER = N_STATES + bm.DELAY_SAMPLES + 1
@@ -47,7 +47,7 @@ VELOCITY_SCALE = 1.0
 
 
 @lru_cache(maxsize=16)
-def design_model(parameters: tuple[float, ...] = NOMINAL.parameters, slope: str = "mid"):
+def design_model(parameters: tuple[float, ...] = NOMINAL.parameters, slope: Slope = "mid"):
     """``(Phi, Gamma, Gamma_v, Cq, E)`` of the plant at ``slope``: the ZOH
     discretization from motor torque (and, the same hold, from tool torque),
     the measured motor angle's row and the tool position's row (read-only)."""

@@ -21,6 +21,7 @@ from objectives import benchmark as bm
 
 N_STATES = 8
 N_PARAMETERS = len(bm.PARAMETER_NAMES)
+Slope = Literal["low", "mid", "high"]   # a gear slope that linearize takes: k1_low, mean, k1_high
 
 
 def _ramp(s, smooth_width: float | None):
@@ -129,7 +130,7 @@ def rk4_step(f: ca.Function, x, motor_torque, tool_torque, p, dt: float, substep
     return x
 
 
-def segment_deflection(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> float:
+def segment_deflection(params: np.ndarray, k1: Slope) -> float:
     """A gear deflection [rad] strictly inside the segment with slope ``k1``."""
     k1_pos = params[bm.PARAMETER_NAMES.index("k1_pos")]
     return {"low": 0.0, "mid": 0.75 * k1_pos, "high": 2.0 * k1_pos}[k1]
@@ -159,7 +160,7 @@ def _jacobians() -> ca.Function:
     return _JACOBIANS
 
 
-def _linearized(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> list[np.ndarray]:
+def _linearized(params: np.ndarray, k1: Slope) -> list[np.ndarray]:
     """:func:`_jacobians` at a deflection inside the gear segment ``k1``."""
     x0 = np.zeros(N_STATES)
     x0[0] = segment_deflection(params, k1)  # qm - qa1 inside the segment
@@ -174,7 +175,7 @@ def _output_jacobians(jacobians: list[np.ndarray], output: str) -> list[np.ndarr
     return jacobians[first:first + 3]
 
 
-def linearize(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
+def linearize(params: np.ndarray, k1: Slope = "high"):
     """Linearized model (paper eq. 13-15) at the gear segment ``k1``.
 
     Returns
@@ -191,7 +192,7 @@ def linearize(params: np.ndarray, k1: Literal["low", "mid", "high"] = "high"):
 
 
 def linearize_output(params: np.ndarray, output: str,
-                     k1: Literal["low", "mid", "high"] = "high"):
+                     k1: Slope = "high"):
     """One of :data:`OUTPUTS` of the model linearized at ``k1`` (as :func:`linearize`).
 
     Returns
@@ -203,7 +204,7 @@ def linearize_output(params: np.ndarray, output: str,
     return Cy, Dy, Dyv
 
 
-def resonance_frequencies_hz(params: np.ndarray, k1: Literal["low", "mid", "high"]) -> np.ndarray:
+def resonance_frequencies_hz(params: np.ndarray, k1: Slope) -> np.ndarray:
     """Open-loop resonance frequencies [Hz], ascending.
 
     The damped frequencies, Im(lambda)/(2 pi), of the complex eigenvalue
