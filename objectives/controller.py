@@ -17,7 +17,7 @@ import os
 import stat
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -307,7 +307,7 @@ def state_space_controller(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: float
         spec["description"] = description
     if not (A.shape == (n, n) and C.size == n and n <= MAX_ORDER and math.isfinite(D)
             and abs(D) <= MAX_MAGNITUDE and _bounded(A) and _bounded(B) and _bounded(C)):
-        return from_dict(spec)   # raises the error a file of it would give
+        return cast(Controller, from_dict(spec))   # raises the error a file of it would give
     if n == 0:
         A = np.zeros((0, 0))
     return Controller(spec, np.ascontiguousarray(A), B, C, D)
@@ -326,7 +326,7 @@ def multi_sensor_controller(kind: str, parts: dict[str, Controller],
     if (tuple(parts) != MULTI_SENSOR_TYPES.get(kind)
             or sum(part.order for part in parts.values()) > MAX_ORDER
             or not all(type(part) is Controller for part in parts.values())):
-        return from_dict(spec)
+        return cast(MultiSensorController, from_dict(spec))
     return MultiSensorController(spec, dict(parts))
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -76,7 +77,8 @@ class Prototype:
         if method not in DISCRETIZATIONS:
             raise ValueError(f"unknown discretization {method!r} (use tustin or matched)")
         gain = self.gain
-        zeros, poles = [], []
+        zeros: list[tuple] = []
+        poles: list[tuple] = []
         for groups, out, zero in ((self.zeros, zeros, True), (self.poles, poles, False)):
             for group in groups:
                 mapped = [_discrete_factor(r, method, Ts) for r in group]
@@ -234,8 +236,8 @@ def realize(prototype: Prototype, discretization: str, description: str,
     if form != "ss":
         num, den = discrete.transfer_function()
         if form == "tf" or discrete.holds(num, den):
-            return from_dict({"type": "tf", "num": num.tolist(), "den": den.tolist(),
-                              "description": description})
+            return cast(Controller, from_dict({"type": "tf", "num": num.tolist(), "den": den.tolist(),
+                                              "description": description}))
     # The float64 coefficients of a high-order polynomial with clustered
     # roots near z = 1 have other roots, often unstable ones.
     A, B, C, D = discrete.state_space()

@@ -96,4 +96,4 @@ class StridedExecutor:
         return {"n_jobs": self.n_jobs, "_executor": self._executor}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["n_jobs"], state["_executor"])
+        type(self).__init__(self, state["n_jobs"], state["_executor"])
