@@ -406,7 +406,8 @@ class Rollout:
         self.sensors = sensors
         self.step = step_function(order, sensors=sensors)
         self.exact_step = exact_step_function(order, sensors) if method == "exact" else None
-        self._sample = self.exact_step if method == "exact" else self.step
+        self._sample: ca.Function = self.exact_step if method == "exact" else self.step
+        assert self._sample is not None
         self.n_inputs = self.step.size1_in(1)
         built = _compile_rollout(order, method, sensors) if compiled else None
         function = None
@@ -417,6 +418,7 @@ class Rollout:
                 log.warning("loading the rollout failed, using CasADi's VM (slower): %s", exc)
         self.compiled = function is not None
         if self.compiled:
+            assert function is not None
             # Raw addresses: a run advances in chunks, each a call at an offset.
             function.argtypes = [ctypes.c_void_p] * 7 + [ctypes.POINTER(ctypes.c_long)]
             function.argtypes[3] = ctypes.c_long
