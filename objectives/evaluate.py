@@ -16,7 +16,7 @@ import math
 import os
 import threading
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -97,7 +97,8 @@ class Evaluation:
         gave the set's value of ``measure`` (its maximum; the first of ties)."""
         rows = [r for r in self.runs if r.spec.scored and r.spec.model.set_name == set_name
                 and r.measures is not None]
-        return max(rows, key=lambda r: r.measures[measure]) if rows else None
+        # rows' measures are not None, which mypy cannot see inside the lambda
+        return max(rows, key=lambda r: r.measures[measure]) if rows else None  # type: ignore[index]
 
     def worst_model(self, set_name: str, measure: str) -> str | None:
         """The name of :meth:`worst_run`'s model."""
@@ -390,6 +391,7 @@ class _PartialRun:
             if self.result.measures is not None and self.spec.scored:
                 bounds = _measure_vector(self.result.measures)
         if self.spec.scored:
+            assert bounds is not None
             self.trace.append(bounds)
         self.bounded.append(self.running.bounded)   # last: another thread reads passed
 
@@ -404,6 +406,7 @@ class _PartialRun:
     def _known_after(self, passed: int) -> list[constraints.Violation]:
         spec = self.spec
         if passed == len(CHECKPOINTS):
+            assert self.result is not None
             return [v for v in self.result.violations if v.constraint not in _RADIUS_NAMES]
         if not passed or not spec.regular or not self.bounded[passed - 1]:
             return []
@@ -415,8 +418,9 @@ class _PartialRun:
             if at >= bm.WINDOW_STARTS[i] + bm.WINDOW_SAMPLES:
                 final[f"Ts{i + 1}"] = self.running.exact_settling(i)
         limit = bm.SETTLING_LIMIT_S[spec.model.set_name] if spec.settling_checked else None
+        # Each window read has ended (the run was updated up to ``at``): no None.
         return constraints.measure_violations(spec.model.name, spec.controller, spec.case,
-                                              final, limit)
+                                              cast("dict[str, float]", final), limit)
 
 
 #: The linear checks' constraint names (counted apart, as soon as a run is reached).
@@ -556,7 +560,9 @@ class _StagedEvaluation:
         return done
 
     def result(self, spec: RunSpec) -> RunResult:
-        return self.runs[id(spec)].result
+        result = self.runs[id(spec)].result
+        assert result is not None   # asked for finished runs only
+        return result
 
     @property
     def simulated(self) -> float:
@@ -606,6 +612,7 @@ class _StagedEvaluation:
                         if run.spec.scored}
             ranking = profile.estimate(self._bound_vectors(), progress)
             if ranking is not None and known:
+                assert self.violation_cost is not None   # else known is empty
                 ranking += self.violation_cost(known)
             ranking = None if ranking is None else max(ranking, bound)
         return Stopped(bound, stop_above, self.current, total, self.diverged(), len(known),
@@ -722,9 +729,11 @@ def summarize(results: list[RunResult], simulated_runs: float | None = None) -> 
             per_set[r.spec.model.set_name].append(r.measures)
     table: dict[str, dict[str, float] | None] = {}
     for name, rows in per_set.items():
-        table[name] = None if not rows or any(m is None for m in rows) else worst_case(rows)
+        table[name] = None if not rows or any(m is None for m in rows) else worst_case(
+            [m for m in rows if m is not None])
     v = {name: None if m is None else weighted_sum(m) for name, m in table.items()}
-    total = None if None in v.values() else total_cost(v["nom"], v["M1"], v["M2"])
+    # not None, as None is not in v.values() (which mypy cannot narrow)
+    total = None if None in v.values() else total_cost(v["nom"], v["M1"], v["M2"])  # type: ignore[arg-type]
     violations = [x for r in results for x in r.violations]
     return Evaluation(v["nom"], v["M1"], v["M2"], total, not violations, violations, table,
                       list(results),
@@ -815,7 +824,8 @@ def lower_bound(results: list[RunResult], objective: str) -> float:
         rows = [r for r in results if r.spec.scored and r.spec.model.set_name == name]
         if any(r.measures is None for r in rows):
             return math.inf
-        table[name] = weighted_sum(worst_case([r.measures for r in rows])) if rows else 0.0
+        measured = [r.measures for r in rows if r.measures is not None]   # all of rows
+        table[name] = weighted_sum(worst_case(measured)) if rows else 0.0
     if objective == "V_C2":
         return c2_share(table["M1"], table["M2"])
     if objective == "V":
@@ -832,9 +842,10 @@ def worst_models(evaluation: Evaluation, objective: str) -> tuple[str, ...]:
         for measure in bm.MEASURE_NAMES:
             worst = evaluation.worst_run(name, measure)
             if worst is not None:
+                assert worst.measures is not None
                 share[worst.spec.model.name] = (share.get(worst.spec.model.name, 0.0)
                                                 + weight[measure] * worst.measures[measure])
-    return tuple(sorted(share, key=share.get, reverse=True))
+    return tuple(sorted(share, key=share.__getitem__, reverse=True))
 
 
 def evaluate(c2: Controller, c1: Controller | None = None, n_jobs: int | None = None) -> Evaluation:

@@ -120,6 +120,7 @@ class Surrogate:
         A diverged run gives ``(inf, all-NaN gradient)``; nothing raises.
         """
         result = self.evaluate(controller, gradient=True)
+        assert result.gradient is not None
         return result.value, result.gradient
 
     def soft_measures(self, controller: Controller | MultiSensorController,
@@ -160,8 +161,9 @@ class Surrogate:
             del done
             grads = self._parallel(self._adjoint_run, tasks)
             result.gradient = (np.sum(grads, axis=0) if grads else np.zeros(n_real)) + spectral_gradient
+        # with gradient, result.gradient was set just above (mypy cannot narrow the attribute)
         if not math.isfinite(result.value) or (
-                gradient and not np.all(np.isfinite(result.gradient))):
+                gradient and not np.all(np.isfinite(result.gradient))):  # type: ignore[arg-type]
             result.value = math.inf
             result.gradient = np.full(n_real, np.nan) if gradient else None
         return result
@@ -206,6 +208,7 @@ class Surrogate:
             if states is None:    # store_states=False: recompute the forward pass
                 *_, states = self._engine(controller).forward(
                     params, self.settings.gear_width, inputs, store=True)
+            assert states is not None   # forward(store=True) keeps them
             return self._engine(controller).adjoint(params, self.settings.gear_width,
                                                     inputs, states, gz, gu)
 
@@ -243,6 +246,7 @@ class Surrogate:
                 if gradient:
                     _, g = spectral_radius_and_gradient(run.model.parameters, controller, slope,
                                                         run.gain, run.delay_samples)
+                    assert g is not None
                     grad += s.penalty_weight * 2 * excess / (1 - threshold) * g
         return total, grad
 
