@@ -7,6 +7,7 @@ controller evaluated once, no error output.
 
 import subprocess
 import sys
+import time
 from collections import Counter
 
 import optuna
@@ -150,14 +151,61 @@ def test_a_study_runs_on_a_dask_cluster_against_postgresql(tmp_path, postgres_se
     check_exact(storage_url, 16)
 
 
-@pytest.mark.slow
-def test_an_unreachable_cluster_is_one_line_exit_2(tmp_path):
-    study_file = write_study(tmp_path, f"sqlite:///{tmp_path}/study.db", "cmaes", n_trials=4)
-    process = start(tmp_path, study_file, "--workers", "2", "--cluster", "tcp://127.0.0.1:9")
-    out, err = process.communicate(timeout=120)
+def refused(folder, *args, timeout=120):
+    """``run``'s stderr line and seconds taken, for a run that must exit 2
+    (asserted) with one line on stderr and nothing written beside the study file."""
+    started = time.monotonic()
+    process = start(folder, *args)
+    out, err = process.communicate(timeout=timeout)
+    seconds = time.monotonic() - started
     assert process.returncode == 2, err
     lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in lines[0], err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert sorted(p.name for p in folder.iterdir()) == ["tiny.toml"], err   # no database, no results
+    return lines[0], seconds
+
+
+@pytest.mark.parametrize("where", ["option", "file"])
+def test_an_unreachable_cluster_is_one_line_exit_2(tmp_path, where):
+    """Refused before the storage is opened and the start evaluated (was
+    24-47 s in, the last after Dask's 20 s connect timeout, with the study
+    created): here a TCP connect, refused at once (the run's imports are
+    the seconds it takes; the limit is generous for a busy machine)."""
+    address = "tcp://127.0.0.1:1"   # nothing listens on port 1
+    study_file = write_study(tmp_path, f"sqlite:///{tmp_path}/study.db", "cmaes", n_trials=4,
+                             extra=f'cluster = "{address}"' if where == "file" else "")
+    args = ("--workers", "2", "--cluster", address) if where == "option" else ()
+    line, seconds = refused(tmp_path, study_file, *args)
+    assert f"cannot reach the Dask scheduler at {address}" in line
+    assert ("--cluster:" if where == "option" else "field 'cluster'") in line
+    assert seconds < 15, seconds
+
+
+@pytest.mark.parametrize("address, reason", [
+    ("tcp://", "no host"), ("tcp://host:99999", "port must be a number from 1 to 65535")])
+@pytest.mark.parametrize("where", ["option", "file"])
+def test_a_malformed_cluster_address_is_one_line_exit_2(tmp_path, address, reason, where):
+    study_file = write_study(tmp_path, f"sqlite:///{tmp_path}/study.db", "cmaes", n_trials=4,
+                             extra=f'cluster = "{address}"' if where == "file" else "")
+    line, _ = refused(tmp_path, study_file, *(("--cluster", address) if where == "option" else ()))
+    assert reason in line and ("--cluster:" if where == "option" else "field 'cluster'") in line, line
+
+
+def test_cluster_addresses_are_parsed_without_a_connection():
+    from tuner.cluster_url import cluster_problem, unreachable
+
+    for address in ("tcp://127.0.0.1:8786", "tls://scheduler.example:8786", "tcp://[::1]:8786",
+                    "ucx://10.0.0.1:13337", "inproc://10.0.0.1/123/1"):
+        assert cluster_problem(address) is None, address
+    for address, reason in [("tcp://host:0", "port must be a number from 1 to 65535"),
+                            ("tcp://host", "port"), ("tcp://host:x", "port"),
+                            ("http://host:8786", "not a Dask scheduler address"),
+                            ("tcp://host:8786/x", "only scheme://host:port"),
+                            ("inproc://", "no address")]:
+        assert reason in cluster_problem(address), address
+    assert cluster_problem(8786).startswith("must be a text address")
+    assert unreachable("ucx://10.0.0.1:13337") is None   # not tried: its own transports
+    assert unreachable("tcp://127.0.0.1:1")   # refused
 
 
 @pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used")

@@ -19,6 +19,7 @@ import optuna
 
 from objectives.evaluate import Evaluator
 from tuner import ahead
+from tuner.cluster_url import cluster_problem, unreachable
 from tuner.errors import InputError
 from tuner.export import best_trial, summary
 from tuner.runtime import StopOnInterrupt, close_log, run_settings, setup_log
@@ -27,7 +28,7 @@ from tuner.storage import read_definitions
 from tuner.study import LoadedStudy, StudyFileError
 from tuner.workers import run_workers
 
-__all__ = ["check_resumable", "existing_definitions", "run_study"]
+__all__ = ["check_cluster", "check_resumable", "existing_definitions", "run_study"]
 
 log = logging.getLogger("tuner.run")
 
@@ -61,14 +62,33 @@ def check_resumable(loaded: LoadedStudy) -> None:
                     "name or storage, or restore the file)")
 
 
+def check_cluster(loaded: LoadedStudy, option: str | None = None) -> None:
+    """The run's Dask scheduler (``option``, ``run --cluster``, else the file's
+    ``cluster``) is an address and accepts a connection; checked before the
+    storage is opened, so that a refused cluster leaves nothing written."""
+    address = option or loaded.study.cluster
+    if address is None:
+        return
+    where = "--cluster" if option else f"{loaded.path}: field 'cluster'"
+    problem = cluster_problem(address)   # (the file's was checked as it was read; the API's not)
+    if problem is None:
+        reason = unreachable(address)
+        if reason is None:
+            return
+        problem = (f"cannot reach the Dask scheduler at {address} ({reason}); start it with: "
+                   "dask scheduler, or fix the address")
+    raise InputError(f"{where}: {problem}")
+
+
 def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | None = None) -> int:
     """Run (or continue) every search of a study file; returns the exit code.
 
     ``workers`` processes (default: the file's ``workers``, 1) share each
     search, on a Dask cluster at ``cluster`` if given (:mod:`tuner.workers`).
     """
-    check_resumable(loaded)
     settings = loaded.study
+    check_cluster(loaded, cluster)
+    check_resumable(loaded)
     workers = workers or settings.workers
     cluster = cluster or settings.cluster
     handler = setup_log(settings.results_dir)

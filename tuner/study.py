@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, V
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerFileError, load
+from tuner.cluster_url import cluster_problem
 from tuner.errors import InputError
 from tuner.sampler_kinds import RESTARTS, SAMPLERS, sampler_help
 from tuner.spaces import SpaceError, Structure, get_structure
@@ -84,7 +85,7 @@ class Study(BaseModel):
                                                   # CMA-ES samples ahead (at most 4), else
                                                   # threads per evaluation
     workers: PositiveInt = Field(default=1, le=256)   # processes on the study
-    cluster: str | None = Field(default=None, pattern=r"^(tcp|tls|inproc|ucx)://\S+$")  # Dask scheduler
+    cluster: str | None = None                    # Dask scheduler, tcp://HOST:PORT
     objectives: list[str] | None = None
     enqueue: list[str] = Field(default_factory=list)   # controller files, relative to this file
     refine_top: int = Field(default=0, ge=0)      # refine the K best trials after the run
@@ -96,6 +97,14 @@ class Study(BaseModel):
     def _storage_given(cls, value: str | None) -> str | None:
         if value is not None and not value.strip():
             raise ValueError("empty; remove the key for the default sqlite:///results/NAME.db")
+        return value
+
+    @field_validator("cluster")
+    @classmethod
+    def _cluster_address(cls, value: str | None) -> str | None:
+        problem = None if value is None else cluster_problem(value)
+        if problem:
+            raise ValueError(problem)
         return value
 
     @field_validator("seed")
