@@ -24,11 +24,23 @@ from pathlib import Path
 import casadi as ca
 
 log = logging.getLogger(__name__)
+#: Where a build says it starts and ends (a record's ``build``: its label,
+#: ``building``: True at the start): the command line shows the starts on
+#: stderr and the progress bar (tuner.build_notice); quiet unless handled.
+builds = logging.getLogger(f"{__name__}.builds")
 
-__all__ = ["COMPILE_FLAGS", "cache_dir", "compile_library", "fill_template", "load_symbol"]
+__all__ = ["BUILD_SECONDS_PER_BYTE", "COMPILE_FLAGS", "LONG_BUILD_BYTES", "builds", "cache_dir", "compile_library", "fill_template", "load_symbol"]
 
 #: Flags of every build, after the optimization flags.
 COMPILE_FLAGS = ("-fPIC", "-shared", "-Wl,-Bsymbolic")
+#: C source above which a build is announced with its likely duration
+#: (bytes), and the seconds per byte of those estimates: measured
+#: (docs/evaluator.md) on 2 busy cores, 0.04-0.1 s per kB, so an order-40
+#: loop's 257 kB built in 11-24 s and an order-30's 152 kB in 8 s, while
+#: orders up to 20 (under 90 kB) took 1-9 s; 88 s was seen for order 40 on
+#: a machine loaded by a run's processes.
+LONG_BUILD_BYTES = 150_000
+BUILD_SECONDS_PER_BYTE = (0.04e-3, 0.1e-3)
 
 
 def cache_dir() -> Path:
@@ -50,7 +62,8 @@ def fill_template(file: str, /, **values) -> str:
 
 def compile_library(name: str, functions: list[ca.Function], driver: str,
                     symbols: Sequence[str] | None = None,
-                    optimize: Sequence[str] = ("-O2",)) -> Path | None:
+                    optimize: Sequence[str] = ("-O2",), label: str | None = None,
+                    what: str = "the rollout") -> Path | None:
     """Build ``functions`` and a rollout driver into a cached shared library.
 
     ``driver`` is the C source of the library's entry points, ``symbols``
@@ -59,6 +72,10 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
     names those symbols; otherwise
     (truncated, garbage, empty, another library under the name) it is built
     again: loading a truncated library crashes the process (SIGBUS).
+
+    A build (not a cached library) is announced on :data:`builds`, as
+    ``"<label>: compiling <what>..."``, with its likely duration if its
+    source is over :data:`LONG_BUILD_BYTES`; ``label`` defaults to ``name``.
     """
     compiler = os.environ.get("CC") or "cc"
     if os.environ.get("TUNER_NO_COMPILE") or shutil.which(compiler) is None:
@@ -83,6 +100,10 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
             log.warning("the cached rollout %s cannot be verified (no checksum, or another "
                         "one); building it again", target.name)
         Path(tmp, "rollout.c").write_text(source)
+        label = label or name
+        started = time.monotonic()
+        builds.info(_build_notice(label, what, len(source.encode())),
+                    extra={"build": label, "building": True})
         partial = None
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -102,7 +123,19 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
         finally:
             if partial is not None:
                 partial.unlink(missing_ok=True)
+            builds.info("%s: %s built in %.1f s", label, what, time.monotonic() - started,
+                        extra={"build": label, "building": False})
     return target
+
+
+def _build_notice(label: str, what: str, size: int) -> str:
+    """The line announcing a build of ``size`` bytes of C: long ones say how long."""
+    where = f"cached afterwards in {cache_dir()}"
+    if size < LONG_BUILD_BYTES:
+        return f"{label}: compiling {what} (the first time only; {where})"
+    low, high = (round(size * rate) for rate in BUILD_SECONDS_PER_BYTE)
+    return (f"{label}: compiling {what}, about {low}-{high} s, a minute or more on a busy "
+            f"machine ({size // 1000} kB of C); the first time only, {where}")
 
 
 def load_symbol(library: Path, symbol: str):

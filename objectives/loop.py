@@ -352,15 +352,22 @@ def exact_step_function(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY) ->
 
 # --- Compiled rollout ----------------------------------------------------------
 
+def build_label(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> str:
+    """How a build of a loop's library is announced: ``order N`` (and its sensors)."""
+    return f"order {order}" + ("" if sensors == MOTOR_ONLY else
+                               f", sensors {'+'.join(s.name for s in sensors)}")
+
+
 def _compile_rollout(order: int, method: str,
                      sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> tuple[Path, str] | None:
     """The cached library and exported symbol of one loop's rollout."""
     step = step_function(order, sensors=sensors)
     nstate, ninputs = step.size1_in(0), step.size1_in(1)
+    label = build_label(order, sensors)
     if method == "rk4":
         name = step.name()
         driver = fill_template("rollout_rk4.c", step=name, nstate=nstate, ninputs=ninputs)
-        library = compile_library(name, [step], driver)
+        library = compile_library(name, [step], driver, label=label)
     else:
         zoh, segment = zoh_function(order, sensors), segment_function(order, sensors)
         name = f"tuner_loop_exact_n{order}{loop_tag(sensors)}"
@@ -376,13 +383,13 @@ def _compile_rollout(order: int, method: str,
             library = compile_library(name, [zoh, step, segment],
                                       kernel + fill_template("rollout_exact.c", zoh_call=call,
                                                              **values),
-                                      optimize=KERNEL_FLAGS)
+                                      optimize=KERNEL_FLAGS, label=label)
         except KernelError as exc:
             log.info("the rollout uses CasADi's zoh function: %s", exc)
         if library is None:
             library = compile_library(name, [zoh, step, segment],
                                       fill_template("rollout_exact.c", zoh_call=generated,
-                                                    **values))
+                                                    **values), label=label)
     return None if library is None else (library, f"{name}_rollout")
 
 
@@ -542,7 +549,9 @@ def _compile_lanes(order: int, sensors: tuple[Sensor, ...], lanes: int) -> tuple
         segment=segment.name(), lanes=lanes, nstate=zoh.size1_in(0), ninputs=zoh.size1_in(1),
         nparams=zoh.size1_in(2), ntable=DISCRETIZATION_SIZE, blocksize=_SEGMENT_SIZE,
         nsegments=N_SEGMENTS)
-    library = compile_library(name, [step, segment], driver, optimize=KERNEL_FLAGS)
+    library = compile_library(name, [step, segment], driver, optimize=KERNEL_FLAGS,
+                              label=build_label(order, sensors),
+                              what=f"the {lanes}-lane rollout")
     return None if library is None else (library, f"{name}_rollout")
 
 
@@ -811,7 +820,7 @@ def simulate(model_parameters: np.ndarray, controller: Controller | MultiSensorC
     return Response(z, u)
 
 
-__all__ = ["DISCRETIZATION_SIZE", "LANES", "LaneRollout", "LaneRun", "LaneSimulation", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout", "Simulation",
+__all__ = ["DISCRETIZATION_SIZE", "LANES", "LaneRollout", "LaneRun", "LaneSimulation", "LoopSymbols", "METHODS", "N_SEGMENTS", "Response", "Rollout", "Simulation", "build_label",
            "benchmark_inputs", "cache_dir", "compile_library", "discretization", "exact_step_function",
            "fill_template", "gear_segment", "loop_parameters", "loop_symbols", "plant_rhs", "rollout", "run_inputs",
            "lane_rollout", "segment_function", "simulate", "simulate_many", "step_function",

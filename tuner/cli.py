@@ -16,12 +16,13 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
+from tuner.build_notice import show_build_notices
 from tuner.errors import InputError, storage_failure
 
 if TYPE_CHECKING:
     from objectives.evaluate import Evaluation
 
-# Start-up: this module imports only the standard library and tuner.errors, so
+# Start-up: this module imports only the standard library, tuner.errors and tuner.build_notice, so
 # that --help and a bad argument answer at once; each command imports what it
 # needs (numpy, scipy, casadi, optuna, pandas, matplotlib) in its function.
 
@@ -490,6 +491,7 @@ def _command(argv: Sequence[str] | None) -> int:
               "side, the default) or 1 (one run at a time)", file=sys.stderr)
         return EXIT_INPUT_ERROR
     threading.excepthook = _quiet_storage_failures
+    show_build_notices()   # the first use of a controller order compiles its loop: say so
     try:
         return args.handler(args)
     except InputError as exc:

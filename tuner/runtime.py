@@ -25,6 +25,7 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from tuner.budget import SIMULATED_RUNS, Budget
+from tuner.build_notice import NOTICES
 from tuner.records import is_diverged
 from tuner.study import Study
 
@@ -65,6 +66,23 @@ class Progress:
         self.best: list[float] | None = None
         self.stopped = 0
         self.diverged = 0
+        self._stats = ""   # the postfix of the last trial
+        self._building: list[str] = []   # labels of the builds in progress (several threads')
+        NOTICES.watch(self._build)
+
+    def _build(self, label: str, building: bool) -> None:
+        """A compiled loop's build started or ended (:mod:`tuner.build_notice`):
+        ``compiling order N`` leads the postfix while it lasts."""
+        if building:
+            self._building.append(label)
+        elif label in self._building:
+            self._building.remove(label)
+        self._show(refresh=True)
+
+    def _show(self, refresh: bool = False) -> None:
+        shown = [f"compiling {label}" for label in dict.fromkeys(self._building)]
+        self.bar.set_postfix_str(", ".join(shown + ([self._stats] if self._stats else [])),
+                                 refresh=refresh)
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
         if trial.state == TrialState.COMPLETE:
@@ -90,10 +108,10 @@ class Progress:
         stopped = (f", {self.stopped} stopped early" if self.stopped else "") + \
             (f", {self.diverged} diverged" if self.diverged else "")
         trials = f"{self.new:,} trials, " if self.budget is not None else ""
-        self.bar.set_postfix_str(f"best feasible {'/'.join(self.names)}: {best}, {trials}"
-                                 f"{self.new / max(minutes, 1e-9):.0f}/min, "
-                                 f"{self.simulated / self.new:.2f} runs/trial{stopped}",
-                                 refresh=False)
+        self._stats = (f"best feasible {'/'.join(self.names)}: {best}, {trials}"
+                       f"{self.new / max(minutes, 1e-9):.0f}/min, "
+                       f"{self.simulated / self.new:.2f} runs/trial{stopped}")
+        self._show()
         if self.budget is not None:
             if self.total:   # n_trials bounds the run too
                 self.bar.limits = [(self.new, self.total)]
@@ -106,6 +124,7 @@ class Progress:
         return min(math.floor(self.budget.charged), math.ceil(self.budget.budget))
 
     def close(self) -> None:
+        NOTICES.unwatch(self._build)
         self.bar.close()
 
 

@@ -102,7 +102,9 @@ class Engine:
                                    ns=self.n_state, ni=self.n_inputs, nr=self.n_real,
                                    zbound=repr(float(bm.Z_BOUND)))
             library = compile_library(self.name, [self.step, self.adjoint_step], driver,
-                                      (f"{self.name}_forward", f"{self.name}_adjoint"))
+                                      (f"{self.name}_forward", f"{self.name}_adjoint"),
+                                      label=loop.build_label(order, sensors),
+                                      what="the smooth loop and its adjoint")
         self.compiled = library is not None
         if self.compiled:
             lib = ctypes.CDLL(str(library))
