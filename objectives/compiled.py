@@ -35,10 +35,10 @@ __all__ = ["BUILD_SECONDS_PER_BYTE", "COMPILE_FLAGS", "LONG_BUILD_BYTES", "build
 COMPILE_FLAGS = ("-fPIC", "-shared", "-Wl,-Bsymbolic")
 #: C source above which a build is announced with its likely duration
 #: (bytes), and the seconds per byte of those estimates: measured
-#: (docs/evaluator.md) on 2 busy cores, 0.04-0.1 s per kB, so an order-40
-#: loop's 257 kB built in 11-24 s and an order-30's 152 kB in 8 s, while
-#: orders up to 20 (under 90 kB) took 1-9 s; 88 s was seen for order 40 on
-#: a machine loaded by a run's processes.
+#: (docs/evaluator.md) on 2 cores at load 5-7, 0.04-0.1 s per kB: an
+#: order-40 loop's 257 kB built in 11-22 s and an order-30's 152 kB in 8-10 s,
+#: while orders up to 20 (under 90 kB) took 1-10 s; 88 s was seen for order
+#: 40 on a machine loaded by a run's processes.
 LONG_BUILD_BYTES = 150_000
 BUILD_SECONDS_PER_BYTE = (0.04e-3, 0.1e-3)
 
