@@ -201,7 +201,9 @@ def test_cluster_addresses_are_parsed_without_a_connection():
                             ("tcp://host", "port"), ("tcp://host:x", "port"),
                             ("http://host:8786", "not a Dask scheduler address"),
                             ("tcp://host:8786/x", "only scheme://host:port"),
-                            ("inproc://", "no address")]:
+                            ("inproc://", "no address"), ("tcp://a..b:1", "not a valid name"),
+                            ("tcp://h:1\n", "only scheme://host:port"),
+                            ("tcp://" + "a" * 300 + ":1", "not a valid name")]:
         assert reason in cluster_problem(address), address
     assert cluster_problem(8786).startswith("must be a text address")
     assert unreachable("ucx://10.0.0.1:13337") is None   # not tried: its own transports

@@ -23,6 +23,9 @@ CONNECT_TIMEOUT_S = 5.0
 
 def _host_port(address: str) -> tuple[str, int]:
     """Host and port of ``scheme://host:port`` (ValueError: the reason, one phrase)."""
+    rest = address.partition("://")[2]
+    if any(c in "/?#@" or c.isspace() or not c.isprintable() for c in rest):
+        raise ValueError("only scheme://host:port is an address")
     parts = urlsplit(address)
     try:
         port = parts.port
@@ -32,8 +35,10 @@ def _host_port(address: str) -> tuple[str, int]:
         raise ValueError("no host")
     if port is None or not 1 <= port <= 65535:
         raise ValueError("the port must be a number from 1 to 65535")
-    if parts.path not in ("", "/") or parts.query or parts.fragment or parts.username:
-        raise ValueError("only scheme://host:port is an address")
+    try:   # as the connect will encode it (an empty or 64-character label fails)
+        parts.hostname.encode("idna")
+    except UnicodeError:
+        raise ValueError("the host is not a valid name") from None
     return parts.hostname, port
 
 
@@ -45,16 +50,17 @@ def cluster_problem(address: object) -> str | None:
     """
     if not isinstance(address, str):
         return f"must be a text address such as tcp://HOST:8786, got {type(address).__name__}"
+    shown = repr(address if len(address) <= 80 else address[:77] + "...")
     scheme, found, rest = address.partition("://")
     if not found or scheme not in SCHEMES:
-        return (f"{address!r} is not a Dask scheduler address: use "
+        return (f"{shown} is not a Dask scheduler address: use "
                 f"{'/'.join(SCHEMES)}://HOST:PORT, e.g. tcp://HOST:8786")
     if scheme == "inproc":
-        return None if rest.strip() else f"{address!r}: no address after inproc://"
+        return None if rest.strip() else f"{shown}: no address after inproc://"
     try:
         _host_port(address)
     except ValueError as exc:
-        return f"{address!r}: {exc} (e.g. tcp://HOST:8786)"
+        return f"{shown}: {exc} (e.g. tcp://HOST:8786)"
     return None
 
 
