@@ -29,7 +29,8 @@ log = logging.getLogger(__name__)
 #: stderr and the progress bar (tuner.build_notice); quiet unless handled.
 builds = logging.getLogger(f"{__name__}.builds")
 
-__all__ = ["BUILD_SECONDS_PER_BYTE", "COMPILE_FLAGS", "LONG_BUILD_BYTES", "builds", "cache_dir", "compile_library", "fill_template", "load_symbol"]
+__all__ = ["BUILD_SECONDS_PER_BYTE", "COMPILE_FLAGS", "LONG_BUILD_BYTES", "builds", "cache_dir",
+           "compile_library", "fill_template", "load_symbol"]
 
 #: Flags of every build, after the optimization flags.
 COMPILE_FLAGS = ("-fPIC", "-shared", "-Wl,-Bsymbolic")
@@ -123,7 +124,7 @@ def compile_library(name: str, functions: list[ca.Function], driver: str,
         finally:
             if partial is not None:
                 partial.unlink(missing_ok=True)
-            builds.info("%s: %s built in %.1f s", label, what, time.monotonic() - started,
+            builds.info("%s: building %s took %.1f s", label, what, time.monotonic() - started,
                         extra={"build": label, "building": False})
     return target
 

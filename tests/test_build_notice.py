@@ -13,9 +13,10 @@ from conftest import ROOT
 
 
 def evaluate(folder, cache):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TUNER_CACHE_DIR": str(cache)}
     done = subprocess.run([sys.executable, "-m", "tuner", "evaluate", str(folder / "ss3.json"),
                            "--json"], cwd=folder, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "PYTHONPATH": str(ROOT), "TUNER_CACHE_DIR": str(cache)})
+                          env=env)
     assert done.returncode == 0, done.stderr
     json.loads(done.stdout)   # stdout is the result alone
     return done.stderr
