@@ -70,7 +70,7 @@ def check_cluster(loaded: LoadedStudy, option: str | None = None) -> None:
     if address is None:
         return
     where = "--cluster" if option else f"{loaded.path}: field 'cluster'"
-    problem = cluster_problem(address)   # (the file's was checked as it was read; the API's not)
+    problem = cluster_problem(address)   # (the file's was checked as it was read, --cluster's not)
     if problem is None:
         reason = unreachable(address)
         if reason is None:
