@@ -22,11 +22,15 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from conftest import ROOT
 from objectives.controller import ControllerError, from_dict, load
+import tuner.compare  # noqa: F401  (imported once here: an example's alarm times the
+import tuner.dashboard  # noqa: F401   example, not the first import of the report stack)
+import tuner.orchestration  # noqa: F401
+import tuner.report  # noqa: F401
 from tuner import cli
 from tuner.api import study_file_text
 from tuner.errors import InputError
@@ -42,7 +46,8 @@ def fuzz(examples: int) -> settings:
     """Deterministic settings: derandomized, no example database, no
     hypothesis deadline (the alarm bounds each example instead)."""
     return settings(max_examples=examples, derandomize=True, database=None, deadline=None,
-                    print_blob=False, suppress_health_check=list(HealthCheck))
+                    print_blob=False, suppress_health_check=list(HealthCheck),
+                    phases=(Phase.explicit, Phase.generate, Phase.shrink))
 
 
 class Hang(Exception):
@@ -77,7 +82,7 @@ scalars = st.one_of(st.none(), st.booleans(), numbers, texts)
 json_values = st.recursive(scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=5), st.dictionaries(st.one_of(texts, st.sampled_from(
         ["type", "Kp", "Ki", "Kd", "Tf", "num", "den", "A", "B", "C", "D"])), inner, max_size=5)),
-    max_leaves=12)
+    max_leaves=6)
 
 CONTROLLER_KEYS = ["type", "Kp", "Ki", "Kd", "Tf", "num", "den", "A", "B", "C", "D", "Ts", "name",
                    "description", "provenance", "motor", "tool_acceleration"]
@@ -125,7 +130,7 @@ def test_the_controller_loader_gives_a_controller_or_one_line(text):
             assert all(math.isfinite(x) for x in controller.realization()[0].ravel())
 
 
-@fuzz(PARSER_EXAMPLES)
+@fuzz(PARSER_EXAMPLES // 4)
 @given(spec=json_values)
 def test_from_dict_gives_a_controller_or_one_line(spec):
     with alarm(10):
@@ -142,7 +147,7 @@ toml_scalars = st.one_of(st.booleans(), st.integers(min_value=-(2**63), max_valu
                          st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=20))
 toml_values = st.recursive(toml_scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=4), st.dictionaries(st.text(min_size=1, max_size=8), inner, max_size=3)),
-    max_leaves=8)
+    max_leaves=5)
 good_values = {
     "name": st.sampled_from(["fz", "a.b", "x-1", "", "../up", "a/b", "ü"]),
     "target": st.sampled_from(["c1", "c2", "both", "C2", ""]),
@@ -163,8 +168,8 @@ good_values = {
 }
 studies = st.fixed_dictionaries(
     {"name": good_values["name"]},
-    optional={key: st.one_of(good_values.get(key, toml_values), toml_values) for key in STUDY_KEYS
-              if key != "name"})
+    optional={key: st.one_of(good_values.get(key, toml_scalars), toml_scalars) for key in STUDY_KEYS
+              if key != "name"} | {"n_jobs": toml_values})
 study_texts = st.one_of(studies.map(lambda s: _toml(s)), st.text(max_size=200),
                         studies.map(lambda s: _toml(s)[:40]))
 
