@@ -1,0 +1,112 @@
+"""The observer-based family: :class:`LQGStructure`.
+
+Part of :mod:`tuner.spaces` (the families and the registry).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from objectives import benchmark as bm
+from objectives.controller import (
+    Controller,
+    provenance_of,
+    state_space_controller,
+)
+
+if TYPE_CHECKING:
+    pass
+
+# Optuna is imported where a space becomes distributions or samples (a search),
+# not to check a study file's space (show, run --help).
+
+from tuner.spaces.base import SpaceError, Structure, _check_choice, _check_range, _log_float, _parameter
+
+
+class LQGStructure(Structure):
+    """An observer-based LQG controller of the nominal plant (issue 21, item 2).
+
+    Computed by :func:`objectives.lqg.lqg_realization` from the plant
+    linearized at one gear slope (space option ``slope``, default ``"mid"``)
+    and discretized, with the 0.5 ms measurement delay as a state and a
+    constant input-disturbance state for integral action: a Kalman filter
+    (current-estimate form) and an LQR gain, realized as an ``ss`` controller
+    of order 10. Parameters, all log-uniform: the LQR weights ``tool_weight``
+    (on the tool position per mm^2) and ``velocity_weight`` (on the motor
+    velocity per (rad/s)^2), relative to the input's (per Nm^2); the Kalman
+    filter's torque noise levels ``motor_noise`` and ``tool_noise`` [Nm] and
+    ``drift_noise`` [Nm per sample] (the disturbance's random walk), against
+    the benchmark's measurement noise (3e-4 rad).
+    """
+
+    name = "lqg"
+    PARAMETERS = ("tool_weight", "velocity_weight", "motor_noise", "tool_noise", "drift_noise")
+    SLOPES = ("low", "mid", "high")
+
+    #: objectives.lqg.ORDER (8 plant states, the delay line, the disturbance),
+    #: without importing the plant to read a study file (tests/test_lqg.py).
+    order = 8 + bm.DELAY_SAMPLES + 1
+
+    def default_space(self):
+        return {"tool_weight": [1e-4, 100.0], "velocity_weight": [1e-4, 100.0],
+                "motor_noise": [1e-4, 10.0], "tool_noise": [1e-3, 100.0],
+                "drift_noise": [1e-4, 1.0], "slope": "mid"}
+
+    def parameter_keys(self, space):
+        return {key: key for key in self.PARAMETERS}
+
+    def _check_value(self, key, value):
+        if key == "slope":
+            return _check_choice(key, value, self.SLOPES)
+        return _check_range(key, value, positive=True)
+
+    def distributions(self, space=None):
+        space = self.validate_space(space)
+        return {key: _log_float(space[key]) for key in self.PARAMETERS}
+
+    def controller(self, params, space=None, form=None):
+        from objectives.lqg import lqg_realization
+
+        slope = self.validate_space(space)["slope"]
+        values = [_parameter(params, key, self.name) for key in self.PARAMETERS]
+        for key, value in zip(self.PARAMETERS, values):
+            if value <= 0:
+                raise SpaceError(key, f"parameter '{key}' of structure 'lqg' must be > 0, "
+                                      f"got {value:g}")
+        description = (f"lqg structure: Kalman filter and LQR of the plant at k1_{slope}, "
+                       "delay and input-disturbance states")
+        try:
+            A, B, C, D = lqg_realization(*values, slope=slope)
+        except ValueError as exc:   # no stabilizing Riccati solution: a zero controller
+            n = self.order
+            return state_space_controller(np.zeros((n, n)), np.zeros(n), np.zeros(n), 0.0,
+                                          f"{description}; design failed ({exc}): zero output")
+        return state_space_controller(A, B, C, D, description)
+
+    def params_of(self, controller, space=None):
+        """The parameters of an ``lqg`` controller file of this space (its
+        provenance, checked by rebuilding it); None for any other controller,
+        which no LQG weights represent."""
+        record = provenance_of(controller)
+        if record is None or record.structure != self.name \
+                or not set(self.PARAMETERS) <= set(record.parameters):
+            return None
+        space = self.validate_space(space)
+        if self.validate_space(record.space) != space:
+            return None
+        params = {key: float(record.parameters[key]) for key in self.PARAMETERS}
+        again = self.controller(params, space)
+        if not (isinstance(controller, Controller) and controller.order == again.order
+                and np.allclose(controller.A, again.A) and np.allclose(controller.B, again.B)
+                and np.allclose(controller.C, again.C) and np.isclose(controller.D, again.D)):
+            return None
+        return params
+
+
+# --- Lookup and sampling ------------------------------------------------------
+
+#: Structure families: (name pattern, label, what it is, factory from the regex
+#: match). The study file's allowed names, the CLI help and the error messages
+#: derive from this table.
