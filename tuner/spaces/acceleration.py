@@ -20,8 +20,6 @@ from objectives.design import Prototype, cascade, realize_state_space
 if TYPE_CHECKING:
     pass
 
-# Optuna is imported where a space becomes distributions or samples (a search),
-# not to check a study file's space (show, run --help).
 
 from tuner.spaces.base import (
     NYQUIST_HZ,

@@ -18,8 +18,6 @@ from objectives.controller import (
 if TYPE_CHECKING:
     import optuna
 
-# Optuna is imported where a space becomes distributions or samples (a search),
-# not to check a study file's space (show, run --help).
 
 
 

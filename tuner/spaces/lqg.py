@@ -19,8 +19,6 @@ from objectives.controller import (
 if TYPE_CHECKING:
     pass
 
-# Optuna is imported where a space becomes distributions or samples (a search),
-# not to check a study file's space (show, run --help).
 
 from tuner.spaces.base import SpaceError, Structure, _check_choice, _check_range, _log_float, _parameter
 

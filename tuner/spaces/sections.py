@@ -24,8 +24,6 @@ from objectives.design import DISCRETIZATIONS, Prototype, cascade, realize, real
 if TYPE_CHECKING:
     import optuna
 
-# Optuna is imported where a space becomes distributions or samples (a search),
-# not to check a study file's space (show, run --help).
 
 from tuner.spaces.base import (
     MAX_ORDER,

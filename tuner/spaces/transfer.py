@@ -18,8 +18,6 @@ from objectives.design import DISCRETIZATIONS, Prototype, realize
 if TYPE_CHECKING:
     pass
 
-# Optuna is imported where a space becomes distributions or samples (a search),
-# not to check a study file's space (show, run --help).
 
 from tuner.spaces.base import (
     MAX_ORDER,
