@@ -17,7 +17,6 @@ from contextlib import contextmanager
 import psutil
 import pytest
 from optuna.trial import TrialState
-
 from test_run import ENV, write_study
 
 pytestmark = pytest.mark.slow
@@ -53,6 +52,16 @@ def one_error_line(err):
     errors = [line for line in err.splitlines() if "error:" in line]
     assert len(errors) == 1, err
     return errors[0]
+
+
+def continues(folder, study_file, before, storage, more=5):
+    """The same command, ``more`` trials further, exits 0 and keeps ``before``."""
+    write_study(folder, n_trials=len(before) + more, storage=storage)
+    again = start(folder, study_file)
+    _, err = again.communicate(timeout=300)
+    assert again.returncode == 0, err
+    after = complete(storage)
+    assert {n: after.get(n) for n in before} == before
 
 
 @contextmanager
@@ -109,12 +118,7 @@ def test_a_read_only_database_folder_mid_run_keeps_the_trials(tmp_path):
         assert refused.returncode == 2, err
         one_error_line(err)
     assert len(before) >= 3
-    write_study(tmp_path, n_trials=len(before) + 10, storage=storage)
-    again = start(tmp_path, study_file)
-    _, err = again.communicate(timeout=300)
-    assert again.returncode == 0, err
-    after = complete(storage)
-    assert {n: after.get(n) for n in before} == before
+    continues(tmp_path, study_file, before, storage, more=10)
 
 
 def test_a_read_only_results_folder_mid_run_ends_cleanly(tmp_path):
@@ -129,13 +133,7 @@ def test_a_read_only_results_folder_mid_run_ends_cleanly(tmp_path):
     assert process.returncode in (0, 2), err
     if process.returncode == 2:
         one_error_line(err)
-    trials = complete(storage)
-    write_study(tmp_path, n_trials=45)
-    again = start(tmp_path, study_file)
-    _, err = again.communicate(timeout=300)
-    assert again.returncode == 0, err
-    after = complete(storage)
-    assert {n: after.get(n) for n in trials} == trials
+    continues(tmp_path, study_file, complete(storage), storage)
 
 
 def test_postgresql_stopped_mid_run_then_started_again(tmp_path):
@@ -156,12 +154,7 @@ def test_postgresql_stopped_mid_run_then_started_again(tmp_path):
         server.ensure_postgres_running()
         before = complete(storage)
         assert len(before) >= 3
-        write_study(tmp_path, n_trials=len(before) + 5, storage=storage)
-        again = start(tmp_path, study_file)
-        _, err = again.communicate(timeout=300)
-        assert again.returncode == 0, err
-        after = complete(storage)
-        assert {n: after.get(n) for n in before} == before
+        continues(tmp_path, study_file, before, storage)
     finally:
         server.cleanup()
 
@@ -181,8 +174,4 @@ def test_three_workers_sent_sigterm_leave_no_process(tmp_path):
     assert "Traceback" not in err, err
     gone, alive = psutil.wait_procs(family, timeout=30)
     assert not alive, [p.cmdline() for p in alive]
-    before = complete(storage)
-    write_study(tmp_path, n_trials=len(before) + 5)
-    again = start(tmp_path, study_file)
-    _, err = again.communicate(timeout=300)
-    assert again.returncode == 0, err
+    continues(tmp_path, study_file, complete(storage), storage)
