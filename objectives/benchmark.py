@@ -104,6 +104,22 @@ BETA_NOM = 0.6
 BETA_1 = 1.0
 BETA_2 = 0.3
 
+# --- Objectives: the costs a study may minimize --------------------------------
+
+#: The costs, in the order they are printed: Mnom's ``V_nom``, M1's ``V1``,
+#: M2's ``V2``, the total ``V = BETA_NOM V_nom + V_C2`` and C2's share
+#: ``V_C2 = BETA_1 V1 + BETA_2 V2``. Each is also a trial attribute of that name.
+V_NOM, V1, V2, V, V_C2 = COSTS = ("V_nom", "V1", "V2", "V", "V_C2")
+#: The model sets whose measures enter each cost.
+OBJECTIVE_SETS = MappingProxyType({V_NOM: ("nom",), V1: ("M1",), V2: ("M2",), V_C2: ("M1", "M2"),
+                                   V: ("nom", "M1", "M2")})
+#: The costs a study of each role may minimize; the first is its default.
+ROLE_COSTS = MappingProxyType({"C1": (V_NOM,), "C2": (V_C2, V, V_NOM, V1, V2)})
+#: A study's objective names per role: a cost, or a measure name (its worst
+#: value over the role's scored runs).
+OBJECTIVES = MappingProxyType({role: costs + MEASURE_NAMES for role, costs in ROLE_COSTS.items()})
+DEFAULT_OBJECTIVE = MappingProxyType({role: costs[0] for role, costs in ROLE_COSTS.items()})
+
 #: The reference PID of the test vector (BENCHMARK.md, reference_pid.json), in
 #: the controller-file form; ``studies/reference_pid.json`` is this (tested).
 REFERENCE_PID = MappingProxyType({"type": "pid", "Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042})

@@ -108,14 +108,12 @@ class Evaluation:
         """The ``evaluate --json`` object: the V's, feasibility, violations, the
         measures per set (worst over the set's models), for each the model
         that gave it, and the units."""
-        return {"V_nom": self.V_nom, "V1": self.V1, "V2": self.V2, "V": self.V,
-                "V_C2": self.V_C2, "feasible": self.feasible,
+        return {**{name: getattr(self, name) for name in bm.COSTS}, "feasible": self.feasible,
                 "violations": [v.to_dict() for v in self.violations],
                 "measures": self.measures,
                 "worst_models": {s: {m: self.worst_model(s, m) for m in bm.MEASURE_NAMES}
                                  for s in ("M1", "M2") if self.measures.get(s) is not None},
-                "units": {**bm.MEASURE_UNITS, **{v: "1" for v in
-                                                 ("V_nom", "V1", "V2", "V", "V_C2")}}}
+                "units": {**bm.MEASURE_UNITS, **{v: "1" for v in bm.COSTS}}}
 
 
 def run_specs(same_controller: bool) -> list[RunSpec]:
@@ -693,9 +691,9 @@ def _measure_vector(values: dict[str, float]) -> np.ndarray:
 
 def _combine(v: dict[str, float], objective: str) -> float:
     """``objective`` from the weighted sums of its sets."""
-    if objective == "V_C2":
+    if objective == bm.V_C2:
         return c2_share(v["M1"], v["M2"])
-    if objective == "V":
+    if objective == bm.V:
         return total_cost(v["nom"], v["M1"], v["M2"])
     return v[OBJECTIVE_SETS[objective][0]]
 
@@ -758,9 +756,8 @@ class Penalty:
                 + self.per_excess * self.excess(violations))
 
 
-#: The model sets whose measures enter each V.
-OBJECTIVE_SETS: dict[str, tuple[str, ...]] = {
-    "V_nom": ("nom",), "V1": ("M1",), "V2": ("M2",), "V_C2": ("M1", "M2"), "V": SET_NAMES}
+#: The model sets whose measures enter each V (the table of objectives, :mod:`objectives.benchmark`).
+OBJECTIVE_SETS = bm.OBJECTIVE_SETS
 
 
 @dataclass(frozen=True)
@@ -816,9 +813,9 @@ def lower_bound(results: list[RunResult], objective: str) -> float:
         if any(r.measures is None for r in rows):
             return math.inf
         table[name] = weighted_sum(worst_case([r.measures for r in rows])) if rows else 0.0
-    if objective == "V_C2":
+    if objective == bm.V_C2:
         return c2_share(table["M1"], table["M2"])
-    if objective == "V":
+    if objective == bm.V:
         return total_cost(table["nom"], table["M1"], table["M2"])
     return table[OBJECTIVE_SETS[objective][0]]
 

@@ -3,7 +3,7 @@
 Each study is written as the tuner writes it (TunerStorage, its one-upsert
 attributes and plain-SQL trials) or by plain Optuna, then read both ways:
 :func:`tuner.records.read_sqlite` (the standard library's sqlite3) and
-:func:`tuner.records.from_optuna` (an ``optuna.Study``); the records must be
+:func:`tuner.export.from_optuna` (an ``optuna.Study``); the records must be
 equal and :func:`tuner.export.summary` (the SQLite path) must print what
 :func:`tuner.export.summary_text` prints of the Optuna records. Also the
 errors, the fallback for another schema, PostgreSQL (through Optuna), a
@@ -30,7 +30,8 @@ from test_export import PID_DISTRIBUTIONS, add, make_study, multi, pid, storage 
 from test_run import ENV, write_study
 from test_storage_writes import trials
 from tuner.export import ExportError, load_studies, read_studies, summary, summary_text
-from tuner.records import StoredStudy, from_optuna, read_sqlite
+from tuner.export import from_optuna
+from tuner.records import StoredStudy, read_sqlite
 from tuner.storage import open_storage, storage_backend
 from tuner.study import load_study_file, study_names
 

@@ -30,7 +30,7 @@ from tuner.ccode import C_FORMS
 from tuner.errors import InputError
 from tuner.export import export as export_study
 from tuner.export import read_studies
-from tuner.records import StoredTrial, is_feasible
+from tuner.records import CONTROLLER, StoredTrial, is_feasible
 from tuner.spaces import SpaceError, get_structure
 from tuner.study import LoadedStudy, Study, load_study_file
 
@@ -342,7 +342,7 @@ def _bests(loaded: LoadedStudy) -> dict[str, Best]:
         if trial is None:
             continue
         try:
-            chosen = from_dict(trial.user_attrs.get("controller"))
+            chosen = from_dict(trial.user_attrs.get(CONTROLLER))
         except ControllerError as exc:
             raise InputError(f"{loaded.path}: trial {trial.number} of study {study.name!r} "
                              f"holds no usable controller: {exc}") from None

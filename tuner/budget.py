@@ -16,15 +16,14 @@ from __future__ import annotations
 import time
 from typing import TYPE_CHECKING
 
+# The constants need no database package (show reads SQLite without one);
+# spent() and Budget, which work on Optuna studies, import it where they do.
+from tuner.records import SIMULATED_RUNS
+
 if TYPE_CHECKING:
     import optuna
     from optuna.trial import FrozenTrial
 
-# The constants need no database package (show reads SQLite without one);
-# spent() and Budget, which work on Optuna studies, import it where they do.
-
-#: User attribute: simulated run-equivalents of a trial (simulated seconds / 27 s).
-SIMULATED_RUNS = "simulated_runs"
 #: What a trial costs the budget at least, in run-equivalents.
 MIN_CHARGE = 0.1
 

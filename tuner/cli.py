@@ -53,11 +53,11 @@ def format_table(result: Evaluation) -> str:
                     f"{result.worst_model(set_name, name) or '-':<7}")
         lines.append(row.rstrip())
     lines.append("-" * len(header))
-    for label, value, what in (("V_nom", result.V_nom, "Mnom"),
-                               ("V1", result.V1, "worst over M1"),
-                               ("V2", result.V2, "worst over M2"),
-                               ("V", result.V, f"{bm.BETA_NOM} V_nom + V1 + {bm.BETA_2} V2"),
-                               ("V_C2", result.V_C2, f"V1 + {bm.BETA_2} V2, C2's share")):
+    for label, value, what in ((bm.V_NOM, result.V_nom, "Mnom"),
+                               (bm.V1, result.V1, "worst over M1"),
+                               (bm.V2, result.V2, "worst over M2"),
+                               (bm.V, result.V, f"{bm.BETA_NOM} V_nom + V1 + {bm.BETA_2} V2"),
+                               (bm.V_C2, result.V_C2, f"V1 + {bm.BETA_2} V2, C2's share")):
         lines.append(f"{label:<8}{_number(value, 3):>10}   ({what})")
     if result.feasible:
         lines.append("feasible: yes")

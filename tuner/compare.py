@@ -183,8 +183,8 @@ def cost_comparison_table(designs: Sequence[Design]) -> Table:
         rows.append([d.label, design_structure(d.controller), str(d.controller.order), fmt(e.V_nom, 2),
                      fmt(e.V1, 2), fmt(e.V2, 2), fmt(e.V, 2), fmt(e.V_C2, 2),
                      "yes" if e.feasible else f"no ({len(e.violations)} violations)"])
-    return Table(["design", "structure", "order", "V_nom", "V1", "V2",
-                  f"V = {bm.BETA_NOM} V_nom + V1 + {bm.BETA_2} V2", "V_C2", "feasible"], rows,
+    return Table(["design", "structure", "order", bm.V_NOM, bm.V1, bm.V2,
+                  f"V = {bm.BETA_NOM} V_nom + V1 + {bm.BETA_2} V2", bm.V_C2, "feasible"], rows,
                  "Table II: cost and feasibility (C1 = C2)", "llr" + "r" * 5 + "l")
 
 
@@ -219,7 +219,7 @@ def summary_line(design: Design) -> str:
     """One line of a design's V's and feasibility, e.g. ``"reference PID: V 151.42,
     V_nom 77.68, V1 80.82, V2 79.97, V_C2 104.82, feasible yes"``."""
     e = design.evaluation
-    cells = ", ".join(f"{name} {fmt(getattr(e, name), 2)}" for name in ("V", "V_nom", "V1", "V2", "V_C2"))
+    cells = ", ".join(f"{name} {fmt(getattr(e, name), 2)}" for name in (bm.V, bm.V_NOM, bm.V1, bm.V2, bm.V_C2))
     feasible = "yes" if e.feasible else \
         f"no ({len(e.violations)} violation{'s' if len(e.violations) != 1 else ''})"
     record = provenance_of(design.controller)

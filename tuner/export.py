@@ -16,7 +16,7 @@ stored attributes mean, for Optuna's trials and the records alike).
 
 :func:`summary` (``show``) formats records only: an SQLite file's are read
 without Optuna (:func:`tuner.records.read_sqlite`), any other storage's
-through it (:func:`tuner.records.from_optuna`). This module imports Optuna
+through it (:func:`from_optuna`). This module imports Optuna
 and pandas only in the functions that work on their objects, so ``show``
 loads neither.
 """
@@ -28,7 +28,7 @@ import datetime
 import json
 import math
 import textwrap
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -37,19 +37,17 @@ import numpy as np
 from objectives import benchmark as bm
 from objectives.controller import (PROVENANCE, Controller, ControllerError, MultiSensorController,
                                    from_dict, save)
-# User attribute: simulated run-equivalents of a trial, simulated seconds / 27 s
-# (defined once, in tuner.budget, which the search charges by it; named here for
-# the tables and summaries).
-from tuner.budget import SIMULATED_RUNS
 from tuner.ccode import c_identifier, write_c
 from tuner.deploy import FORMS_FILE, TABLE_FILE, FormCheck, verdict_lines, verdicts_in, write_forms
 from tuner.forms import sos_of
 from tuner.provenance import provenance
 # ExportError: also imported from here (the tests).
-from tuner.records import (ROLES, ExportError, StoredStudy, UnknownSchema, as_float, best_of,
-                           cannot_open, criteria_from, definition_of, from_optuna, is_feasible,
-                           missing_study, no_storage, non_dominated, objective_names_from,
-                           pareto_count, read_sqlite, study_role)
+from tuner.records import (CONTROLLER, FEASIBLE, MEASURE_SETS, N_VIOLATIONS, NESTED_MEASURES, ROLE,
+                           ROLES, SIMULATED_RUNS, SOURCE, WRITTEN_COSTS, ExportError, StoredStudy,
+                           StoredTrial, UnknownSchema, as_float, best_of, cannot_open,
+                           criteria_from, definition_of, is_feasible, measure_key, missing_study,
+                           no_storage, non_dominated, objective_names_from, pareto_count,
+                           read_sqlite, role_from)
 from tuner.storage_url import sqlite_path
 from tuner.study import study_names
 from tuner.text import plural
@@ -58,9 +56,8 @@ if TYPE_CHECKING:
     import optuna
     import pandas as pd
 
-MEASURE_SETS = ("nom", "M1", "M2")
 #: The benchmark numbers stored with every trial, as trials-frame columns.
-V_COLUMNS = ("V_nom", "V1", "V2", "V", "V_C2")
+V_COLUMNS = bm.COSTS
 
 
 # --- Studies -------------------------------------------------------------------
@@ -125,6 +122,43 @@ def read_studies(storage: str, name: str, target: str) -> dict[str, StoredStudy]
     return {role: from_optuna(study) for role, study in load_studies(storage, name, target).items()}
 
 
+def from_optuna(study: optuna.Study) -> StoredStudy:
+    """The record (:class:`tuner.records.StoredStudy`) of an Optuna study on an RDB storage (any database): its
+    counts, diverged trials and simulation summed in the database, its
+    COMPLETE trials read filtered (:func:`tuner.storage.trials_in_states`)."""
+    # Here the study is open: Optuna and SQLAlchemy are imported already.
+    from optuna.trial import TrialState
+
+    from tuner.budget import spent
+    from tuner.storage import trial_counts, trials_in_states
+
+    counts, diverged = trial_counts(study)
+    simulated_trials, simulated_runs, _ = spent(study)
+    user_attrs = study.user_attrs
+    complete = tuple(StoredTrial(number=t.number, state=t.state.name,
+                                 values=None if t.values is None else tuple(t.values),
+                                 params=dict(t.params), user_attrs=dict(t.user_attrs))
+                     for t in trials_in_states(study, (TrialState.COMPLETE,)))
+    metric_names = study.metric_names
+    return StoredStudy(
+        name=study.study_name, directions=tuple(d.name for d in study.directions),
+        user_attrs=user_attrs, metric_names=None if metric_names is None else tuple(metric_names),
+        counts={state.name: n for state, n in counts.items()}, diverged=diverged,
+        simulated_trials=simulated_trials, simulated_runs=simulated_runs, role=study_role(study),
+        complete=complete)
+
+
+def study_role(study: optuna.Study) -> str | None:
+    """:func:`tuner.records.role_from` of an Optuna study: ``"C1"`` or ``"C2"`` from the
+    definition, else from the first trial's ``role`` (the trials are loaded
+    only then)."""
+    def trial_roles() -> Iterator[Any]:
+        for trial in study.get_trials(deepcopy=False):
+            yield trial.user_attrs.get(ROLE)
+
+    return role_from(definition_of(study.user_attrs), trial_roles())
+
+
 def _study_names(storage: str, name: str, target: str) -> dict[str, str]:
     """The study name per role, after the checks both readers make first: a
     known target, an SQLite file that exists (looking creates none)."""
@@ -154,11 +188,6 @@ def _complete_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
 
 
 # --- Tables --------------------------------------------------------------------
-
-
-def measure_key(set_name: str, measure: str) -> str:
-    """A measure's flat name, as trial attribute and column: ``nom_e1``, ``M2_T_RMS``."""
-    return f"{set_name}_{measure}"
 
 
 def measure_columns() -> list[str]:
@@ -192,9 +221,9 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
     params: list[str] = []
     for trial in trials:
         params += [p for p in trial.params if p not in params]
-    columns = (["number", "state", "datetime_start", "duration_s", "source", "feasible",
-                "n_violations"] + [f"value_{o}" for o in objectives] + list(V_COLUMNS)
-               + [f"param_{p}" for p in params] + measure_columns() + ["controller"])
+    columns = (["number", "state", "datetime_start", "duration_s", SOURCE, FEASIBLE,
+                N_VIOLATIONS] + [f"value_{o}" for o in objectives] + list(V_COLUMNS)
+               + [f"param_{p}" for p in params] + measure_columns() + [CONTROLLER])
     rows = []
     for trial in trials:
         attrs = trial.user_attrs
@@ -205,9 +234,9 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
             "state": trial.state.name,
             "datetime_start": trial.datetime_start,
             "duration_s": duration,
-            "source": attrs.get("source"),
-            "feasible": is_feasible(trial),
-            "n_violations": attrs.get("n_violations"),
+            SOURCE: attrs.get(SOURCE),
+            FEASIBLE: is_feasible(trial),
+            N_VIOLATIONS: attrs.get(N_VIOLATIONS),
         }
         values = trial.values or []
         for i, objective in enumerate(objectives):
@@ -216,16 +245,16 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
             row[key] = as_float(attrs.get(key))
         for p in params:
             row[f"param_{p}"] = trial.params.get(p, math.nan)
-        nested = attrs.get("measures") or {}   # studies stored before the flat attributes
+        nested = attrs.get(NESTED_MEASURES) or {}   # studies stored before the flat attributes
         for s in MEASURE_SETS:
             for m in bm.MEASURE_NAMES:
                 row[measure_key(s, m)] = as_float(attrs.get(measure_key(s, m),
                                                           (nested.get(s) or {}).get(m)))
-        controller = attrs.get("controller")
-        row["controller"] = json.dumps(controller) if controller is not None else None
+        controller = attrs.get(CONTROLLER)
+        row[CONTROLLER] = json.dumps(controller) if controller is not None else None
         rows.append(row)
     frame = pd.DataFrame(rows, columns=columns)
-    frame["n_violations"] = frame["n_violations"].astype("Int64")
+    frame[N_VIOLATIONS] = frame[N_VIOLATIONS].astype("Int64")
     return frame.sort_values("number", kind="stable").reset_index(drop=True)
 
 
@@ -261,7 +290,7 @@ def pareto_frame(study: optuna.Study) -> pd.DataFrame:
     """
     frame = trials_frame(study)
     criteria, signs = pareto_criteria(study)
-    candidates = frame[frame["feasible"] & frame[criteria].notna().all(axis=1)]
+    candidates = frame[frame[FEASIBLE] & frame[criteria].notna().all(axis=1)]
     points = candidates[criteria].to_numpy(dtype=float) * np.array(signs)
     pareto = candidates[non_dominated(points)]
     return pareto.sort_values([criteria[0], "number"], kind="stable").reset_index(drop=True)
@@ -289,7 +318,7 @@ def _best_controller(study: optuna.Study,
         raise ExportError(f"no feasible trial yet in study {study.study_name!r} in {storage} "
                           f"({n} complete trial{'s' if n != 1 else ''}); nothing exported")
     try:
-        controller = from_dict(trial.user_attrs.get("controller"))
+        controller = from_dict(trial.user_attrs.get(CONTROLLER))
     except ControllerError as exc:
         raise ExportError(f"trial {trial.number} of study {study.study_name!r} holds no usable "
                           f"controller: {exc}") from None
@@ -298,8 +327,8 @@ def _best_controller(study: optuna.Study,
 
 def total_v(c1_trial: optuna.trial.FrozenTrial, c2_trial: optuna.trial.FrozenTrial) -> float:
     """Benchmark V of a C1/C2 pair: ``0.6 V_nom(C1) + V_C2(C2)`` (NaN if one is missing)."""
-    return bm.BETA_NOM * as_float(c1_trial.user_attrs.get("V_nom")) \
-        + as_float(c2_trial.user_attrs.get("V_C2"))
+    return bm.BETA_NOM * as_float(c1_trial.user_attrs.get(bm.V_NOM)) \
+        + as_float(c2_trial.user_attrs.get(bm.V_C2))
 
 
 def _repr_list(values: np.ndarray) -> str:
@@ -370,7 +399,7 @@ def coefficients_text(name: str, target: str, storage: str,
                   f"structure: {controller.structure} (order {controller.order})",
                   f"study: {study.study_name}",
                   f"trial: {trial.number}",
-                  f"source: {trial.user_attrs.get('source')}"]
+                  f"source: {trial.user_attrs.get(SOURCE)}"]
         lines += [f"{key}: {as_float(trial.user_attrs.get(key))!r}" for key in V_COLUMNS]
         lines += [f"controller: {json.dumps(controller.to_dict())}",
                   f"Ts = {bm.SAMPLE_TIME!r}"]
@@ -398,10 +427,10 @@ def described(exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial,
     trial and V's it came from, when, and for a C1/C2 pair how to score both."""
     study, trial, controller = exported[role]
     attrs = trial.user_attrs
-    keys = ("V_nom",) if role == "C1" else ("V_C2", "V_nom", "V1", "V2", "V")
+    keys = bm.ROLE_COSTS["C1"] if role == "C1" else WRITTEN_COSTS
     values = ", ".join(f"{k} = {_number(attrs.get(k), 4)}" for k in keys)
     text = (f"{role} exported {when} from study {study.study_name!r} in {storage}, "
-            f"trial {trial.number} ({attrs.get('source')}): {values}")
+            f"trial {trial.number} ({attrs.get(SOURCE)}): {values}")
     if set(exported) == set(ROLES):
         c1, c2 = exported["C1"][1], exported["C2"][1]
         text += (f". One half of a C1/C2 pair: C1 (best_controller_c1.json) acts on Mnom, "
@@ -598,7 +627,7 @@ def summary_text(studies: Mapping[str, StoredStudy], storage: str, name: str, ta
         if start is not None:
             feasible = "feasible" if is_feasible(start) else "infeasible"
             lines.append(f"  {'start':<11}{objectives[0]} = {_number(start.values[0], 3)} "
-                         f"(trial {start.number}, {start.user_attrs.get('source')}, {feasible})")
+                         f"(trial {start.number}, {start.user_attrs.get(SOURCE)}, {feasible})")
         trial = study.best
         if trial is None:
             lines.append(f"  {'best':<11}no feasible trial yet")
@@ -609,18 +638,18 @@ def summary_text(studies: Mapping[str, StoredStudy], storage: str, name: str, ta
         if start is not None and is_feasible(start) and len(objectives) == 1 \
                 and trial.number != start.number and start.values[0]:
             gain = f", {100 * (1 - trial.values[0] / start.values[0]):.2f} % below the start"
-        keys = ("V_nom", "V1", "V2", "V", "V_C2") if role == "C2" else ("V_nom",)
+        keys = bm.COSTS if role == "C2" else bm.ROLE_COSTS["C1"]
         others = ", ".join(f"{k} = {_number(trial.user_attrs.get(k), 3)}" for k in keys
                            if k not in objectives)
         lines.append(f"  {'best':<11}{values} (trial {trial.number}, "
-                     f"{trial.user_attrs.get('source')}){gain}")
+                     f"{trial.user_attrs.get(SOURCE)}){gain}")
         if others:
             lines.append(f"  {'':<11}{others}")
         if trial.params:
             lines += textwrap.wrap(_params_text(trial.params), width=92,
                                    initial_indent=f"  {'parameters':<11}",
                                    subsequent_indent=" " * 13, break_on_hyphens=False)
-        spec = trial.user_attrs.get("controller") or {}
+        spec = trial.user_attrs.get(CONTROLLER) or {}
         try:
             order = from_dict(spec).order
             lines.append(f"  {'controller':<11}{spec.get('type')} of order {order}")

@@ -30,8 +30,11 @@ from optuna.trial import FrozenTrial, TrialState
 from objectives.controller import Controller, ControllerError, from_dict
 from objectives.evaluate import (OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Profile, Stopped,
                                  worst_models)
-from tuner.budget import SIMULATED_RUNS
-from tuner.export import best_trial, measure_key
+from objectives import benchmark as bm
+from tuner.export import best_trial
+from tuner.records import (CONTROLLER, FEASIBLE, N_VIOLATIONS, RANKED_AS, ROLE, SIMULATED_RUNS,
+                           SOURCE, STOPPED, VIOLATION, VIOLATIONS, WORST_MODELS, WRITTEN_COSTS,
+                           measure_key)
 from tuner.sampler_kinds import SAMPLERS
 from tuner.spaces import suggest
 from tuner.storage import TunerStorage, storage_backend
@@ -44,11 +47,8 @@ __all__ = ["CONSTRAINT_ATTR", "CONSTRAINTS_KEY", "PENALTY", "RANKED_AS", "Agains
 #: What a sampler without constraints (CMA-ES) sees for an infeasible design:
 #: V + this penalty of its violations, so the ranking prefers the nearly feasible.
 PENALTY = Penalty(base=50.0, per_violation=10.0, per_excess=0.0)
-#: User attribute of a trial: its constraint value (<= 0 when feasible).
-CONSTRAINT_ATTR = "violation"
-#: User attribute of a stopped trial: what CMA-ES ranked it by (never a value;
-#: see :class:`objectives.evaluate.Profile`).
-RANKED_AS = "ranked_as"
+#: User attribute of a trial: its constraint value (<= 0 when feasible; :mod:`tuner.records`).
+CONSTRAINT_ATTR = VIOLATION
 #: Optuna's system attribute of a trial's constraints, in the list form that
 #: optuna-dashboard reads too (``Trial.set_constraint``'s keyed form it does not).
 CONSTRAINTS_KEY = "constraints"
@@ -56,7 +56,7 @@ CONSTRAINTS_KEY = "constraints"
 
 def objective_value(evaluation: Evaluation, name: str) -> float | None:
     """One objective of an evaluation: a V, or a measure's worst over the scored sets."""
-    if name in ("V_nom", "V1", "V2", "V", "V_C2"):
+    if name in bm.COSTS:
         return getattr(evaluation, name)
     values = [m[name] for m in evaluation.measures.values() if m is not None]
     scored_sets = [r.spec.model.set_name for r in evaluation.runs if r.spec.scored]
@@ -86,13 +86,12 @@ def trial_attributes(evaluation: Evaluation, controller: Controller, role: str) 
     """Everything a trial stores for the dashboard and ``export``: numbers as
     flat attributes (a V that does not exist is left out, so every column
     stays numeric and sortable), the violations and the controller as JSON."""
-    Vs = {"V_C2": evaluation.V_C2, "V_nom": evaluation.V_nom, "V1": evaluation.V1,
-          "V2": evaluation.V2, "V": evaluation.V}
+    Vs = {name: getattr(evaluation, name) for name in WRITTEN_COSTS}
     return {**{k: v for k, v in Vs.items() if v is not None},
-            "feasible": evaluation.feasible, "n_violations": len(evaluation.violations),
+            FEASIBLE: evaluation.feasible, N_VIOLATIONS: len(evaluation.violations),
             **measure_attributes(evaluation.measures),
-            "violations": [v.to_dict() for v in evaluation.violations[:50]],
-            "controller": controller.to_dict(), "role": role}
+            VIOLATIONS: [v.to_dict() for v in evaluation.violations[:50]],
+            CONTROLLER: controller.to_dict(), ROLE: role}
 
 
 class Objective:
@@ -125,8 +124,8 @@ class Objective:
             best = best_trial(study)
             if best is not None and best.user_attrs.get(self.names[0]) is not None:
                 self.incumbent = best.user_attrs[self.names[0]]
-                self.first = tuple(best.user_attrs.get("worst_models", ()))
-                self._stored_best = best.user_attrs.get("controller")
+                self.first = tuple(best.user_attrs.get(WORST_MODELS, ()))
+                self._stored_best = best.user_attrs.get(CONTROLLER)
 
     def values(self, controller: Controller) -> tuple[list[float] | None, dict]:
         """Objective values (None if a run diverged) and trial attributes of
@@ -138,7 +137,7 @@ class Objective:
         attrs[CONSTRAINT_ATTR] = constraint_value(evaluation)
         attrs[SIMULATED_RUNS] = evaluation.simulated_runs
         if self.names[0] in OBJECTIVE_SETS:
-            attrs["worst_models"] = list(worst_models(evaluation, self.names[0])[:8])
+            attrs[WORST_MODELS] = list(worst_models(evaluation, self.names[0])[:8])
         values = []
         for name in self.names:
             value = objective_value(evaluation, name)
@@ -179,7 +178,7 @@ class Objective:
             result = self.evaluator.evaluate_role(controller, self.role)
         if isinstance(result, Stopped):
             # Its controller follows from its parameters; few attributes, few writes.
-            attrs = {"stopped": result.reason, SIMULATED_RUNS: result.simulated_runs}
+            attrs = {STOPPED: result.reason, SIMULATED_RUNS: result.simulated_runs}
             if result.ranking is not None:
                 attrs[RANKED_AS] = result.ranking
             return Outcome(None, attrs, result, None, started, datetime.datetime.now())
@@ -188,7 +187,7 @@ class Objective:
             diverged = [r.spec.model.name for r in result.runs if r.measures is None and r.spec.scored]
             stopped = Stopped(math.inf, math.inf, len(result.runs), len(result.runs), diverged,
                               simulated_runs=result.simulated_runs)
-            attrs["stopped"] = stopped.reason
+            attrs[STOPPED] = stopped.reason
             return Outcome(None, attrs, stopped, None, started, datetime.datetime.now())
         profile = result.profile if result.feasible else None
         return Outcome(values, attrs, None, profile, started, datetime.datetime.now(),
@@ -198,7 +197,7 @@ class Objective:
         """Take an evaluated trial's outcome in: a better feasible value is the new incumbent."""
         if outcome.feasible and (self.incumbent is None or outcome.values[0] < self.incumbent):
             self.incumbent = outcome.values[0]
-            self.first = tuple(outcome.attrs.get("worst_models", ()))
+            self.first = tuple(outcome.attrs.get(WORST_MODELS, ()))
             self.profile = outcome.profile
 
     def result(self, params: dict[str, float]) -> tuple[list[float] | None, dict, Stopped | None]:
@@ -229,7 +228,7 @@ class Objective:
             if math.isfinite(stopped.lower_bound):  # a diverged design gets no value at all
                 trial.report(stopped.lower_bound, step=stopped.samples)
             raise optuna.TrialPruned(stopped.reason)
-        attrs["source"] = trial.user_attrs.get("source", "sampled")
+        attrs[SOURCE] = trial.user_attrs.get(SOURCE, "sampled")
         # Feasible when <= 0; TPE and NSGA-II prefer feasible trials. Written as
         # Optuna's own constraints_func handling writes it (no public setter of the list form).
         _set_attrs(trial, attrs, constraint_attrs(attrs[CONSTRAINT_ATTR]))
@@ -251,7 +250,7 @@ class Objective:
                 state=TrialState.PRUNED, user_attrs=attrs, **common,
                 intermediate_values={stopped.samples: bound} if math.isfinite(bound) else None)
         else:
-            attrs["source"] = "sampled"
+            attrs[SOURCE] = "sampled"
             trial = optuna.trial.create_trial(
                 values=values, user_attrs=attrs,
                 system_attrs=constraint_attrs(attrs[CONSTRAINT_ATTR]), **common)

@@ -14,7 +14,7 @@ Two readers make them:
   one read transaction, and a writer's lock is waited for (the busy
   timeout). A schema it does not know (another Optuna version's) raises
   :class:`UnknownSchema`, and the caller reads through Optuna instead.
-* :func:`from_optuna` reads an ``optuna.Study`` on any RDB storage
+* :func:`tuner.export.from_optuna` reads an ``optuna.Study`` on any RDB storage
   (PostgreSQL, MySQL, SQLite of another schema), counting in the database as
   :func:`tuner.storage.trial_counts` and :func:`tuner.budget.spent` do.
 
@@ -35,29 +35,171 @@ import math
 import sqlite3
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import closing
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
-from tuner.budget import SIMULATED_RUNS
+from objectives import benchmark as bm
 from tuner.errors import InputError
 from tuner.storage_url import SQLITE_TIMEOUT_S, sqlite_path
 
-if TYPE_CHECKING:
-    import optuna
-
-__all__ = ["DIVERGED_VALUE", "ROLES", "SINGLE_OBJECTIVE_CRITERIA", "STATES", "ExportError", "StoredStudy",
-           "StoredTrial", "UnknownSchema", "as_float", "best_of", "cannot_open", "criteria_from",
-           "from_optuna", "is_diverged", "is_feasible", "missing_study", "no_storage",
-           "non_dominated", "objective_names_from", "pareto_count", "read_sqlite", "role_from",
-           "start_of", "study_role"]
+__all__ = ["CONTROLLER", "DIVERGED_VALUE", "FEASIBLE", "MEASURE_SETS", "NESTED_MEASURES", "N_VIOLATIONS", "RANKED_AS",
+           "REFINED_FROM", "ROLE", "ROLES", "SIMULATED_RUNS", "SINGLE_OBJECTIVE_CRITERIA", "SOURCE", "STATES",
+           "STOPPED", "SURROGATE_AFTER", "SURROGATE_BEFORE", "SURROGATE_EVALUATIONS", "TRIAL_KEYS", "VIOLATION", "VIOLATIONS", "WORST_MODELS", "WRITTEN_COSTS", "ExportError",
+           "StoredStudy", "StoredTrial", "TrialRecord", "UnknownSchema", "as_float", "best_of",
+           "cannot_open", "criteria_from", "is_diverged", "is_feasible", "measure_key",
+           "missing_study", "no_storage", "non_dominated", "objective_names_from", "pareto_count",
+           "read_sqlite", "role_from", "start_of"]
 
 ROLES = ("C1", "C2")
 #: The trial states, as Optuna names them (``optuna.trial.TrialState``), in its order.
 STATES = ("RUNNING", "COMPLETE", "PRUNED", "FAIL", "WAITING")
 #: Pareto criteria of a single-objective study, per role (all minimized).
-SINGLE_OBJECTIVE_CRITERIA = {"C2": ("V_nom", "V1", "V2")}
+SINGLE_OBJECTIVE_CRITERIA = {"C2": (bm.V_NOM, bm.V1, bm.V2)}
+
+# --- A trial's user attributes ----------------------------------------------------------
+# The only place their keys are spelled (tests/test_records.py checks it); the
+# costs' keys are their names (objectives.benchmark.COSTS). Stored studies
+# hold these names: never rename one.
+
+#: True when the design meets every constraint (its constraint value is <= 0).
+FEASIBLE = "feasible"
+#: How many constraints the design violates.
+N_VIOLATIONS = "n_violations"
+#: The first 50 violations, as ``Violation.to_dict()`` objects.
+VIOLATIONS = "violations"
+#: The controller, in the controller-file form.
+CONTROLLER = "controller"
+#: ``"C1"`` or ``"C2"``.
+ROLE = "role"
+#: The trial's constraint value (<= 0 when feasible).
+VIOLATION = "violation"
+#: Simulated run-equivalents of a trial (simulated seconds / 27 s; :mod:`tuner.budget`).
+SIMULATED_RUNS = "simulated_runs"
+#: The models that gave the objective's worst measures, most costly first.
+WORST_MODELS = "worst_models"
+#: Why a PRUNED trial stopped: ``"diverged ..."`` or ``"stopped after ..."``.
+STOPPED = "stopped"
+#: What CMA-ES ranked a stopped trial by (never a value; :class:`objectives.evaluate.Profile`).
+RANKED_AS = "ranked_as"
+#: Where the parameters came from: ``"sampled"``, ``"enqueued ..."``.
+SOURCE = "source"
+#: A refined trial's (:mod:`tuner.refine`): the trial it was refined from, the
+#: surrogate's objective before and after, and its evaluations.
+REFINED_FROM = "refined_from"
+SURROGATE_BEFORE = "surrogate_before"
+SURROGATE_AFTER = "surrogate_after"
+SURROGATE_EVALUATIONS = "surrogate_evaluations"
+#: The measures as one object per set, as studies stored before the flat attributes have them.
+NESTED_MEASURES = "measures"
+#: The model sets whose measures a trial stores, in their stored order.
+MEASURE_SETS = ("nom", "M1", "M2")
+
+
+def measure_key(set_name: str, measure: str) -> str:
+    """A measure's flat name, as trial attribute and column: ``nom_e1``, ``M2_T_RMS``."""
+    return f"{set_name}_{measure}"
+
+
+_MEASURE_KEYS = frozenset(measure_key(s, m) for s in MEASURE_SETS for m in bm.MEASURE_NAMES)
+#: The costs in the order a trial writes them (and a controller's description names them).
+WRITTEN_COSTS = (bm.V_C2, bm.V_NOM, bm.V1, bm.V2, bm.V)
+
+
+@dataclass(frozen=True)
+class TrialRecord:
+    """The user attributes a tuner trial stores, typed (:func:`tuner.objective.trial_attributes`
+    and the search write them). An attribute a trial does not store is None
+    (``measures`` and ``extra``: empty); :meth:`to_attrs` leaves it out.
+
+    A complete trial stores the costs it has, ``feasible``, ``n_violations``,
+    the measures, ``violations``, ``controller``, ``role``, ``violation``,
+    ``simulated_runs``, ``worst_models`` (single cost objective) and
+    ``source``; a diverged one the same and ``stopped``, no ``source``; a
+    trial stopped early ``stopped``, ``simulated_runs`` and ``ranked_as``; a
+    refined one also ``refined_from`` and the surrogate's figures.
+    ``extra`` keeps any other attribute (a stored study's own), so that
+    ``TrialRecord.from_trial(t).to_attrs() == t.user_attrs`` for every trial.
+    """
+
+    V_C2: float | None = None
+    V_nom: float | None = None
+    V1: float | None = None
+    V2: float | None = None
+    V: float | None = None
+    feasible: bool | None = None
+    n_violations: int | None = None
+    #: The measures by :func:`measure_key`, in their stored order.
+    measures: Mapping[str, float] = field(default_factory=dict)
+    violations: tuple[Mapping[str, Any], ...] | None = None
+    controller: Mapping[str, Any] | None = None
+    role: str | None = None
+    violation: float | None = None
+    simulated_runs: float | None = None
+    worst_models: tuple[str, ...] | None = None
+    stopped: str | None = None
+    ranked_as: float | None = None
+    source: str | None = None
+    refined_from: int | None = None
+    surrogate_before: float | None = None
+    surrogate_after: float | None = None
+    surrogate_evaluations: int | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any]) -> TrialRecord:
+        """The record of a trial's user attributes."""
+        known = {key: attrs[key] for key in _FIELDS if key in attrs}
+        for key in (VIOLATIONS, WORST_MODELS):
+            if isinstance(known.get(key), list):
+                known[key] = tuple(known[key])
+        return cls(**known,
+                   measures={k: v for k, v in attrs.items() if k in _MEASURE_KEYS},
+                   extra={k: v for k, v in attrs.items()
+                          if k not in _FIELDS and k not in _MEASURE_KEYS})
+
+    @classmethod
+    def from_trial(cls, trial: Trial) -> TrialRecord:
+        """The record of a trial's ``user_attrs`` (a :class:`StoredTrial` or an Optuna trial)."""
+        return cls.from_attrs(trial.user_attrs)
+
+    def to_attrs(self) -> dict[str, Any]:
+        """The user attributes, as the trial stores them (lists as lists), in
+        the order a complete trial writes them; ``extra`` last."""
+        attrs: dict[str, Any] = {}
+        for key in _FIELDS:
+            value = getattr(self, key)
+            if key == _FIELDS[_MEASURES_AFTER]:
+                attrs.update(self.measures)
+            if value is not None:
+                attrs[key] = list(value) if key in (VIOLATIONS, WORST_MODELS) else value
+        attrs.update(self.extra)
+        return attrs
+
+    @property
+    def is_feasible(self) -> bool:
+        return self.feasible is True
+
+    @property
+    def is_diverged(self) -> bool:
+        """A design that diverged (no V), not one stopped early."""
+        return str(self.stopped or "").startswith("diverged")
+
+    @property
+    def is_enqueued(self) -> bool:
+        """Parameters enqueued (the search's start, a warm start), not sampled."""
+        return str(self.source or "").startswith("enqueued")
+
+
+#: The record's single attributes, in the order a complete trial writes them
+#: (the measures come after ``n_violations``).
+_FIELDS = (*WRITTEN_COSTS, FEASIBLE, N_VIOLATIONS, VIOLATIONS, CONTROLLER, ROLE, VIOLATION,
+           SIMULATED_RUNS, WORST_MODELS, STOPPED, RANKED_AS, SOURCE, REFINED_FROM, SURROGATE_BEFORE,
+           SURROGATE_AFTER, SURROGATE_EVALUATIONS)
+_MEASURES_AFTER = _FIELDS.index(VIOLATIONS)
+#: Every key of a trial's attributes but the measures'.
+TRIAL_KEYS = _FIELDS
 #: The stand-in value of a diverged design, which has no V: what the tuner's
 #: in-memory CMA-ES is told for one (so it ranks last, :func:`tuner.search.add_finished`).
 #: Studies written before commit e769642 stored it as a diverged trial's value
@@ -201,12 +343,12 @@ def role_from(definition: Mapping[str, Any], trial_roles: Iterable[Any]) -> str 
 
 
 def is_feasible(trial: Trial) -> bool:
-    return trial.user_attrs.get("feasible") is True
+    return trial.user_attrs.get(FEASIBLE) is True
 
 
 def is_diverged(trial: Trial) -> bool:
     """A pruned trial whose design diverged (no V), not one stopped early."""
-    return str(trial.user_attrs.get("stopped", "")).startswith("diverged")
+    return str(trial.user_attrs.get(STOPPED, "")).startswith("diverged")
 
 
 def best_of(trials: Iterable[Trial], direction: str) -> Trial | None:
@@ -228,7 +370,7 @@ def best_of(trials: Iterable[Trial], direction: str) -> Trial | None:
 def start_of(trials: Iterable[Trial]) -> Trial | None:
     """The first enqueued trial of ``trials`` (the search's start)."""
     for trial in trials:
-        if str(trial.user_attrs.get("source", "")).startswith("enqueued"):
+        if str(trial.user_attrs.get(SOURCE, "")).startswith("enqueued"):
             return trial
     return None
 
@@ -417,7 +559,7 @@ def _read_study(db: sqlite3.Connection, storage: str, study_name: str) -> Stored
     diverged, = db.execute(
         "SELECT COUNT(*) FROM trial_user_attributes AS a JOIN trials AS t"
         " ON t.trial_id = a.trial_id WHERE t.study_id = ? AND t.state = 'PRUNED'"
-        " AND a.key = 'stopped' AND a.value_json LIKE '\"diverged%'", study).fetchone()
+        " AND a.key = ? AND a.value_json LIKE '\"diverged%'", (*study, STOPPED)).fetchone()
     simulated_trials, simulated_runs = db.execute(
         "SELECT COUNT(*), SUM(CAST(a.value_json AS FLOAT)) FROM trial_user_attributes AS a"
         " JOIN trials AS t ON t.trial_id = a.trial_id WHERE t.study_id = ? AND a.key = ?",
@@ -436,8 +578,8 @@ def _trial_roles(db: sqlite3.Connection, study: tuple[int]) -> Iterator[Any]:
     (a study defined with its role reads none)."""
     for value, in db.execute(
             "SELECT a.value_json FROM trial_user_attributes AS a JOIN trials AS t"
-            " ON t.trial_id = a.trial_id WHERE t.study_id = ? AND a.key = 'role'"
-            " ORDER BY t.trial_id", study):
+            " ON t.trial_id = a.trial_id WHERE t.study_id = ? AND a.key = ?"
+            " ORDER BY t.trial_id", (*study, ROLE)):
         yield json.loads(value)
 
 
@@ -506,43 +648,3 @@ def _external(value: float, distribution: dict) -> Any:
     if kind == "categorical":
         return attributes["choices"][int(value)]
     raise UnknownSchema(f"parameter distribution {kind!r}")
-
-
-# --- Reading through Optuna ----------------------------------------------------------------------
-
-
-def from_optuna(study: optuna.Study) -> StoredStudy:
-    """The record of an Optuna study on an RDB storage (any database): its
-    counts, diverged trials and simulation summed in the database, its
-    COMPLETE trials read filtered (:func:`tuner.storage.trials_in_states`)."""
-    # Here the study is open: Optuna and SQLAlchemy are imported already.
-    from optuna.trial import TrialState
-
-    from tuner.budget import spent
-    from tuner.storage import trial_counts, trials_in_states
-
-    counts, diverged = trial_counts(study)
-    simulated_trials, simulated_runs, _ = spent(study)
-    user_attrs = study.user_attrs
-    complete = tuple(StoredTrial(number=t.number, state=t.state.name,
-                                 values=None if t.values is None else tuple(t.values),
-                                 params=dict(t.params), user_attrs=dict(t.user_attrs))
-                     for t in trials_in_states(study, (TrialState.COMPLETE,)))
-    metric_names = study.metric_names
-    return StoredStudy(
-        name=study.study_name, directions=tuple(d.name for d in study.directions),
-        user_attrs=user_attrs, metric_names=None if metric_names is None else tuple(metric_names),
-        counts={state.name: n for state, n in counts.items()}, diverged=diverged,
-        simulated_trials=simulated_trials, simulated_runs=simulated_runs, role=study_role(study),
-        complete=complete)
-
-
-def study_role(study: optuna.Study) -> str | None:
-    """:func:`role_from` of an Optuna study: ``"C1"`` or ``"C2"`` from the
-    definition, else from the first trial's ``role`` (the trials are loaded
-    only then)."""
-    def trial_roles() -> Iterator[Any]:
-        for trial in study.get_trials(deepcopy=False):
-            yield trial.user_attrs.get("role")
-
-    return role_from(definition_of(study.user_attrs), trial_roles())

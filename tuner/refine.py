@@ -32,12 +32,15 @@ import scipy.optimize
 from optuna.distributions import FloatDistribution
 from optuna.trial import FrozenTrial, TrialState
 
+from objectives import benchmark as bm
 from objectives.controller import Controller, MultiSensorController
 from objectives.evaluate import Evaluator
 from tuner.errors import InputError
 from tuner.export import load_studies
 from tuner.objective import Objective, constraint_attrs
-from tuner.study import DEFAULT_OBJECTIVE, LoadedStudy
+from tuner.records import (FEASIBLE, N_VIOLATIONS, REFINED_FROM, SOURCE, SURROGATE_AFTER,
+                           SURROGATE_BEFORE, SURROGATE_EVALUATIONS, VIOLATION)
+from tuner.study import LoadedStudy
 
 #: Relative step of the central differences of the parameter-to-realization map.
 _STEP = 1e-6
@@ -49,18 +52,17 @@ _SCALE = 0.1
 #: off; never stored. Not the stored stand-in of a diverged design
 #: (:data:`tuner.records.DIVERGED_VALUE`).
 _DIVERGED_PENALTY = 1e6
-#: The study objectives the surrogate smooths and a trial stores as an attribute.
-_COST_OBJECTIVES = {"C1": ("V_nom",), "C2": ("V_nom", "V1", "V2", "V_C2", "V")}
 
 
 def refine_objective(loaded: LoadedStudy, role: str) -> str:
     """The objective refinement minimizes and compares for ``role``: the
     study's, if it has one cost objective the surrogate smooths, else the
-    role's default (a measure or several objectives: the default)."""
+    role's default (a measure or several objectives: the default). The
+    surrogate smooths every cost of the role (:data:`objectives.benchmark.ROLE_COSTS`)."""
     names = loaded.study.objective_names(role)
-    if len(names) == 1 and names[0] in _COST_OBJECTIVES[role]:
+    if len(names) == 1 and names[0] in bm.ROLE_COSTS[role]:
         return names[0]
-    return DEFAULT_OBJECTIVE[role]
+    return bm.DEFAULT_OBJECTIVE[role]
 
 
 def _form(controller: Controller | MultiSensorController) -> str | None:
@@ -186,7 +188,7 @@ def best_trials(study: optuna.Study, k: int, distance: float = BASIN_DISTANCE) -
     are skipped.
     """
     trials = sorted((t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-                     if t.user_attrs.get("feasible") and t.distributions),
+                     if t.user_attrs.get(FEASIBLE) and t.distributions),
                     key=lambda t: t.values[0])
     chosen: list[tuple[FrozenTrial, np.ndarray]] = []
     for trial in trials:
@@ -242,19 +244,19 @@ def refine_trial(loaded: LoadedStudy, study: optuna.Study, trial: FrozenTrial, r
     controller = loaded.structure.controller(params, loaded.space)
     values, attrs = objective.values(controller)
     true_after = attrs.get(name)   # absent if a run diverged
-    if not attrs["feasible"]:
+    if not attrs[FEASIBLE]:
         return Outcome(trial.number, before, after, true_before, true_after, False, None,
                        f"kept the original: the refined controller is infeasible "
-                       f"({attrs['n_violations']} violations)")
+                       f"({attrs[N_VIOLATIONS]} violations)")
     if true_after is None or not true_after < true_before:
         return Outcome(trial.number, before, after, true_before, true_after, False, None,
                        "kept the original: the true objective did not improve")
-    attrs.update(source=f"refined from trial {trial.number}", refined_from=trial.number,
-                 surrogate_before=before, surrogate_after=after,
-                 surrogate_evaluations=problem.evaluations)
+    attrs.update({SOURCE: f"refined from trial {trial.number}", REFINED_FROM: trial.number,
+                  SURROGATE_BEFORE: before, SURROGATE_AFTER: after,
+                  SURROGATE_EVALUATIONS: problem.evaluations})
     study.add_trial(optuna.trial.create_trial(
         params=params, distributions=trial.distributions, values=values, user_attrs=attrs,
-        system_attrs=constraint_attrs(attrs["violation"])))
+        system_attrs=constraint_attrs(attrs[VIOLATION])))
     number = study.get_trials(deepcopy=False)[-1].number
     return Outcome(trial.number, before, after, true_before, true_after, True, number,
                    f"kept as trial {number}")

@@ -24,8 +24,9 @@ from typing import Any
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
-from tuner.budget import SIMULATED_RUNS, Budget
-from tuner.records import is_diverged
+from objectives import benchmark as bm
+from tuner.budget import Budget
+from tuner.records import FEASIBLE, N_VIOLATIONS, SIMULATED_RUNS, STOPPED, is_diverged
 from tuner.study import Study
 
 __all__ = ["LOGGERS", "STOP_KEY", "Progress", "StopOnInterrupt", "StopRequested", "close_log",
@@ -68,19 +69,19 @@ class Progress:
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
         if trial.state == TrialState.COMPLETE:
-            feasible = trial.user_attrs.get("feasible", False)
+            feasible = trial.user_attrs.get(FEASIBLE, False)
             if feasible and (self.best is None or trial.values[0] < self.best[0]):
                 self.best = list(trial.values)
             log.info("trial %d: %s = %s, feasible %s, V = %s, violations %s, params %s",
                      trial.number, "/".join(self.names),
                      ", ".join(f"{v:.4f}" for v in trial.values), feasible,
-                     trial.user_attrs.get("V"), trial.user_attrs.get("n_violations"), trial.params)
+                     trial.user_attrs.get(bm.V), trial.user_attrs.get(N_VIOLATIONS), trial.params)
         elif trial.state == TrialState.PRUNED:
             if is_diverged(trial):
                 self.diverged += 1
             else:
                 self.stopped += 1
-            log.info("trial %d: %s", trial.number, trial.user_attrs.get("stopped", "pruned"))
+            log.info("trial %d: %s", trial.number, trial.user_attrs.get(STOPPED, "pruned"))
         else:
             log.info("trial %d: %s", trial.number, trial.state.name.lower())
         self.new += 1

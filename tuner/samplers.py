@@ -20,6 +20,7 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
+from tuner.records import FEASIBLE
 from tuner.sampler_kinds import RESTARTS, SAMPLERS, SamplerKind, sampler_help
 
 __all__ = ["BASINS", "FACTORIES", "RESTARTS", "SamplerKind", "SAMPLERS", "WarmStartCmaEs", "make_sampler",
@@ -263,8 +264,8 @@ class WarmStartCmaEs(optuna.samplers.BaseSampler):
             value = trial.intermediate_values[max(trial.intermediate_values)]
         else:
             return  # failed: its sample is lost, the next one replaces it
-        # The tuner's "feasible" attribute where it is set.
-        self.tell(trial.params, value, trial.user_attrs.get("feasible", state == TrialState.COMPLETE))
+        # The tuner's feasible attribute where it is set.
+        self.tell(trial.params, value, trial.user_attrs.get(FEASIBLE, state == TrialState.COMPLETE))
 
 
 def _cmaes(distributions, seed, x0, sigma0, population, restart):

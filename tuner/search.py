@@ -35,8 +35,8 @@ from objectives.evaluate import Evaluator
 from tuner import ahead
 from tuner.budget import Budget
 from tuner.export import best_trial
-from tuner.objective import CONSTRAINT_ATTR, RANKED_AS, Against, Objective, constraint_attrs
-from tuner.records import DIVERGED_VALUE
+from tuner.objective import CONSTRAINT_ATTR, Against, Objective, constraint_attrs
+from tuner.records import DIVERGED_VALUE, FEASIBLE, RANKED_AS, SOURCE, STOPPED
 from tuner.runtime import (Progress, StopOnInterrupt, StopRequested, record_last_run, run_settings,
                            stopped_by)
 from tuner.samplers import WarmStartCmaEs, make_sampler
@@ -63,7 +63,7 @@ def add_finished(study: optuna.Study, trial: FrozenTrial, sampler: WarmStartCmaE
     """
     study.add_trial(trial)
     if trial.state == TrialState.COMPLETE:
-        sampler.tell(trial.params, trial.values[0], bool(trial.user_attrs.get("feasible")))
+        sampler.tell(trial.params, trial.values[0], bool(trial.user_attrs.get(FEASIBLE)))
     else:  # stopped early: its ranking, else its lower bound; diverged: ranked last
         bound = (trial.intermediate_values[max(trial.intermediate_values)]
                  if trial.intermediate_values else DIVERGED_VALUE)
@@ -200,18 +200,18 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
         source = f"enqueued: {entry}"
         if params is not None and isinstance(study.sampler, WarmStartCmaEs):
             trial = objective.finished_trial(params)
-            trial.user_attrs["source"] = source
+            trial.user_attrs[SOURCE] = source
             add_finished(study, trial, study.sampler, len(study.get_trials(deepcopy=False)))
             continue
         if params is not None:
-            study.enqueue_trial(params, user_attrs={"source": source}, skip_if_exists=True)
+            study.enqueue_trial(params, user_attrs={SOURCE: source}, skip_if_exists=True)
             continue
         # Not expressible in this structure's parameters, or outside the space:
         # stored as a finished trial without parameters, so it still counts as a result.
         values, attrs = objective.values(controller)
-        attrs["source"] = source
+        attrs[SOURCE] = source
         if values is None:
-            attrs["stopped"] = "diverged"
+            attrs[STOPPED] = "diverged"
             study.add_trial(optuna.trial.create_trial(state=TrialState.PRUNED, user_attrs=attrs))
             continue
         study.add_trial(optuna.trial.create_trial(

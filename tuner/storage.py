@@ -37,6 +37,7 @@ from optuna.trial import FrozenTrial, TrialState
 # The URL checks, which need no database package, are tuner.storage_url's; here
 # for the modules that open storages.
 from tuner.errors import DatabaseFileGone
+from tuner.records import FEASIBLE, STOPPED
 from tuner.storage_url import SQLITE_TIMEOUT_S, resolve_sqlite_url, sqlite_path, storage_problem
 
 __all__ = ["TrialLimitReached", "TunerStorage", "fail_orphaned_trials", "has_optuna_tables",
@@ -75,7 +76,7 @@ def trial_counts(study: optuna.Study) -> tuple[dict[TrialState, int], int]:
         diverged = (session.query(sqlalchemy.func.count()).select_from(attrs)
                     .join(trials, trials.trial_id == attrs.trial_id)
                     .filter(trials.study_id == study._study_id, trials.state == TrialState.PRUNED,
-                            attrs.key == "stopped", attrs.value_json.like('"diverged%'))
+                            attrs.key == STOPPED, attrs.value_json.like('"diverged%'))
                     .scalar())
     return {state: rows.get(state, 0) for state in TrialState}, int(diverged)
 
@@ -307,7 +308,7 @@ class TunerStorage(RDBStorage):
             best = (session.query(sqlalchemy.func.min(values.value))
                     .join(trials, trials.trial_id == values.trial_id)
                     .join(attrs, sqlalchemy.and_(attrs.trial_id == trials.trial_id,
-                                                 attrs.key == "feasible"))
+                                                 attrs.key == FEASIBLE))
                     .filter(trials.study_id == study_id, trials.state == TrialState.COMPLETE,
                             values.objective == 0, attrs.value_json == "true").scalar())
         return finished, best

@@ -30,10 +30,11 @@ TARGETS = ("c1", "c2", "both")
 #: CMA-ES's default step, as a fraction of each parameter's (log) range; chosen
 #: by measurement on the shipped studies (README, *Search progress*).
 DEFAULT_SIGMA0 = 0.04
-#: Objective names per role; a measure name means its worst value over the role's scored runs.
-OBJECTIVES = {"C1": ("V_nom",) + bm.MEASURE_NAMES,
-              "C2": ("V_C2", "V", "V_nom", "V1", "V2") + bm.MEASURE_NAMES}
-DEFAULT_OBJECTIVE = {"C1": "V_nom", "C2": "V_C2"}
+#: Objective names per role, and each role's default (the table of objectives,
+#: :mod:`objectives.benchmark`); a measure name means its worst value over the
+#: role's scored runs.
+OBJECTIVES = bm.OBJECTIVES
+DEFAULT_OBJECTIVE = bm.DEFAULT_OBJECTIVE
 #: The largest seed a study file may give: every sampler takes 0 .. 2**32 - 1.
 MAX_SEED = 2**32 - 1
 

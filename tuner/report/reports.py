@@ -18,6 +18,7 @@ from objectives.linear_analysis import (K1_VALUES, LOOP_SLOPES, AnyController, L
 from objectives.models import NOMINAL, model_sets
 from tuner.errors import InputError
 from tuner.export import best_trial, load_studies, pareto_criteria
+from tuner.records import CONTROLLER
 from tuner.report.figures import (channel_figure, controller_bode_figure, loop_figure,
                                   plant_figure, time_response_figure)
 from tuner.report.labels import axis_label, controller_name
@@ -261,7 +262,7 @@ def study_report(path: Path, out_dir: str | Path | None,
         if trial is None:
             continue
         try:
-            controllers[role] = from_dict(trial.user_attrs.get("controller"))
+            controllers[role] = from_dict(trial.user_attrs.get(CONTROLLER))
         except ControllerError as exc:
             raise InputError(f"{path}: trial {trial.number} of study "
                              f"{studies[role].study_name!r} holds no usable controller: {exc}") from None

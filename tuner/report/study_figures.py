@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from tuner.export import objective_names, pareto_criteria, pareto_frame, trials_frame
-from tuner.records import DIVERGED_VALUE
+from tuner.records import DIVERGED_VALUE, FEASIBLE, SOURCE, STOPPED
 from tuner.report.figures import save
 from tuner.report.labels import axis_label
 from tuner.storage import storage_backend
@@ -66,7 +66,7 @@ def _finished_trials(study: optuna.Study) -> pd.DataFrame:
                  .outerjoin(models.TrialIntermediateValueModel.__table__,
                             steps.trial_id == trials.trial_id)
                  .outerjoin(models.TrialUserAttributeModel.__table__,
-                            sqlalchemy.and_(attrs.trial_id == trials.trial_id, attrs.key == "stopped"))
+                            sqlalchemy.and_(attrs.trial_id == trials.trial_id, attrs.key == STOPPED))
                  .where(trials.study_id == study._study_id, trials.state.in_(states)))
         to_value = models.TrialIntermediateValueModel.stored_repr_to_intermediate_value
         with backend.engine.connect() as connection:
@@ -81,9 +81,9 @@ def _finished_trials(study: optuna.Study) -> pd.DataFrame:
             rows.append((t.number, t.state.name, t.datetime_start, t.datetime_complete,
                          -1 if step is None else step,
                          math.nan if step is None else t.intermediate_values[step],
-                         str(t.user_attrs.get("stopped", ""))))
+                         str(t.user_attrs.get(STOPPED, ""))))
     frame = pd.DataFrame(rows, columns=["number", "state", "datetime_start", "datetime_complete",
-                                        "step", "bound", "stopped"])
+                                        "step", "bound", STOPPED])
     # A trial's last intermediate value is its bound (one row per trial).
     frame = frame.sort_values(["number", "step"], kind="stable").drop_duplicates("number", keep="last")
     frame["duration_s"] = (pd.to_datetime(frame["datetime_complete"])
@@ -105,18 +105,18 @@ def history_frame(study: optuna.Study) -> pd.DataFrame:
     values = [f"value_{name}" for name in names]
     frame = _finished_trials(study)
     complete = trials_frame(study)
-    complete = complete[["number"] + values].assign(
-        feasible=complete["feasible"].astype(bool),
-        enqueued=complete["source"].astype(str).str.startswith("enqueued"))
+    complete = complete[["number"] + values].assign(**{
+        FEASIBLE: complete[FEASIBLE].astype(bool),
+        "enqueued": complete[SOURCE].astype(str).str.startswith("enqueued")})
     frame = frame.merge(complete, on="number", how="left")
     pruned = (frame["state"] == "PRUNED").to_numpy()
-    diverged = frame["stopped"].astype(str).str.startswith("diverged").to_numpy()
+    diverged = frame[STOPPED].astype(str).str.startswith("diverged").to_numpy()
     frame["kind"] = np.where(~pruned, "complete", np.where(diverged, "diverged", "stopped"))
     frame.loc[pruned, values[0]] = frame.loc[pruned, "bound"]
-    frame["feasible"] = frame["feasible"].fillna(False).astype(bool)
+    frame[FEASIBLE] = frame[FEASIBLE].fillna(False).astype(bool)
     frame["enqueued"] = frame["enqueued"].fillna(False).astype(bool)
     frame["elapsed_s"] = _elapsed_s(frame) if len(frame) else np.zeros(0)
-    return frame[["number", "kind", "elapsed_s", "feasible", "enqueued"] + values]
+    return frame[["number", "kind", "elapsed_s", FEASIBLE, "enqueued"] + values]
 
 
 def _value_range(values: np.ndarray, feasible: np.ndarray) -> tuple[float, float]:
@@ -160,7 +160,7 @@ def draw_history(study: optuna.Study, title: str) -> Figure:
     names = objective_names(study)
     kind = frame["kind"].to_numpy()
     complete, stopped, diverged = (kind == k for k in HISTORY_KINDS)
-    feasible = frame["feasible"].to_numpy(dtype=bool) & complete
+    feasible = frame[FEASIBLE].to_numpy(dtype=bool) & complete
     enqueued = frame["enqueued"].to_numpy(dtype=bool)
     elapsed = frame["elapsed_s"].to_numpy(dtype=float)
     minutes = elapsed.size and np.nanmax(elapsed) > 180
@@ -249,7 +249,7 @@ def draw_pareto(study: optuna.Study, title: str) -> Figure | None:
     """
     criteria, _ = pareto_criteria(study)
     frame = trials_frame(study)
-    feasible = frame[frame["feasible"] & frame[criteria].notna().all(axis=1)]
+    feasible = frame[frame[FEASIBLE] & frame[criteria].notna().all(axis=1)]
     if len(criteria) < 2 or feasible.empty:
         return None
     pareto = pareto_frame(study)
@@ -296,7 +296,7 @@ def importances(study: optuna.Study) -> tuple[dict[str, dict[str, float]], str |
     compute them (too few trials, a single parameter value, ...).
     """
     trials = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-              if t.user_attrs.get("feasible") is True and t.values
+              if t.user_attrs.get(FEASIBLE) is True and t.values
               and all(math.isfinite(v) for v in t.values)]
     if len(trials) < 2:
         return {}, (f"Optuna cannot compute parameter importances from {len(trials)} feasible "

@@ -13,6 +13,7 @@ from objectives.evaluate import Evaluation
 from objectives.linear_analysis import (K1_VALUES, AnyController, LoopAnalysis, Margins,
                                         controller_parts, is_multi_sensor)
 from tuner.export import V_COLUMNS, objective_names, pareto_criteria, pareto_frame
+from tuner.records import FEASIBLE, SOURCE
 from tuner.report.labels import CHANNELS, axis_label, channel_names, stability_text
 from tuner.report.page import Block, Code, Paragraph, Table
 from tuner.report.runs import TimeRun, run_cost, scored_runs
@@ -55,7 +56,7 @@ def cost_table(evaluation: Evaluation) -> Table:
     row = [fmt(evaluation.V_nom, 2), fmt(evaluation.V1, 2), fmt(evaluation.V2, 2),
            fmt(evaluation.V, 2), "yes" if evaluation.feasible else
            f"no ({len(evaluation.violations)} violation{'s' if len(evaluation.violations) != 1 else ''})"]
-    return Table(["V_nom", "V1", "V2", f"V = {bm.BETA_NOM} V_nom + {bm.BETA_1:g} V1 + {bm.BETA_2} V2",
+    return Table([bm.V_NOM, bm.V1, bm.V2, f"V = {bm.BETA_NOM} V_nom + {bm.BETA_1:g} V1 + {bm.BETA_2} V2",
                   "feasible"], [row], "Table II: cost and feasibility", "rrrrl")
 
 
@@ -187,7 +188,7 @@ def study_table(loaded, studies: dict[str, optuna.Study],
         trials = study.get_trials(deepcopy=False)
         counts = {label: sum(t.state == state for t in trials) for label, state in _STATES}
         complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
-        feasible = sum(t.user_attrs.get("feasible") is True for t in complete)
+        feasible = sum(t.user_attrs.get(FEASIBLE) is True for t in complete)
         share = f" ({100 * feasible / len(complete):.0f} %)" if complete else ""
         trial = best[role]
         values = "-" if trial is None else ", ".join(
@@ -197,7 +198,7 @@ def study_table(loaded, studies: dict[str, optuna.Study],
                      ", ".join(f"{counts[k]} {k}" for k, _ in _STATES if counts[k] or k != "waiting"),
                      f"{feasible}/{len(complete)}{share}",
                      "none feasible" if trial is None else f"trial {trial.number} "
-                     f"({trial.user_attrs.get('source', '?')}): {values}"])
+                     f"({trial.user_attrs.get(SOURCE, '?')}): {values}"])
     return Table(["study", "role", "structure", "sampler", "objectives", "trials", "feasible",
                   "best feasible"], rows, "Study", "llllllrl")
 
@@ -210,9 +211,9 @@ def best_trials_table(studies: dict[str, optuna.Study],
         trial = best[role]
         if trial is None:
             continue
-        rows.append([study.study_name, str(trial.number), str(trial.user_attrs.get("source", "?"))]
+        rows.append([study.study_name, str(trial.number), str(trial.user_attrs.get(SOURCE, "?"))]
                     + [fmt(trial.user_attrs.get(k), 4) for k in V_COLUMNS])
-    return Table(["study", "trial", "source"] + list(V_COLUMNS), rows,
+    return Table(["study", "trial", SOURCE] + list(V_COLUMNS), rows,
                  "Best feasible trials as stored (the evaluation above recomputes them)", "lll"
                  + "r" * len(V_COLUMNS))
 
@@ -221,10 +222,10 @@ def pareto_table(study: optuna.Study) -> Table:
     """The first :data:`PARETO_ROWS` trials of the Pareto set over the export criteria."""
     criteria, _ = pareto_criteria(study)
     frame = pareto_frame(study)
-    extra = [c for c in ("V_nom", "V1", "V2", "V") if c not in criteria]
-    rows = [[str(int(r["number"])), str(r["source"])] + [fmt(r[c], 4) for c in criteria + extra]
+    extra = [c for c in (bm.V_NOM, bm.V1, bm.V2, bm.V) if c not in criteria]
+    rows = [[str(int(r["number"])), str(r[SOURCE])] + [fmt(r[c], 4) for c in criteria + extra]
             for _, r in frame.head(PARETO_ROWS).iterrows()]
     more = f" (first {PARETO_ROWS} of {len(frame)})" if len(frame) > PARETO_ROWS else ""
-    return Table(["trial", "source"] + [axis_label(c) for c in criteria + extra], rows,
+    return Table(["trial", SOURCE] + [axis_label(c) for c in criteria + extra], rows,
                  f"Pareto set of {study.study_name} over {', '.join(map(axis_label, criteria))}"
                  f"{more}", "ll" + "r" * (len(criteria) + len(extra)))
