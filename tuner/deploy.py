@@ -273,7 +273,7 @@ def write_forms(name: str, design: Design, out_dir: Path,
     csv_path = out_dir / CHECKS_FILE
     with csv_path.open("w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["part", "form", "V", "V_float64", "feasible_float64", "V_float32",
+        writer.writerow(["part", "form", bm.V, "V_float64", "feasible_float64", "V_float32",
                          "feasible_float32", "pole_shift_float64", "pole_shift_float32",
                          "max_abs_pole", "passed_float64", "passed_float32"])
         for c in checks:

@@ -90,9 +90,9 @@ class Surrogate:
                  n_samples: int = N, compiled: bool = True, store_states: bool = True):
         if role not in ("C1", "C2"):
             raise ValueError(f"role must be 'C1' or 'C2', got {role!r}")
-        objective = objective or {"C1": "V_nom", "C2": "V_C2"}[role]
+        objective = objective or bm.DEFAULT_OBJECTIVE[role]
         if objective not in OBJECTIVES or (role == "C1" and objective in C2_OBJECTIVES):
-            allowed = ("V_nom",) + bm.MEASURE_NAMES if role == "C1" else OBJECTIVES
+            allowed = bm.OBJECTIVES["C1"] if role == "C1" else OBJECTIVES
             raise ValueError(f"objective {objective!r} is not one of {', '.join(allowed)} "
                              f"for role {role}")
         if not 1 <= n_samples <= N:
@@ -266,7 +266,7 @@ class Surrogate:
         scored = [i for i, r in enumerate(self.runs) if r.scored]
         V: dict[str, float] = {}
         dV: dict[str, np.ndarray] = {}
-        for key, set_name in (("V_nom", "nom"), ("V1", "M1"), ("V2", "M2")):
+        for key, set_name in ((bm.V_NOM, "nom"), (bm.V1, "M1"), (bm.V2, "M2")):
             rows = [i for i in scored if self.runs[i].model.set_name == set_name]
             if not rows:
                 continue
@@ -275,12 +275,12 @@ class Surrogate:
             g = np.zeros_like(values)
             g[rows, :n_measures] = w * weights
             dV[key] = g
-        if "V1" in V and "V2" in V:
-            V["V_C2"] = c2_share(V["V1"], V["V2"])
-            dV["V_C2"] = bm.BETA_1 * dV["V1"] + bm.BETA_2 * dV["V2"]
-            if "V_nom" in V:
-                V["V"] = total_cost(V["V_nom"], V["V1"], V["V2"])
-                dV["V"] = bm.BETA_NOM * dV["V_nom"] + dV["V_C2"]
+        if bm.V1 in V and bm.V2 in V:
+            V[bm.V_C2] = c2_share(V[bm.V1], V[bm.V2])
+            dV[bm.V_C2] = bm.BETA_1 * dV[bm.V1] + bm.BETA_2 * dV[bm.V2]
+            if bm.V_NOM in V:
+                V[bm.V] = total_cost(V[bm.V_NOM], V[bm.V1], V[bm.V2])
+                dV[bm.V] = bm.BETA_NOM * dV[bm.V_NOM] + dV[bm.V_C2]
 
         if self.objective in V:
             objective, seeds = V[self.objective], dV[self.objective].copy()

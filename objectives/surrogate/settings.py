@@ -13,10 +13,11 @@ __all__ = ["C2_OBJECTIVES", "N", "OBJECTIVES", "SurrogateSettings"]
 
 #: Samples of the full benchmark run.
 N = bm.N_SAMPLES
-#: The objectives a surrogate can minimize: the V's and the measures.
-OBJECTIVES = ("V_nom", "V1", "V2", "V_C2", "V") + bm.MEASURE_NAMES
+#: The objectives a surrogate can minimize: the V's and the measures (the
+#: table of objectives, :mod:`objectives.benchmark`).
+OBJECTIVES = (bm.V_NOM, bm.V1, bm.V2, bm.V_C2, bm.V) + bm.MEASURE_NAMES
 #: The objectives only role C2 has (they need the model sets M1 and M2).
-C2_OBJECTIVES = ("V1", "V2", "V_C2", "V")
+C2_OBJECTIVES = tuple(name for name in OBJECTIVES if name not in bm.OBJECTIVES["C1"])
 
 
 @dataclass(frozen=True)
