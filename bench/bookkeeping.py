@@ -49,6 +49,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from trial_writes import BEFORE, legacy_module  # noqa: E402
 
+from objectives import benchmark as bm  # noqa: E402
 from objectives import constraints  # noqa: E402
 from objectives.evaluate import OBJECTIVE_SETS, role_specs  # noqa: E402
 from tuner import storage as tuner_storage  # noqa: E402
@@ -72,7 +73,7 @@ def random_params(distributions, n: int, seed: int) -> list[dict[str, float]]:
 def run_cases():
     """(parameters, gain, delay) of the 3 constraint-only runs and of all 23 runs of C2."""
     specs = role_specs("C2")
-    enters = [s for s in specs if s.scored and s.model.set_name in OBJECTIVE_SETS["V_C2"]]
+    enters = [s for s in specs if s.scored and s.model.set_name in OBJECTIVE_SETS[bm.V_C2]]
     cases = [(s.model.parameters, s.gain, s.delay_samples) for s in specs]
     first = [(s.model.parameters, s.gain, s.delay_samples) for s in specs if s not in enters]
     return first, cases

@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 from objectives.evaluate import Evaluator  # noqa: E402
 from tuner.samplers import WarmStartCmaEs  # noqa: E402
 from tuner.objective import Objective  # noqa: E402
+from tuner.records import FEASIBLE  # noqa: E402
 from tuner.search import add_finished  # noqa: E402
 from tuner.study import load_study_file  # noqa: E402
 
@@ -52,7 +53,7 @@ def one_run(loaded, evaluator: Evaluator, sigma0: float, population: int, seed: 
     for number in range(trials + 1):
         params = x0 if number == 0 else sampler.ask()
         trial = add_finished(study, objective.finished_trial(params), sampler, number)
-        if (trial.state == TrialState.COMPLETE and trial.user_attrs.get("feasible")
+        if (trial.state == TrialState.COMPLETE and trial.user_attrs.get(FEASIBLE)
                 and trial.values[0] < best):
             best, best_trial, restarts_then = trial.values[0], number, sampler.restarts
     return {"best": best, "at_trial": best_trial, "restarts": sampler.restarts,

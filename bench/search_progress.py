@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from objectives.benchmark import BETA_NOM  # noqa: E402
+from tuner.records import FEASIBLE  # noqa: E402
 
 STUDIES = ROOT / "studies"
 BASELINE = "baseline"
@@ -197,7 +198,7 @@ def _role_points(storage: str, study_name: str, key: str, checkpoints: list[floa
     for minutes in checkpoints:
         within = [t for s, t in done if s <= minutes * 60]
         feasible = [t for t in within if t.state == TrialState.COMPLETE
-                    and t.user_attrs.get("feasible") and t.user_attrs.get(key) is not None]
+                    and t.user_attrs.get(FEASIBLE) and t.user_attrs.get(key) is not None]
         best = min(feasible, key=lambda t: t.user_attrs[key], default=None)
         points.append(Point(best=None if best is None else best.user_attrs[key],
                             v=None if best is None else best.user_attrs.get("V"),

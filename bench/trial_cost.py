@@ -42,6 +42,8 @@ sys.path.insert(0, str(ROOT))
 
 from search_progress import dump_toml  # noqa: E402
 
+from tuner.records import FEASIBLE, SIMULATED_RUNS, STOPPED  # noqa: E402
+
 BASELINE = "f6aff78"
 STUDY = "c2_best"
 
@@ -101,9 +103,9 @@ def run_time_s(engine: Path, repeats: int = 21) -> float:
 
 
 def simulated_runs(trial: optuna.trial.FrozenTrial) -> float:
-    if "simulated_runs" in trial.user_attrs:
-        return trial.user_attrs["simulated_runs"]
-    reason = trial.user_attrs.get("stopped")   # f6aff78: "stopped after 4 of 23 runs: .."
+    if SIMULATED_RUNS in trial.user_attrs:
+        return trial.user_attrs[SIMULATED_RUNS]
+    reason = trial.user_attrs.get(STOPPED)   # f6aff78: "stopped after 4 of 23 runs: .."
     found = re.search(r"after (\d+) of (\d+) runs", reason or "")
     return float(found.group(1)) if found else 23.0
 
@@ -130,7 +132,7 @@ def run(engine: Path, label: str, folder: Path, seconds: float, jobs: int,
             - min(t.datetime_start for t in trials)).total_seconds()
     runs = statistics.fmean(simulated_runs(t) for t in trials)
     feasible = [t.values[0] for t in trials
-                if t.state == TrialState.COMPLETE and t.user_attrs.get("feasible")]
+                if t.state == TrialState.COMPLETE and t.user_attrs.get(FEASIBLE)]
     per_trial_s = span / len(trials)
     return Outcome(len(trials), len(trials) / span, runs,
                    1e3 * (per_trial_s - runs * run_s), min(feasible, default=None))

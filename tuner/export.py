@@ -41,7 +41,7 @@ from tuner.ccode import c_identifier, write_c
 from tuner.deploy import FORMS_FILE, TABLE_FILE, FormCheck, verdict_lines, verdicts_in, write_forms
 from tuner.forms import sos_of
 from tuner.provenance import provenance
-# ExportError: also imported from here (the tests).
+# ExportError and SIMULATED_RUNS: also imported from here (the tests).
 from tuner.records import (CONTROLLER, FEASIBLE, MEASURE_SETS, N_VIOLATIONS, NESTED_MEASURES, ROLE,
                            ROLES, SIMULATED_RUNS, SOURCE, WRITTEN_COSTS, ExportError, StoredStudy,
                            StoredTrial, UnknownSchema, as_float, best_of, cannot_open,
