@@ -44,19 +44,28 @@ from objectives import benchmark as bm
 from tuner.errors import InputError
 from tuner.storage_url import SQLITE_TIMEOUT_S, sqlite_path
 
-__all__ = ["CONTROLLER", "DIVERGED_VALUE", "FEASIBLE", "MEASURE_SETS", "NESTED_MEASURES", "N_VIOLATIONS", "RANKED_AS",
-           "REFINED_FROM", "ROLE", "ROLES", "SIMULATED_RUNS", "SINGLE_OBJECTIVE_CRITERIA", "SOURCE", "STATES",
-           "STOPPED", "SURROGATE_AFTER", "SURROGATE_BEFORE", "SURROGATE_EVALUATIONS", "TRIAL_KEYS", "VIOLATION", "VIOLATIONS", "WORST_MODELS", "WRITTEN_COSTS", "ExportError",
-           "StoredStudy", "StoredTrial", "TrialRecord", "UnknownSchema", "as_float", "best_of",
-           "cannot_open", "criteria_from", "is_diverged", "is_feasible", "measure_key",
-           "missing_study", "no_storage", "non_dominated", "objective_names_from", "pareto_count",
-           "read_sqlite", "role_from", "start_of"]
+__all__ = ["CONTROLLER", "DIVERGED_VALUE", "FEASIBLE", "MEASURE_SETS", "NESTED_MEASURES",
+           "N_VIOLATIONS", "RANKED_AS", "REFINED_FROM", "ROLE", "ROLES", "SIMULATED_RUNS",
+           "SINGLE_OBJECTIVE_CRITERIA", "SOURCE", "STATES", "STOPPED", "SURROGATE_AFTER",
+           "SURROGATE_BEFORE", "SURROGATE_EVALUATIONS", "TRIAL_KEYS", "VIOLATION", "VIOLATIONS",
+           "WORST_MODELS", "WRITTEN_COSTS", "ExportError", "StoredStudy", "StoredTrial",
+           "TrialRecord", "UnknownSchema", "as_float", "best_of", "cannot_open", "criteria_from",
+           "is_diverged", "is_feasible", "measure_key", "missing_study", "no_storage",
+           "non_dominated", "objective_names_from", "pareto_count", "read_sqlite", "role_from",
+           "start_of"]
 
 ROLES = ("C1", "C2")
 #: The trial states, as Optuna names them (``optuna.trial.TrialState``), in its order.
 STATES = ("RUNNING", "COMPLETE", "PRUNED", "FAIL", "WAITING")
 #: Pareto criteria of a single-objective study, per role (all minimized).
 SINGLE_OBJECTIVE_CRITERIA = {"C2": (bm.V_NOM, bm.V1, bm.V2)}
+#: The stand-in value of a diverged design, which has no V: what the tuner's
+#: in-memory CMA-ES is told for one (so it ranks last, :func:`tuner.search.add_finished`).
+#: Studies written before commit e769642 stored it as a diverged trial's value
+#: (and capped lower bounds at it); none does now (:func:`is_diverged` reads
+#: the ``stopped`` attribute), and a report's history panel leaves out values
+#: at or above it. Not refine's penalty of a diverged step (``tuner.refine``).
+DIVERGED_VALUE = 1e4
 
 # --- A trial's user attributes ----------------------------------------------------------
 # The only place their keys are spelled (tests/test_records.py checks it); the
@@ -170,7 +179,7 @@ class TrialRecord:
         attrs: dict[str, Any] = {}
         for key in _FIELDS:
             value = getattr(self, key)
-            if key == _FIELDS[_MEASURES_AFTER]:
+            if key == VIOLATIONS:
                 attrs.update(self.measures)
             if value is not None:
                 attrs[key] = list(value) if key in (VIOLATIONS, WORST_MODELS) else value
@@ -184,12 +193,20 @@ class TrialRecord:
     @property
     def is_diverged(self) -> bool:
         """A design that diverged (no V), not one stopped early."""
-        return str(self.stopped or "").startswith("diverged")
+        return _diverged(self.stopped)
 
     @property
     def is_enqueued(self) -> bool:
         """Parameters enqueued (the search's start, a warm start), not sampled."""
-        return str(self.source or "").startswith("enqueued")
+        return _enqueued(self.source)
+
+
+def _diverged(stopped: Any) -> bool:
+    return str(stopped if stopped is not None else "").startswith("diverged")
+
+
+def _enqueued(source: Any) -> bool:
+    return str(source if source is not None else "").startswith("enqueued")
 
 
 #: The record's single attributes, in the order a complete trial writes them
@@ -197,16 +214,8 @@ class TrialRecord:
 _FIELDS = (*WRITTEN_COSTS, FEASIBLE, N_VIOLATIONS, VIOLATIONS, CONTROLLER, ROLE, VIOLATION,
            SIMULATED_RUNS, WORST_MODELS, STOPPED, RANKED_AS, SOURCE, REFINED_FROM, SURROGATE_BEFORE,
            SURROGATE_AFTER, SURROGATE_EVALUATIONS)
-_MEASURES_AFTER = _FIELDS.index(VIOLATIONS)
 #: Every key of a trial's attributes but the measures'.
 TRIAL_KEYS = _FIELDS
-#: The stand-in value of a diverged design, which has no V: what the tuner's
-#: in-memory CMA-ES is told for one (so it ranks last, :func:`tuner.search.add_finished`).
-#: Studies written before commit e769642 stored it as a diverged trial's value
-#: (and capped lower bounds at it); none does now (:func:`is_diverged` reads
-#: the ``stopped`` attribute), and a report's history panel leaves out values
-#: at or above it. Not refine's penalty of a diverged step (``tuner.refine``).
-DIVERGED_VALUE = 1e4
 
 
 class ExportError(InputError):
@@ -348,7 +357,7 @@ def is_feasible(trial: Trial) -> bool:
 
 def is_diverged(trial: Trial) -> bool:
     """A pruned trial whose design diverged (no V), not one stopped early."""
-    return str(trial.user_attrs.get(STOPPED, "")).startswith("diverged")
+    return _diverged(trial.user_attrs.get(STOPPED))
 
 
 def best_of(trials: Iterable[Trial], direction: str) -> Trial | None:
@@ -370,7 +379,7 @@ def best_of(trials: Iterable[Trial], direction: str) -> Trial | None:
 def start_of(trials: Iterable[Trial]) -> Trial | None:
     """The first enqueued trial of ``trials`` (the search's start)."""
     for trial in trials:
-        if str(trial.user_attrs.get(SOURCE, "")).startswith("enqueued"):
+        if _enqueued(trial.user_attrs.get(SOURCE)):
             return trial
     return None
 
