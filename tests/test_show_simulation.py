@@ -5,7 +5,8 @@ from optuna.trial import TrialState, create_trial
 
 from test_run import write_study
 from tuner.cli import main
-from tuner.export import SIMULATED_RUNS, summary
+from tuner.export import summary
+from tuner.records import SIMULATED_RUNS
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
