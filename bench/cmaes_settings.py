@@ -32,9 +32,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from objectives.evaluate import Evaluator  # noqa: E402
-from tuner.samplers import WarmStartCmaEs  # noqa: E402
 from tuner.objective import Objective  # noqa: E402
 from tuner.records import FEASIBLE  # noqa: E402
+from tuner.samplers import WarmStartCmaEs  # noqa: E402
 from tuner.search import add_finished  # noqa: E402
 from tuner.study import load_study_file  # noqa: E402
 

@@ -17,10 +17,11 @@ import argparse
 import statistics
 from pathlib import Path
 
+from lockstep import paired  # bench/: alternating pairs, the order swapped every pair
+
 from objectives.controller import load
 from objectives.evaluate import Evaluator
 from objectives.loop import LANES
-from lockstep import paired   # bench/: alternating pairs, the order swapped every pair
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = ("studies/reference_pid.json", "results/designs/c2_best/controller.json",

@@ -48,12 +48,21 @@ import numpy as np
 import objectives.loop as loop
 from objectives import benchmark as bm
 from objectives.controller import load
-from objectives.kernels import zoh_kernel
 from objectives.executor import StridedExecutor
-from objectives.loop import (DISCRETIZATION_SIZE, N_SEGMENTS, compile_library, discretization,
-                             fill_template,
-                             loop_parameters, rollout, benchmark_inputs, segment_function,
-                             step_function, zoh_function)
+from objectives.kernels import zoh_kernel
+from objectives.loop import (
+    DISCRETIZATION_SIZE,
+    N_SEGMENTS,
+    benchmark_inputs,
+    compile_library,
+    discretization,
+    fill_template,
+    loop_parameters,
+    rollout,
+    segment_function,
+    step_function,
+    zoh_function,
+)
 from objectives.models import model_sets
 from objectives.plant import N_PARAMETERS
 from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
@@ -267,7 +276,7 @@ class Lockstep:
 
     def run(self, params: np.ndarray, tables: np.ndarray, inputs: np.ndarray):
         params, tables = np.ascontiguousarray(params), np.ascontiguousarray(tables)
-        lanes, n = params.shape[0], inputs.shape[0]
+        lanes = params.shape[0]
         if self.kind == "one":
             out = [self._call(params[l:l + 1], tables[l:l + 1], inputs) for l in range(lanes)]
             return (np.vstack([o[0] for o in out]), np.vstack([o[1] for o in out]),

@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 
-
 def trials(path: Path) -> list[tuple]:
     with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
         return db.execute("select t.number, t.state, v.value from trials t left join trial_values v"

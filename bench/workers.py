@@ -209,7 +209,7 @@ def main() -> None:
                     print(f"      {first_trials(start, workers)}", flush=True)
     if args.workers > 1:
         measured = [d for d in delays if d is not None]
-        print(f"second worker's first trial: "
+        print("second worker's first trial: "
               + (f"{statistics.median(measured):.1f} s after the first's (median; pairs: "
                  f"{', '.join('-' if d is None else f'{d:.1f} s' for d in delays)})"
                  if measured else "none ran a trial"))

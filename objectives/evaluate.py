@@ -26,8 +26,7 @@ from objectives.controller import Controller
 from objectives.cost import c2_share, total_cost, weighted_sum, worst_case
 from objectives.disturbances import disturbances
 from objectives.executor import StridedExecutor
-from objectives.loop import (LANES, LaneRun, LaneSimulation, Response, Simulation, lane_rollout,
-                             simulate_many)
+from objectives.loop import LANES, LaneRun, LaneSimulation, Response, Simulation, lane_rollout, simulate_many
 from objectives.measures import BOUND_MARGIN, RunningMeasures, is_bounded, limit_cycle_um, measures
 from objectives.models import SET_NAMES, Model, model_sets
 from objectives.sensors import loop_of

@@ -53,8 +53,17 @@ from objectives.compiled import cache_dir, compile_library, fill_template, load_
 from objectives.controller import Controller, MultiSensorController
 from objectives.disturbances import disturbances
 from objectives.kernels import KERNEL_FLAGS, KernelError, zoh_kernel
-from objectives.plant import (N_PARAMETERS, N_STATES, OUTPUTS, gear_segment, plant_rhs,
-                              rhs_function, rk4_step, segment_deflection, tool_position)
+from objectives.plant import (
+    N_PARAMETERS,
+    N_STATES,
+    OUTPUTS,
+    gear_segment,
+    plant_rhs,
+    rhs_function,
+    rk4_step,
+    segment_deflection,
+    tool_position,
+)
 from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
 
 log = logging.getLogger(__name__)

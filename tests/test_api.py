@@ -9,13 +9,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 
 import tuner
 from tuner.cli import main
 from tuner.errors import InputError
 from tuner.export import read_studies
-
-from conftest import ROOT
 
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 EXAMPLE = ROOT / "docs" / "api.md"

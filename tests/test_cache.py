@@ -9,7 +9,6 @@ import sys
 import time
 
 import pytest
-
 from conftest import ROOT
 
 # A short closed-loop run of the reference PID (order 2) and of a gain (order 0);

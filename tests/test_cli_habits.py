@@ -12,9 +12,9 @@ import tomllib
 
 import optuna
 import pytest
+from conftest import ROOT
 from optuna.trial import TrialState
 
-from conftest import ROOT
 from tuner.cli import PROG, build_parser, main
 from tuner.eta import remaining_seconds
 from tuner.runtime import Progress

@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 import scipy.signal
-
 from conftest import ROOT
+
 from objectives.controller import from_dict, load, save
 from objectives.loop import simulate
 from objectives.models import NOMINAL

@@ -28,14 +28,14 @@ import wsgiref.simple_server
 
 import optuna
 import pytest
+from conftest import ROOT
 from optuna.trial import TrialState
 
-from conftest import ROOT
 from objectives import benchmark as bm
+from objectives.evaluate import Evaluator
 from tuner.dashboard import FeasibleBestStorage, dashboard_app
 from tuner.objective import CONSTRAINTS_KEY, Objective
 from tuner.study import load_study_file
-from objectives.evaluate import Evaluator
 
 FEASIBLE = {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042}     # the reference PID
 INFEASIBLE = {"Kp": 30.0, "Ki": 97.7, "Kd": 3.5, "Tf": 0.0042}   # V_C2 103.57 < 104.82

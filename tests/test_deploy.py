@@ -240,7 +240,7 @@ def test_every_committed_design_has_a_form_that_passes(tmp_path):
     verdicts = {(r[0].strip(), r[1], r[3]): r[-1].strip() for r in rows}
     designs = {p.name for p in DESIGNS.iterdir() if p.is_dir()}
     assert {d for d, _, _ in verdicts} == designs
-    for design, part, form in verdicts:
+    for design, part, _ in verdicts:
         assert verdicts[design, part, "ss"] == "passes", (design, part)
     assert verdicts["c2_best", "C2", "tf"].startswith("FAILS float64")
     assert verdicts["c2_pid", "C2", "sos"].startswith("FAILS float32")

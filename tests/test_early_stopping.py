@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import ROOT
+
 from objectives.controller import load
 from objectives.evaluate import Evaluator, Penalty, Stopped, lower_bound, worst_models
 from tuner.spaces import get_structure
@@ -102,8 +102,8 @@ def test_a_threshold_above_the_incumbent_stops_fewer_trials_and_changes_no_value
 def test_the_cmaes_loop_stops_a_run_from_the_start_above_that_run_s_best(evaluator, tmp_path):
     import optuna
 
-    from tuner.samplers import WarmStartCmaEs
     from tuner.objective import Objective
+    from tuner.samplers import WarmStartCmaEs
     from tuner.search import add_finished, optimize_in_memory
     from tuner.study import load_study_file
 

@@ -11,8 +11,16 @@ import pytest
 
 from objectives import benchmark as bm
 from objectives.controller import from_dict, load
-from tuner.export import (ExportError, best_trial, export, load_studies, non_dominated,
-                          pareto_frame, summary, trials_frame)
+from tuner.export import (
+    ExportError,
+    best_trial,
+    export,
+    load_studies,
+    non_dominated,
+    pareto_frame,
+    summary,
+    trials_frame,
+)
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 

@@ -12,7 +12,6 @@ import subprocess
 
 import pytest
 from optuna.trial import TrialState
-
 from test_run import FINISHED, load, tuner, write_study
 
 
@@ -90,7 +89,7 @@ def test_an_error_raised_while_handling_a_storage_failure_is_that_failure():
             except sqlalchemy.exc.OperationalError as exc:
                 raise optuna.exceptions.StorageInternalError("commit failed") from exc
         except optuna.exceptions.StorageInternalError:
-            raise AssertionError("Should not reach.")
+            raise AssertionError("Should not reach.")  # noqa: B904 - as Optuna raises it: the context is the point
     except AssertionError as exc:
         message = storage_failure(exc)
     assert message is not None and "database or disk is full" in message

@@ -23,10 +23,11 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pytest
+from conftest import ROOT
 from matplotlib.collections import PathCollection
 from optuna.trial import TrialState
+from test_dashboard import _chromium, _render
 
-from conftest import ROOT
 import tuner.report as rp
 from objectives import benchmark as bm
 from objectives import constraints
@@ -36,7 +37,6 @@ from objectives.disturbances import disturbances
 from objectives.models import NOMINAL
 from tuner.compare import draw_time_overlay, evaluate_designs, summary_line
 from tuner.dashboard import dashboard_app
-from test_dashboard import _chromium, _render
 
 REFERENCE = ROOT / "studies" / "reference_pid.json"
 C2_BEST = ROOT / "results" / "designs" / "c2_best" / "controller.json"

@@ -18,19 +18,18 @@ import math
 import os
 import signal
 import tempfile
-import tomllib
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from conftest import ROOT
-from objectives.controller import ControllerError, from_dict, load
 import tuner.compare  # noqa: F401  (imported once here: an example's alarm times the
 import tuner.dashboard  # noqa: F401   example, not the first import of the report stack)
 import tuner.orchestration  # noqa: F401
 import tuner.report  # noqa: F401
+from objectives.controller import ControllerError, from_dict, load
 from tuner import cli
 from tuner.api import study_file_text
 from tuner.errors import InputError

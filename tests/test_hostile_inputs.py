@@ -6,10 +6,11 @@ import json
 
 import pytest
 from optuna.trial import TrialState
-
-from objectives.controller import ControllerFileError, load as load_controller
-from tuner.study import StudyFileError, load_study_file
 from test_run import load, tuner, write_study
+
+from objectives.controller import ControllerFileError
+from objectives.controller import load as load_controller
+from tuner.study import StudyFileError, load_study_file
 
 PID = {"type": "pid", "Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042}
 PID_TEXT = '"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042'

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_early_stopping import neighbours  # random designs around the reference PID
 
 import objectives.evaluate as evaluate_module
 from objectives.controller import load
@@ -14,7 +15,6 @@ from objectives.evaluate import Evaluator, run_result, run_specs, summarize
 from objectives.loop import LANES, lane_rollout, loop_parameters, rollout, run_inputs, simulate
 from objectives.models import model_sets
 from objectives.sensors import loop_of
-from test_early_stopping import neighbours   # random designs around the reference PID
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = {"reference PID": ROOT / "studies" / "reference_pid.json",

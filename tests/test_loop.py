@@ -6,8 +6,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import ROOT
+
 from objectives import benchmark as bm
 from objectives.controller import from_dict
 from objectives.disturbances import disturbances

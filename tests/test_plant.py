@@ -8,8 +8,15 @@ import pytest
 
 from objectives import benchmark as bm
 from objectives.models import NOMINAL, all_models
-from objectives.plant import (N_STATES, gear_torque, linearize, linearize_output,
-                              resonance_frequencies_hz, rhs_function, tool_acceleration)
+from objectives.plant import (
+    N_STATES,
+    gear_torque,
+    linearize,
+    linearize_output,
+    resonance_frequencies_hz,
+    rhs_function,
+    tool_acceleration,
+)
 
 P = bm.NOMINAL_PARAMETERS
 KL, KH, KPOS = P["k1_low"], P["k1_high"], P["k1_pos"]

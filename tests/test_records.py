@@ -19,9 +19,9 @@ from pathlib import Path
 
 import optuna
 import pytest
+from conftest import ROOT
 from optuna.trial import TrialState
 
-from conftest import ROOT
 from objectives import benchmark as bm
 from tuner import records
 from tuner.records import TRIAL_KEYS, StoredTrial, TrialRecord, read_sqlite

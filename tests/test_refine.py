@@ -8,11 +8,11 @@ import numpy as np
 import optuna
 import pytest
 from optuna.trial import TrialState
-
 from test_run import load, tuner
-from tuner.refine import refine_trial
-from tuner.objective import Objective
+
 from objectives.evaluate import Evaluator
+from tuner.objective import Objective
+from tuner.refine import refine_trial
 from tuner.study import load_study_file
 
 POOR_PID = {"type": "pid", "Kp": 15.0, "Ki": 60.0, "Kd": 1.8, "Tf": 0.005}

@@ -13,8 +13,8 @@ import control
 import numpy as np
 import optuna
 import pytest
-
 from conftest import ROOT
+
 import tuner.report as rp
 from objectives import benchmark as bm
 from objectives import constraints

@@ -9,9 +9,9 @@ import re
 import numpy as np
 import optuna
 import pytest
-
 from conftest import ROOT
 from test_report import check_page
+
 import tuner.report as rp
 from objectives import benchmark as bm
 from objectives import constraints

@@ -11,9 +11,8 @@ import time
 
 import optuna
 import pytest
-from optuna.trial import TrialState
-
 from conftest import ROOT
+from optuna.trial import TrialState
 
 REFERENCE = ROOT / "studies" / "reference_pid.json"
 #: The trials n_trials counts: evaluated in full, stopped early, or diverged.
@@ -253,7 +252,7 @@ def test_dashboard_style_readers_do_not_fail_the_run(tmp_path):
                                                          skip_table_creation=True)
                 if storage is not None:
                     for summary in optuna.get_all_study_summaries(storage):
-                        optuna.load_study(study_name=summary.study_name, storage=storage).trials
+                        _ = optuna.load_study(study_name=summary.study_name, storage=storage).trials
                     with sqlite3.connect(tmp_path / "tiny.db", timeout=30) as db:
                         db.execute("BEGIN")
                         db.execute("SELECT * FROM trial_user_attributes").fetchall()

@@ -7,12 +7,12 @@ import json
 import numpy as np
 import optuna
 import pytest
-from optuna.distributions import FloatDistribution
-
 from conftest import ROOT
-from objectives.controller import load
+from optuna.distributions import FloatDistribution
 from test_run import FINISHED, tuner
 from test_run import load as load_study
+
+from objectives.controller import load
 from tuner.spaces import SpaceError, get_structure
 from tuner.study import StudyFileError, load_study_file
 

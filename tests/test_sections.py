@@ -4,8 +4,8 @@ every sample is a real, proper, stable cascade of the declared order."""
 import numpy as np
 import optuna
 import pytest
-
 from conftest import ROOT
+
 from objectives.controller import from_dict, load
 from objectives.evaluate import Evaluator
 from tuner.spaces import SECTION_KINDS, SpaceError, get_structure, suggest

@@ -23,14 +23,13 @@ from collections.abc import Mapping
 
 import optuna
 import pytest
-from optuna.trial import TrialState, create_trial
-
 from conftest import new_database
+from optuna.trial import TrialState, create_trial
 from test_export import PID_DISTRIBUTIONS, add, make_study, multi, pid, storage  # noqa: F401 (fixtures)
 from test_run import ENV, write_study
 from test_storage_writes import trials
-from tuner.export import ExportError, load_studies, read_studies, summary, summary_text
-from tuner.export import from_optuna
+
+from tuner.export import ExportError, from_optuna, load_studies, read_studies, summary, summary_text
 from tuner.records import StoredStudy, read_sqlite
 from tuner.storage import open_storage, storage_backend
 from tuner.study import load_study_file, study_names

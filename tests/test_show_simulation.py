@@ -2,8 +2,8 @@
 
 import optuna
 from optuna.trial import TrialState, create_trial
-
 from test_run import write_study
+
 from tuner.cli import main
 from tuner.export import summary
 from tuner.records import SIMULATED_RUNS

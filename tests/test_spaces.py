@@ -10,12 +10,11 @@ import numpy as np
 import optuna
 import pytest
 import scipy.optimize
-
 from conftest import ROOT
+
 from objectives import benchmark as bm
 from objectives.controller import from_dict, load
-from tuner.spaces import (NYQUIST_HZ, SpaceError, get_structure, structure_help,
-                          suggest)
+from tuner.spaces import NYQUIST_HZ, SpaceError, get_structure, structure_help, suggest
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 

@@ -6,11 +6,10 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import ROOT
+
 from objectives import benchmark as bm
-from objectives.constraints import (GEAR_SLOPES, spectral_radii, spectral_radii_many,
-                                    spectral_radius)
+from objectives.constraints import GEAR_SLOPES, spectral_radii, spectral_radii_many, spectral_radius
 from objectives.controller import Controller, from_dict, load
 from objectives.evaluate import run_specs
 from tuner.spaces import get_structure

@@ -14,9 +14,9 @@ import numpy as np
 import optuna
 import pytest
 import sqlalchemy
+from conftest import new_database
 from optuna.trial import TrialState
 
-from conftest import new_database
 from tuner.storage import TrialLimitReached, TunerStorage, _Statements, open_storage
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)

@@ -2,8 +2,8 @@
 and nothing is written to the storage."""
 
 import pytest
-
 from conftest import ROOT
+
 from tuner.cli import main
 
 REFERENCE = ROOT / "studies" / "reference_pid.json"

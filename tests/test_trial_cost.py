@@ -10,19 +10,18 @@ import signal
 import numpy as np
 import optuna
 import pytest
-from optuna.trial import TrialState
-
 from conftest import ROOT
+from optuna.trial import TrialState
+from test_early_stopping import neighbours, penalized
+from test_run import tuner
+
 from objectives import benchmark as bm
 from objectives.controller import load
 from objectives.disturbances import disturbances
-from objectives.evaluate import (CHECKPOINTS, Evaluation, Evaluator, Penalty,
-                                 Stopped, worst_models)
+from objectives.evaluate import CHECKPOINTS, Evaluation, Evaluator, Penalty, Stopped, worst_models
 from objectives.loop import Response, Simulation, simulate
 from objectives.measures import RunningMeasures, measures
 from objectives.models import model_sets
-from test_early_stopping import neighbours, penalized
-from test_run import tuner
 from tuner.budget import MIN_CHARGE, SIMULATED_RUNS, charge, spent
 
 REFERENCE = ROOT / "studies" / "reference_pid.json"

@@ -12,9 +12,8 @@ from collections import Counter
 
 import optuna
 import pytest
-from optuna.trial import TrialState
-
 from conftest import new_database
+from optuna.trial import TrialState
 from test_run import ENV, REFERENCE
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)

@@ -61,7 +61,7 @@ def _serve(connection: multiprocessing.connection.Connection) -> None:
     ``("evaluate", params)`` answers ``(True, outcome)`` or ``(False, error)``;
     the parent's end closing ends it (also when the parent is killed)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
-    import tuner.objective   # noqa: F401  (before the first sample: objectives.evaluate, spaces)
+    import tuner.objective  # noqa: F401  (before the first sample: objectives.evaluate, spaces)
 
     held: dict[str, Any] = {}
     while True:

@@ -24,8 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from objectives.controller import (Controller, ControllerError, MultiSensorController, from_dict,
-                                   load)
+from objectives.controller import Controller, ControllerError, MultiSensorController, from_dict, load
 from tuner.ccode import C_FORMS
 from tuner.errors import InputError
 from tuner.export import export as export_study

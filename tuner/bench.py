@@ -21,8 +21,6 @@ from objectives.loop import LANES, benchmark_inputs, loop_parameters, rollout
 from objectives.models import NOMINAL
 
 
-
-
 def _median_seconds(function, repeats: int) -> float:
     times = []
     for _ in range(repeats):

@@ -48,7 +48,7 @@ class _BuildNotices(logging.Handler):
             return
         building = bool(getattr(record, "building", False))
         if building:
-            from tqdm import tqdm   # above a progress bar, not through it
+            from tqdm import tqdm  # above a progress bar, not through it
 
             tqdm.write(record.getMessage(), file=sys.stderr)
         with self._watchers_lock:

@@ -10,8 +10,8 @@ import argparse
 import os
 import shutil
 import sys
-import threading
 import textwrap
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn

@@ -24,16 +24,42 @@ from matplotlib.figure import Figure
 from objectives import benchmark as bm
 from objectives.controller import ControllerFileError, load, provenance_of
 from objectives.evaluate import Evaluation, Evaluator
-from objectives.linear_analysis import (K1_VALUES, LOOP_SLOPES, AnyController, LoopAnalysis,
-                                        analyze_loop, is_multi_sensor)
+from objectives.linear_analysis import (
+    K1_VALUES,
+    LOOP_SLOPES,
+    AnyController,
+    LoopAnalysis,
+    analyze_loop,
+    is_multi_sensor,
+)
 from objectives.models import NOMINAL
 from tuner.errors import InputError
 from tuner.provenance import describe
-from tuner.report import (SET_TITLES, Block, FigureRef, Heading, Paragraph, Report, Table, TimeRun,
-                          channel_figure, controller_bode_figure, controller_name,
-                          controllers_blocks, disturbance_panel, fmt, gain_margins_text,
-                          margins_table, prepare_out_dir, save, shade_windows, simulate_runs,
-                          stability_text, structure_text, write_pages)
+from tuner.report import (
+    SET_TITLES,
+    Block,
+    FigureRef,
+    Heading,
+    Paragraph,
+    Report,
+    Table,
+    TimeRun,
+    channel_figure,
+    controller_bode_figure,
+    controller_name,
+    controllers_blocks,
+    disturbance_panel,
+    fmt,
+    gain_margins_text,
+    margins_table,
+    prepare_out_dir,
+    save,
+    shade_windows,
+    simulate_runs,
+    stability_text,
+    structure_text,
+    write_pages,
+)
 
 __all__ = ["COMPARE_FIGURES", "Design", "compare_files", "draw_time_overlay", "evaluate_designs",
            "summary_line"]

@@ -35,20 +35,50 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from objectives import benchmark as bm
-from objectives.controller import (PROVENANCE, Controller, ControllerError, MultiSensorController,
-                                   from_dict, save)
+from objectives.controller import (
+    PROVENANCE,
+    Controller,
+    ControllerError,
+    MultiSensorController,
+    from_dict,
+    save,
+)
 from objectives.sensors import SensorView
 from tuner.ccode import c_identifier, write_c
 from tuner.deploy import FORMS_FILE, TABLE_FILE, FormCheck, verdict_lines, verdicts_in, write_forms
 from tuner.forms import sos_of
 from tuner.provenance import provenance
+
 # ExportError: also imported from here (the tests).
-from tuner.records import (CONTROLLER, FEASIBLE, MEASURE_SETS, N_VIOLATIONS, NESTED_MEASURES, ROLE,
-                           ROLES, SOURCE, WRITTEN_COSTS, ExportError, StoredStudy,
-                           StoredTrial, UnknownSchema, as_float, best_of, cannot_open,
-                           criteria_from, definition_of, is_feasible, measure_key, missing_study,
-                           no_storage, non_dominated, objective_names_from, pareto_count,
-                           read_sqlite, role_from)
+from tuner.records import (
+    CONTROLLER,
+    FEASIBLE,
+    MEASURE_SETS,
+    N_VIOLATIONS,
+    NESTED_MEASURES,
+    ROLE,
+    ROLES,
+    SOURCE,
+    WRITTEN_COSTS,
+    ExportError,
+    StoredStudy,
+    StoredTrial,
+    UnknownSchema,
+    as_float,
+    best_of,
+    cannot_open,
+    criteria_from,
+    definition_of,
+    is_feasible,
+    measure_key,
+    missing_study,
+    no_storage,
+    non_dominated,
+    objective_names_from,
+    pareto_count,
+    read_sqlite,
+    role_from,
+)
 from tuner.storage_url import sqlite_path
 from tuner.study import study_names
 from tuner.text import plural
@@ -215,7 +245,7 @@ def trials_frame(study: optuna.Study) -> pd.DataFrame:
         ``M2_T_RMS``) and ``controller`` (the controller file's JSON text).
         Missing numbers are NaN.
     """
-    import pandas as pd   # (not at the top: show and the search need no frame)
+    import pandas as pd  # (not at the top: show and the search need no frame)
 
     trials = _complete_trials(study)
     objectives = objective_names(study)

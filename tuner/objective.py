@@ -27,14 +27,25 @@ from typing import Any, NamedTuple
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
-from objectives.controller import Controller, ControllerError, from_dict
-from objectives.evaluate import (OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Profile, Stopped,
-                                 worst_models)
 from objectives import benchmark as bm
+from objectives.controller import Controller, ControllerError, from_dict
+from objectives.evaluate import OBJECTIVE_SETS, Evaluation, Evaluator, Penalty, Profile, Stopped, worst_models
 from tuner.export import best_trial
-from tuner.records import (CONTROLLER, FEASIBLE, N_VIOLATIONS, RANKED_AS, ROLE, SIMULATED_RUNS,
-                           SOURCE, STOPPED, VIOLATION, VIOLATIONS, WORST_MODELS, WRITTEN_COSTS,
-                           measure_key)
+from tuner.records import (
+    CONTROLLER,
+    FEASIBLE,
+    N_VIOLATIONS,
+    RANKED_AS,
+    ROLE,
+    SIMULATED_RUNS,
+    SOURCE,
+    STOPPED,
+    VIOLATION,
+    VIOLATIONS,
+    WORST_MODELS,
+    WRITTEN_COSTS,
+    measure_key,
+)
 from tuner.sampler_kinds import SAMPLERS
 from tuner.spaces import suggest
 from tuner.storage import TunerStorage, storage_backend

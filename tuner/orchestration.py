@@ -129,7 +129,7 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
                     break
         _print_summary(loaded, studies)
         if settings.refine_top and not stopper.requested:
-            from tuner.refine import refine_study   # (scipy and the surrogate: only to refine)
+            from tuner.refine import refine_study  # (scipy and the surrogate: only to refine)
 
             refine_study(loaded, top=settings.refine_top)
         if stopper.requested:

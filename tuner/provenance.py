@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from objectives.controller import (Controller, MultiSensorController, Provenance,
-                                   provenance_of)
+from objectives.controller import Controller, MultiSensorController, Provenance, provenance_of
 
 #: The relative difference of frequency responses taken as the same controller.
 RESPONSE_RTOL = 1e-7

@@ -38,8 +38,16 @@ from objectives.evaluate import Evaluator
 from tuner.errors import InputError
 from tuner.export import load_studies
 from tuner.objective import Objective, constraint_attrs
-from tuner.records import (FEASIBLE, N_VIOLATIONS, REFINED_FROM, SOURCE, SURROGATE_AFTER,
-                           SURROGATE_BEFORE, SURROGATE_EVALUATIONS, VIOLATION)
+from tuner.records import (
+    FEASIBLE,
+    N_VIOLATIONS,
+    REFINED_FROM,
+    SOURCE,
+    SURROGATE_AFTER,
+    SURROGATE_BEFORE,
+    SURROGATE_EVALUATIONS,
+    VIOLATION,
+)
 from tuner.study import LoadedStudy
 
 #: Relative step of the central differences of the parameter-to-realization map.

@@ -38,11 +38,9 @@ from tuner.budget import Budget
 from tuner.export import best_trial
 from tuner.objective import CONSTRAINT_ATTR, Against, Objective, constraint_attrs
 from tuner.records import DIVERGED_VALUE, FEASIBLE, RANKED_AS, SOURCE, STOPPED
-from tuner.runtime import (Progress, StopOnInterrupt, StopRequested, record_last_run, run_settings,
-                           stopped_by)
+from tuner.runtime import Progress, StopOnInterrupt, StopRequested, record_last_run, run_settings, stopped_by
 from tuner.samplers import WarmStartCmaEs, make_sampler
-from tuner.storage import (TrialLimitReached, TunerStorage, fail_orphaned_trials, storage_backend,
-                           trial_counts)
+from tuner.storage import TrialLimitReached, TunerStorage, fail_orphaned_trials, storage_backend, trial_counts
 from tuner.study import LoadedStudy
 from tuner.text import plural
 

@@ -23,9 +23,9 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from contextlib import closing
+from json.encoder import encode_basestring_ascii as _encode_string
 from pathlib import Path
 from typing import Any
-from json.encoder import encode_basestring_ascii as _encode_string
 
 import optuna
 import sqlalchemy

@@ -95,15 +95,15 @@ def _warm_up() -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        import optuna   # noqa: F401
-        import sqlalchemy.dialects.sqlite   # noqa: F401
-
-        import objectives.evaluate   # noqa: F401
-        import tuner.search   # noqa: F401  (objective, runtime, study, spaces, samplers, storage)
         # What RDBStorage imports when it opens a storage (its schema-version check).
-        import alembic.command   # noqa: F401
-        import alembic.migration   # noqa: F401
-        import alembic.script   # noqa: F401
+        import alembic.command  # noqa: F401
+        import alembic.migration  # noqa: F401
+        import alembic.script  # noqa: F401
+        import optuna  # noqa: F401
+        import sqlalchemy.dialects.sqlite  # noqa: F401
+
+        import objectives.evaluate  # noqa: F401
+        import tuner.search  # noqa: F401  (objective, runtime, study, spaces, samplers, storage)
     except Exception:   # noqa: BLE001 - the task itself reports what is missing
         pass
 

@@ -23,15 +23,28 @@ The approximations, their limits and the computation are set out in
 from __future__ import annotations
 
 from objectives.surrogate.objective import Surrogate, SurrogateResult
-from objectives.surrogate.realizations import (controller_from_realization, realization,
-                                               realization_blocks, realization_size)
-from objectives.surrogate.settings import C2_OBJECTIVES, N, OBJECTIVES, SurrogateSettings
-from objectives.surrogate.smooth_loop import (N_OUTPUTS, Engine, adjoint_function, engine,
-                                              step_function)
-from objectives.surrogate.soft_measures import (E1_COLUMN, LIMIT_CYCLE_COLUMN, SOFT_MEASURE_NAMES,
-                                                T_MAX_COLUMN, T_NOISE_COLUMN, T_RMS_COLUMN,
-                                                TS1_COLUMN, SoftRun, smooth_max, smooth_ptp,
-                                                soft_measures_of, soft_settling_time)
+from objectives.surrogate.realizations import (
+                                               controller_from_realization,
+                                               realization,
+                                               realization_blocks,
+                                               realization_size,
+)
+from objectives.surrogate.settings import C2_OBJECTIVES, OBJECTIVES, N, SurrogateSettings
+from objectives.surrogate.smooth_loop import N_OUTPUTS, Engine, adjoint_function, engine, step_function
+from objectives.surrogate.soft_measures import (
+                                               E1_COLUMN,
+                                               LIMIT_CYCLE_COLUMN,
+                                               SOFT_MEASURE_NAMES,
+                                               T_MAX_COLUMN,
+                                               T_NOISE_COLUMN,
+                                               T_RMS_COLUMN,
+                                               TS1_COLUMN,
+                                               SoftRun,
+                                               smooth_max,
+                                               smooth_ptp,
+                                               soft_measures_of,
+                                               soft_settling_time,
+)
 from objectives.surrogate.spectral import spectral_radius_and_gradient
 
 __all__ = ["C2_OBJECTIVES", "E1_COLUMN", "LIMIT_CYCLE_COLUMN", "N", "N_OUTPUTS", "OBJECTIVES",

@@ -19,11 +19,17 @@ from objectives.executor import StridedExecutor
 from objectives.models import Model
 from objectives.sensors import Sensor, loop_of
 from objectives.surrogate.realizations import realization_size
-from objectives.surrogate.settings import C2_OBJECTIVES, N, OBJECTIVES, SurrogateSettings
+from objectives.surrogate.settings import C2_OBJECTIVES, OBJECTIVES, N, SurrogateSettings
 from objectives.surrogate.smooth_loop import Engine, engine
-from objectives.surrogate.soft_measures import (LIMIT_CYCLE_COLUMN, SOFT_MEASURE_NAMES,
-                                                T_NOISE_COLUMN, TS1_COLUMN, SoftRun, smooth_max,
-                                                soft_measures_of)
+from objectives.surrogate.soft_measures import (
+    LIMIT_CYCLE_COLUMN,
+    SOFT_MEASURE_NAMES,
+    T_NOISE_COLUMN,
+    TS1_COLUMN,
+    SoftRun,
+    smooth_max,
+    soft_measures_of,
+)
 from objectives.surrogate.spectral import spectral_radius_and_gradient
 
 __all__ = ["Surrogate", "SurrogateResult"]

@@ -26,30 +26,106 @@ copied as is.
 
 from __future__ import annotations
 
-from objectives.linear_analysis import (CHANNEL_PHASE_FROM, K1_VALUES, LOOP_SLOPES, AnyController,
-                                        FrequencyResponse, LoopAnalysis, Margins, analyze_loop,
-                                        channel_loop_gains, controller_parts, controller_system,
-                                        frequency_grid_hz, frequency_response, is_multi_sensor,
-                                        loop_gain, margins, sensitivity)
-from tuner.report.figures import (BODE_RANGE_DB, CHANNEL_COLOR, CHANNEL_STYLE, DPI, SLOPE_STYLE,
-                                  WINDOW_SHADES, channel_figure, controller_bode_figure,
-                                  disturbance_panel, loop_figure, margin_label, plant_figure,
-                                  register_channel, save, shade_windows, time_response_figure,
-                                  unregister_channel)
-from tuner.report.labels import (CHANNELS, SET_TITLES, axis_label, channel_names, controller_name,
-                                 gain_margins_text, stability_text)
-from tuner.report.page import (INDEX, TABLES, Block, Code, FigureRef, Heading, Paragraph, Report,
-                               Table, markdown, prepare_out_dir, render_html, write_pages)
-from tuner.report.reports import (FIGURE_FILES, STUDY_FIGURES, design_report, optimization_blocks,
-                                  report_controller_files, report_study_file, study_report)
+from objectives.linear_analysis import (
+                                        CHANNEL_PHASE_FROM,
+                                        K1_VALUES,
+                                        LOOP_SLOPES,
+                                        AnyController,
+                                        FrequencyResponse,
+                                        LoopAnalysis,
+                                        Margins,
+                                        analyze_loop,
+                                        channel_loop_gains,
+                                        controller_parts,
+                                        controller_system,
+                                        frequency_grid_hz,
+                                        frequency_response,
+                                        is_multi_sensor,
+                                        loop_gain,
+                                        margins,
+                                        sensitivity,
+)
+from tuner.report.figures import (
+                                        BODE_RANGE_DB,
+                                        CHANNEL_COLOR,
+                                        CHANNEL_STYLE,
+                                        DPI,
+                                        SLOPE_STYLE,
+                                        WINDOW_SHADES,
+                                        channel_figure,
+                                        controller_bode_figure,
+                                        disturbance_panel,
+                                        loop_figure,
+                                        margin_label,
+                                        plant_figure,
+                                        register_channel,
+                                        save,
+                                        shade_windows,
+                                        time_response_figure,
+                                        unregister_channel,
+)
+from tuner.report.labels import (
+                                        CHANNELS,
+                                        SET_TITLES,
+                                        axis_label,
+                                        channel_names,
+                                        controller_name,
+                                        gain_margins_text,
+                                        stability_text,
+)
+from tuner.report.page import (
+                                        INDEX,
+                                        TABLES,
+                                        Block,
+                                        Code,
+                                        FigureRef,
+                                        Heading,
+                                        Paragraph,
+                                        Report,
+                                        Table,
+                                        markdown,
+                                        prepare_out_dir,
+                                        render_html,
+                                        write_pages,
+)
+from tuner.report.reports import (
+                                        FIGURE_FILES,
+                                        STUDY_FIGURES,
+                                        design_report,
+                                        optimization_blocks,
+                                        report_controller_files,
+                                        report_study_file,
+                                        study_report,
+)
 from tuner.report.runs import TimeRun, run_cost, scored_runs, shown_runs, simulate_runs
-from tuner.report.study_figures import (HISTORY_KINDS, MAX_PAIRS, best_so_far, draw_history,
-                                        draw_pareto, history_figure, history_frame,
-                                        importance_figure, importances, padded_limits,
-                                        pareto_figure)
-from tuner.report.tables import (PARETO_ROWS, SET_COLUMNS, best_trials_table, controllers_blocks,
-                                 cost_table, fmt, margins_table, measures_table, pareto_table,
-                                 shown_models_table, structure_text, study_table, violations_table)
+from tuner.report.study_figures import (
+                                        HISTORY_KINDS,
+                                        MAX_PAIRS,
+                                        best_so_far,
+                                        draw_history,
+                                        draw_pareto,
+                                        history_figure,
+                                        history_frame,
+                                        importance_figure,
+                                        importances,
+                                        padded_limits,
+                                        pareto_figure,
+)
+from tuner.report.tables import (
+                                        PARETO_ROWS,
+                                        SET_COLUMNS,
+                                        best_trials_table,
+                                        controllers_blocks,
+                                        cost_table,
+                                        fmt,
+                                        margins_table,
+                                        measures_table,
+                                        pareto_table,
+                                        shown_models_table,
+                                        structure_text,
+                                        study_table,
+                                        violations_table,
+)
 
 __all__ = ["AnyController", "BODE_RANGE_DB", "Block", "CHANNELS", "CHANNEL_COLOR",
            "CHANNEL_PHASE_FROM", "CHANNEL_STYLE", "Code", "DPI", "FIGURE_FILES", "FigureRef",

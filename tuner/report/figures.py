@@ -17,13 +17,19 @@ from matplotlib.ticker import MaxNLocator
 from objectives import benchmark as bm
 from objectives.controller import Controller
 from objectives.disturbances import disturbances
-from objectives.linear_analysis import (AnyController, LoopAnalysis, acceleration_system,
-                                        controller_parts, controller_system, decibels,
-                                        frequency_grid_hz, frequency_response)
+from objectives.linear_analysis import (
+    AnyController,
+    LoopAnalysis,
+    acceleration_system,
+    controller_parts,
+    controller_system,
+    decibels,
+    frequency_grid_hz,
+    frequency_response,
+)
 from objectives.models import Model
 from objectives.sensors import get_sensor
-from tuner.report.labels import (CHANNELS, SET_TITLES, channel_names, gain_margins_text,
-                                 stability_text)
+from tuner.report.labels import CHANNELS, SET_TITLES, channel_names, gain_margins_text, stability_text
 from tuner.report.runs import TimeRun, run_cost
 
 __all__ = ["BODE_RANGE_DB", "CHANNEL_COLOR", "CHANNEL_STYLE", "DPI", "SLOPE_STYLE",

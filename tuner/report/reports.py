@@ -13,22 +13,51 @@ import optuna
 from objectives import benchmark as bm
 from objectives.controller import ControllerError, ControllerFileError, from_dict, load
 from objectives.evaluate import Evaluator
-from objectives.linear_analysis import (K1_VALUES, LOOP_SLOPES, AnyController, LoopAnalysis,
-                                        analyze_loop, is_multi_sensor)
+from objectives.linear_analysis import (
+    K1_VALUES,
+    LOOP_SLOPES,
+    AnyController,
+    LoopAnalysis,
+    analyze_loop,
+    is_multi_sensor,
+)
 from objectives.models import NOMINAL, model_sets
 from tuner.errors import InputError
 from tuner.export import best_trial, load_studies, pareto_criteria
 from tuner.records import CONTROLLER
-from tuner.report.figures import (channel_figure, controller_bode_figure, loop_figure,
-                                  plant_figure, time_response_figure)
+from tuner.report.figures import (
+    channel_figure,
+    controller_bode_figure,
+    loop_figure,
+    plant_figure,
+    time_response_figure,
+)
 from tuner.report.labels import axis_label, controller_name
-from tuner.report.page import (TABLES, Block, FigureRef, Heading, Paragraph, Report, Table,
-                               prepare_out_dir, write_pages)
+from tuner.report.page import (
+    TABLES,
+    Block,
+    FigureRef,
+    Heading,
+    Paragraph,
+    Report,
+    Table,
+    prepare_out_dir,
+    write_pages,
+)
 from tuner.report.runs import simulate_runs
 from tuner.report.study_figures import history_figure, importance_figure, importances, pareto_figure
-from tuner.report.tables import (best_trials_table, controllers_blocks, cost_table, fmt,
-                                 margins_table, measures_table, pareto_table, shown_models_table,
-                                 study_table, violations_table)
+from tuner.report.tables import (
+    best_trials_table,
+    controllers_blocks,
+    cost_table,
+    fmt,
+    margins_table,
+    measures_table,
+    pareto_table,
+    shown_models_table,
+    study_table,
+    violations_table,
+)
 from tuner.study import load_study_file
 
 __all__ = ["FIGURE_FILES", "STUDY_FIGURES", "design_report", "optimization_blocks",

@@ -10,8 +10,14 @@ import optuna
 from objectives import benchmark as bm
 from objectives.controller import Controller
 from objectives.evaluate import Evaluation
-from objectives.linear_analysis import (K1_VALUES, AnyController, LoopAnalysis, Margins,
-                                        controller_parts, is_multi_sensor)
+from objectives.linear_analysis import (
+    K1_VALUES,
+    AnyController,
+    LoopAnalysis,
+    Margins,
+    controller_parts,
+    is_multi_sensor,
+)
 from tuner.export import V_COLUMNS, objective_names, pareto_criteria, pareto_frame
 from tuner.records import FEASIBLE, SOURCE
 from tuner.report.labels import CHANNELS, axis_label, channel_names, stability_text
