@@ -218,7 +218,12 @@ def test_study_report(tmp_path, capsys, monkeypatch):
     text = (out / "tables.md").read_text()
     stored = optuna.load_study(study_name="tiny", storage=f"sqlite:///{tmp_path}/tiny.db")
     complete = len(stored.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
-    assert f"| tiny | C2 | pid | tpe | V_C2 | {complete} complete" in text
+    # Counted in the database, the same as Optuna's trials say.
+    counts = [(label, len(stored.get_trials(states=(state,)))) for label, state in (
+        ("complete", optuna.trial.TrialState.COMPLETE), ("failed", optuna.trial.TrialState.FAIL),
+        ("running", optuna.trial.TrialState.RUNNING), ("pruned", optuna.trial.TrialState.PRUNED))]
+    assert f"| tiny | C2 | pid | tpe | V_C2 | {', '.join(f'{n} {k}' for k, n in counts)} |" in text
+    assert complete == counts[0][1]
     assert "Pareto set of tiny over V_nom, V1, V2" in text
 
 

@@ -52,6 +52,18 @@ def storage_backend(storage: optuna.storages.BaseStorage) -> RDBStorage:
     return getattr(storage, "_backend", storage)
 
 
+def count_in_state(study: optuna.Study, state: TrialState) -> int:
+    """How many of the study's trials are in ``state``, counted in the
+    database where it is Optuna's RDB (Optuna's own count loads them all)."""
+    backend = storage_backend(study._storage)
+    if isinstance(backend, RDBStorage):
+        from optuna.storages._rdb.storage import _create_scoped_session
+
+        with _create_scoped_session(backend.scoped_session) as session:
+            return TunerStorage._count_trials(session, study._study_id, (state,))
+    return len(study.get_trials(deepcopy=False, states=(state,)))
+
+
 def trials_in_states(study: optuna.Study, states: tuple[TrialState, ...]) -> list[FrozenTrial]:
     """The study's trials in ``states``, filtered in the database: through
     Optuna's cache a first read loads every trial (measured: 12 s for the

@@ -23,6 +23,7 @@ from tuner.records import FEASIBLE, SOURCE
 from tuner.report.labels import CHANNELS, axis_label, channel_names, stability_text
 from tuner.report.page import Block, Code, Paragraph, Table
 from tuner.report.runs import TimeRun, run_cost, scored_runs
+from tuner.storage import count_in_state, trials_in_states
 
 __all__ = ["PARETO_ROWS", "SET_COLUMNS", "best_trials_table", "controllers_blocks", "cost_table",
            "fmt", "margins_table", "measures_table", "pareto_table", "shown_models_table",
@@ -191,9 +192,9 @@ def study_table(loaded, studies: dict[str, optuna.Study],
     the feasible share and the best feasible trial (``loaded``: the study file)."""
     rows = []
     for role, study in studies.items():
-        trials = study.get_trials(deepcopy=False)
-        counts = {label: sum(t.state == state for t in trials) for label, state in _STATES}
-        complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+        # Counted in the database: most trials were stopped early and are not loaded.
+        counts = {label: count_in_state(study, state) for label, state in _STATES}
+        complete = trials_in_states(study, (optuna.trial.TrialState.COMPLETE,))
         feasible = sum(t.user_attrs.get(FEASIBLE) is True for t in complete)
         share = f" ({100 * feasible / len(complete):.0f} %)" if complete else ""
         trial = best[role]
