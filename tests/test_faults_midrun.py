@@ -164,8 +164,8 @@ def test_three_workers_sent_sigterm_leave_no_process(tmp_path):
     study_file = write_study(tmp_path, n_trials=100_000)
     process = start(tmp_path, study_file, "--workers", "3")
     log = tmp_path / "results" / "tiny" / "run.log"
-    wait_for(lambda: log.exists() and all(f"(worker {k}/3): trial" in log.read_text()
-                                          for k in (1, 2, 3)))
+    wait_for(lambda: log.exists() and all(f"(worker {k}/3): process " in log.read_text()
+                                          for k in (2, 3)) and len(complete(storage)) >= 3)
     family = psutil.Process(process.pid).children(recursive=True)
     assert len(family) >= 2
     process.send_signal(signal.SIGTERM)
