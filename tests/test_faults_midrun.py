@@ -54,12 +54,24 @@ def one_error_line(err):
     return errors[0]
 
 
+def stored(storage):
+    """How many trials the study holds (any state; 0 before it exists)."""
+    import optuna
+
+    try:
+        return len(optuna.load_study(study_name="tiny", storage=storage).trials)
+    except Exception:   # noqa: BLE001 - not created yet
+        return 0
+
+
 def continues(folder, study_file, before, storage, more=5):
-    """The same command, ``more`` trials further, exits 0 and keeps ``before``."""
-    write_study(folder, n_trials=len(before) + more, storage=storage)
+    """The same command, ``more`` trials further, exits 0, adds them and keeps ``before``."""
+    total = stored(storage)
+    write_study(folder, n_trials=total + more, storage=storage)
     again = start(folder, study_file)
     _, err = again.communicate(timeout=300)
     assert again.returncode == 0, err
+    assert stored(storage) > total, err
     after = complete(storage)
     assert {n: after.get(n) for n in before} == before
 
@@ -112,7 +124,7 @@ def test_a_read_only_database_folder_mid_run_keeps_the_trials(tmp_path):
         assert process.returncode in (0, 2), err
         if process.returncode == 2:
             assert "storage failed" in one_error_line(err)
-        write_study(tmp_path, n_trials=len(before) + 10, storage=storage)
+        write_study(tmp_path, n_trials=stored(storage) + 10, storage=storage)
         refused = start(tmp_path, study_file)
         _, err = refused.communicate(timeout=300)
         assert refused.returncode == 2, err
