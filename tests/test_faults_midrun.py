@@ -148,27 +148,27 @@ def test_a_read_only_results_folder_mid_run_ends_cleanly(tmp_path):
     continues(tmp_path, study_file, complete(storage), storage)
 
 
-def test_postgresql_stopped_mid_run_then_started_again(tmp_path):
+def test_postgresql_stopped_mid_run_then_started_again(tmp_path, postgres_server):
+    """The session's server itself, stopped under a run and started again on
+    the same socket (a second pgserver would share its socket directory)."""
     import pgserver
+    from conftest import new_database
 
-    server = pgserver.get_server(tmp_path / "pgdata", cleanup_mode="stop")
+    storage = new_database(postgres_server)
+    study_file = write_study(tmp_path, n_trials=100_000, storage=storage)
+    process = start(tmp_path, study_file)
     try:
-        server.psql("CREATE DATABASE faults;")
-        socket = server.get_uri().partition("host=")[2]
-        storage = f"postgresql+psycopg://postgres@/faults?host={socket}"
-        study_file = write_study(tmp_path, n_trials=100_000, storage=storage)
-        process = start(tmp_path, study_file)
         wait_for(lambda: len(complete(storage)) >= 3)
-        pgserver.pg_ctl(["-w", "-m", "fast", "stop"], pgdata=server.pgdata, user=server.system_user)
+        pgserver.pg_ctl(["-w", "-m", "fast", "stop"], pgdata=postgres_server.pgdata,
+                        user=postgres_server.system_user)
         _, err = process.communicate(timeout=300)
-        assert process.returncode == 2, err
-        assert "storage failed" in one_error_line(err)
-        server.ensure_postgres_running()
-        before = complete(storage)
-        assert len(before) >= 3
-        continues(tmp_path, study_file, before, storage)
     finally:
-        server.cleanup()
+        postgres_server.ensure_postgres_running()
+    assert process.returncode == 2, err
+    assert "storage failed" in one_error_line(err)
+    before = complete(storage)
+    assert len(before) >= 3
+    continues(tmp_path, study_file, before, storage)
 
 
 def test_three_workers_sent_sigterm_leave_no_process(tmp_path):
