@@ -532,6 +532,9 @@ def _single_from_dict(spec: Any) -> Controller:
 
 def load(path: str | Path) -> Controller | MultiSensorController:
     """Read a controller file; raises :class:`ControllerFileError` naming the file."""
+    if "\0" in str(path):   # os.stat would raise ValueError
+        raise ControllerFileError(str(path).replace("\0", "\\x00"),
+                                  "a file name cannot hold a NUL byte")
     try:
         # Devices and FIFOs are never opened (/dev/zero never ends, a FIFO
         # without a writer blocks); a file is read up to the size limit.

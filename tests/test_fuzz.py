@@ -202,7 +202,7 @@ OPTIONS = ["--n-trials", "--timeout", "--jobs", "--budget", "--workers", "--clus
            "--out", "--format", "--c-form", "--json", "--role", "--host", "--help", "-h"]
 tokens = st.one_of(st.sampled_from(OPTIONS), st.sampled_from(["0", "-1", "99999", "1e400", "nan",
                                                                "x", "", "missing.toml", "s.toml",
-                                                               "c.json", "--"]),
+                                                               "c.json", "--", "\x00", "a\rb"]),
                    st.text(max_size=8))
 
 

@@ -185,3 +185,37 @@ def test_empty_storage_file_is_an_empty_database(tmp_path):
     # optuna-dashboard started first leaves a 0-byte file (tests/test_faults.py).
     (tmp_path / "tiny.db").write_bytes(b"")
     assert load_study_file(write_study(tmp_path)).study.storage_url.endswith("tiny.db")
+
+
+# --- NUL bytes (found by tests/test_fuzz.py: ValueError from open and os.stat) -----
+
+
+def test_a_nul_byte_in_a_command_line_path_is_one_line(tmp_path):
+    for argv in (["show", "\x00"], ["compare", "a.json", "b\x00.json"], ["evaluate", "a\x00b"]):
+        code, lines = _cli_in_process(argv)
+        assert code == 2 and len(lines) == 1 and "NUL byte" in lines[0], (argv, lines)
+
+
+@pytest.mark.parametrize("line, field", [('enqueue = ["a\\u0000b"]', "enqueue.0"),
+                                         ('storage = "sqlite:///a\\u0000b.db"', "storage"),
+                                         ('results = "a\\u0000b"', "results"),
+                                         ('[space]\n"K\\u0000p" = [1.0, 2.0]', "space.K\\x00p")])
+def test_a_nul_byte_in_a_study_file_names_the_field(tmp_path, line, field):
+    study = tmp_path / "nul.toml"
+    study.write_text(f'name = "nul"\nbudget = 5\n{line}\n')
+    code, lines = _cli_in_process(["show", str(study)])
+    assert code == 2 and len(lines) == 1, lines
+    assert f"field '{field}': holds a NUL byte" in lines[0], lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["nul.toml"]
+
+
+def _cli_in_process(argv):
+    import contextlib
+    import io
+
+    from tuner import cli
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = cli.main(argv)
+    return code, err.getvalue().strip().splitlines()

@@ -485,6 +485,12 @@ def _quiet_storage_failures(hook: threading.ExceptHookArgs) -> None:
 def _command(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    for name, value in vars(args).items():   # no path or name may hold one (open() refuses)
+        for item in value if isinstance(value, list) else [value]:
+            if isinstance(item, str) and "\0" in item:
+                print(f"{parser.prog} {args.command}: error: {name}: '{one_line(item)}' holds a NUL "
+                      "byte, which no file name can hold", file=sys.stderr)
+                return EXIT_INPUT_ERROR
     lanes = os.environ.get("TUNER_LANES", "").strip()
     if lanes not in ("", "1", "4"):   # read by objectives.evaluate.Evaluator
         print(f"{parser.prog} {args.command}: error: TUNER_LANES={lanes!r}: use 4 (runs side by "

@@ -254,6 +254,26 @@ def _field(loc: tuple) -> str:
     return ".".join(str(part) for part in loc) or "(file)"
 
 
+def _nul_field(value: Any, where: str = "") -> str | None:
+    """The dotted field of the first string (key or value) holding a NUL byte."""
+    if isinstance(value, str):
+        return (where or "(file)") if "\0" in value else None
+    if isinstance(value, dict):
+        items: Any = value.items()
+    elif isinstance(value, list):
+        items = enumerate(value)
+    else:
+        return None
+    for key, item in items:
+        name = f"{where}.{key}" if where else str(key)
+        if isinstance(key, str) and "\0" in key:
+            return name.replace("\0", "\\x00")
+        found = _nul_field(item, name)
+        if found is not None:
+            return found
+    return None
+
+
 def load_study_file(path: str | Path) -> LoadedStudy:
     """Read and validate a study file; raises :class:`StudyFileError`."""
     path = Path(path)
@@ -265,6 +285,10 @@ def load_study_file(path: str | Path) -> LoadedStudy:
         raise StudyFileError(f"{path}: not a text file (expected a TOML study file)") from None
     except tomllib.TOMLDecodeError as exc:
         raise StudyFileError(f"{path}: not valid TOML ({exc})") from None
+    where = _nul_field(raw)
+    if where is not None:   # a path with one makes os and pathlib raise ValueError
+        raise StudyFileError(f"{path}: field '{where}': holds a NUL byte (\\u0000), which no "
+                             "name or path may hold")
     try:
         study = Study.model_validate(raw)
     except ValidationError as exc:
