@@ -39,10 +39,10 @@ KEYS = {records.FEASIBLE, records.N_VIOLATIONS, records.VIOLATIONS, records.CONT
 OTHER_SCHEMAS = {
     # a study definition's role (tuner.study.Study.definition)
     ("tuner/study.py", records.ROLE), ("tuner/orchestration.py", records.ROLE),
-    # the ``evaluate --json`` object (objectives.evaluate.Evaluation.to_dict)
-    ("objectives/evaluate.py", records.FEASIBLE), ("objectives/evaluate.py", records.VIOLATIONS),
-    ("objectives/evaluate.py", records.NESTED_MEASURES),
-    ("objectives/evaluate.py", records.WORST_MODELS),
+    # the ``evaluate --json`` object (objectives.runs.Evaluation.to_dict)
+    ("objectives/runs.py", records.FEASIBLE), ("objectives/runs.py", records.VIOLATIONS),
+    ("objectives/runs.py", records.NESTED_MEASURES),
+    ("objectives/runs.py", records.WORST_MODELS),
 }
 #: The modules that define the keys and the objective names.
 DEFINED_IN = {"tuner/records.py", "objectives/benchmark.py"}
