@@ -17,8 +17,7 @@ database file removed mid-run (one line, exit 2, and the same command starts
 anew); the results folder read-only mid-run (a read-only bind mount); the
 disk full mid-run (a 3 MB tmpfs, where this user may mount one; the run must
 end with one line and exit code 2); a truncated, a garbage and an empty
-compiled rollout in the cache; the database's folder read-only mid-run. A
-PostgreSQL server stopped mid-run is a test (tests/test_faults_midrun.py).
+compiled rollout in the cache; the database's folder read-only mid-run.
 """
 
 from __future__ import annotations
