@@ -94,10 +94,7 @@ def kill_at_random(folder: Path, rng: random.Random, old: bool) -> dict[int, flo
 
 
 def signal_mid_run(folder: Path, number: int) -> dict[int, float]:
-    write_study(folder, n_trials=1000)
-    process = run(folder)
-    while len(completed(folder)) < 3:
-        time.sleep(0.05)
+    process = _mid_run(folder, 1000)
     process.send_signal(number)
     process.wait(timeout=120)
     if process.returncode != 128 + number:

@@ -223,12 +223,12 @@ def main(argv: list[str] | None = None) -> int:
 
     cells = [Cell(study, setting_text, seed, args.budget) for study in args.studies
              for seed in args.seeds]
-    outcomes = [o for o in (stored(args.out, c.label, c.budget) for c in cells) if o is not None]
-    baselines = [s for s in args.seeds if args.baseline
-                 and stored(args.out, f"{BASELINE}.s{s}", args.budget) is None]
-    outcomes += [o for s in args.seeds if args.baseline
-                 for o in [stored(args.out, f"{BASELINE}.s{s}", args.budget)] if o is not None]
-    todo = [c for c in cells if stored(args.out, c.label, c.budget) is None]
+    done = {c.label: stored(args.out, c.label, c.budget) for c in cells}
+    done_baselines = {s: stored(args.out, f"{BASELINE}.s{s}", args.budget)
+                      for s in args.seeds if args.baseline}
+    outcomes = [o for o in (*done.values(), *done_baselines.values()) if o is not None]
+    todo = [c for c in cells if done[c.label] is None]
+    baselines = [s for s, o in done_baselines.items() if o is None]
     if not args.table_only and (todo or baselines):
         print(f"search_quality: {len(todo) + len(baselines)} searches to run, {args.parallel} "
               f"side by side, {n_jobs} thread(s) each; results in {args.out}", flush=True)
