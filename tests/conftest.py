@@ -49,3 +49,20 @@ def storage_url(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path}/tiny.db"
     return new_database(request.getfixturevalue("postgres_server"))
+
+
+def cli_in_process(argv: list[str]) -> tuple[int, str]:
+    """``python -m tuner ARGV`` in this process: its exit code (argparse's
+    SystemExit included) and its stderr; stdout is dropped."""
+    import contextlib
+    import io
+
+    from tuner import cli
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            code = cli.main(argv)
+        except SystemExit as exc:   # argparse's --help (0) or its one-line error (2)
+            code = exc.code if isinstance(exc.code, int) else 2
+    return code, err.getvalue()

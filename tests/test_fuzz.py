@@ -12,7 +12,6 @@ and 3 only, compiled once).
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import math
 import os
@@ -21,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, cli_in_process
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
@@ -30,7 +29,6 @@ import tuner.dashboard  # noqa: F401   example, not the first import of the repo
 import tuner.orchestration  # noqa: F401
 import tuner.report  # noqa: F401
 from objectives.controller import ControllerError, from_dict, load
-from tuner import cli
 from tuner.api import study_file_text
 from tuner.errors import InputError
 from tuner.study import Study, load_study_file
@@ -206,16 +204,6 @@ tokens = st.one_of(st.sampled_from(OPTIONS), st.sampled_from(["0", "-1", "99999"
                    st.text(max_size=8))
 
 
-def run_cli(argv: list[str]) -> tuple[int, str]:
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        try:
-            code = cli.main(argv)
-        except SystemExit as exc:   # argparse's --help (0) or its one-line error (2)
-            code = exc.code if isinstance(exc.code, int) else 2
-    return code, err.getvalue()
-
-
 @fuzz(PARSER_EXAMPLES)
 @given(command=st.sampled_from(COMMANDS), args=st.lists(tokens, max_size=5),
        study=study_texts, controller=controller_files)
@@ -228,7 +216,7 @@ def test_the_command_line_answers_bad_input_in_one_line(command, args, study, co
             argv.append("--n-trials=-1")   # up to validation only: no search starts
         if command in ("dashboard", "evaluate", "compare", "refine", "report", "bench"):
             argv.append("--bogus-option")  # refused by the parser before anything starts
-        code, err = run_cli(argv)
+        code, err = cli_in_process(argv)
         assert "Traceback" not in err, err
         if code != 0:
             assert code == 2 and len(err.strip().splitlines()) == 1, (argv, code, err)
@@ -258,7 +246,7 @@ def test_evaluate_gives_a_result_or_one_line(spec):
     infeasible or diverged) or refused in one line."""
     with tempfile.TemporaryDirectory() as folder, alarm(300):
         path = write(Path(folder), "c.json", json.dumps(spec))
-        code, err = run_cli(["evaluate", str(path), "--json"])
+        code, err = cli_in_process(["evaluate", str(path), "--json"])
         assert "Traceback" not in err and "Warning" not in err, err
         assert code == 0 or (code == 2 and len(err.strip().splitlines()) == 1), (spec, code, err)
 
@@ -278,7 +266,7 @@ def test_run_gives_a_study_or_one_line(space, seed, sampler, enqueue):
                  "structure": "pid", "sampler": sampler, "seed": seed, "budget": 8.0,
                  "n_jobs": 1, "space": space, "enqueue": [str(REFERENCE)] if enqueue else []}
         path = write(Path(folder), "fz.toml", study_file_text(study))
-        code, err = run_cli(["run", str(path)])
+        code, err = cli_in_process(["run", str(path)])
         assert "Traceback" not in err, err
         if code != 0:
             assert code == 2 and len([line for line in err.splitlines()

@@ -5,6 +5,7 @@ refused input."""
 import json
 
 import pytest
+from conftest import cli_in_process
 from optuna.trial import TrialState
 from test_run import load, tuner, write_study
 
@@ -192,7 +193,8 @@ def test_empty_storage_file_is_an_empty_database(tmp_path):
 
 def test_a_nul_byte_in_a_command_line_path_is_one_line(tmp_path):
     for argv in (["show", "\x00"], ["compare", "a.json", "b\x00.json"], ["evaluate", "a\x00b"]):
-        code, lines = _cli_in_process(argv)
+        code, err = cli_in_process(argv)
+        lines = err.strip().splitlines()
         assert code == 2 and len(lines) == 1 and "NUL byte" in lines[0], (argv, lines)
 
 
@@ -203,19 +205,9 @@ def test_a_nul_byte_in_a_command_line_path_is_one_line(tmp_path):
 def test_a_nul_byte_in_a_study_file_names_the_field(tmp_path, line, field):
     study = tmp_path / "nul.toml"
     study.write_text(f'name = "nul"\nbudget = 5\n{line}\n')
-    code, lines = _cli_in_process(["show", str(study)])
+    code, err = cli_in_process(["show", str(study)])
+    lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1, lines
     assert f"field '{field}': holds a NUL byte" in lines[0], lines
     assert sorted(p.name for p in tmp_path.iterdir()) == ["nul.toml"]
 
-
-def _cli_in_process(argv):
-    import contextlib
-    import io
-
-    from tuner import cli
-
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        code = cli.main(argv)
-    return code, err.getvalue().strip().splitlines()
