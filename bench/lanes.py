@@ -1,7 +1,7 @@
 """Full evaluations with the runs in lanes against one run at a time, side by side.
 
 ``Evaluator()`` advances a full evaluation's runs four side by side
-(:class:`objectives.loop.LaneRollout`); ``Evaluator(lanes=1)`` one at a time, as
+(:class:`objectives.lanes.LaneRollout`); ``Evaluator(lanes=1)`` one at a time, as
 before. Both are timed back to back in pairs in the same process (order swapped
 every pair), for each design and thread count, after checking that they give the
 same evaluation. Printed: the median seconds per evaluation of each, evaluations
@@ -21,7 +21,7 @@ from lockstep import paired  # bench/: alternating pairs, the order swapped ever
 
 from objectives.controller import load
 from objectives.evaluate import Evaluator
-from objectives.loop import LANES
+from objectives.lanes import LANES
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = ("studies/reference_pid.json", "results/designs/c2_best/controller.json",

@@ -26,7 +26,8 @@ from objectives.controller import Controller
 from objectives.cost import c2_share, total_cost, weighted_sum, worst_case
 from objectives.disturbances import disturbances
 from objectives.executor import StridedExecutor
-from objectives.loop import LANES, LaneRun, LaneSimulation, Simulation, lane_rollout, simulate_many
+from objectives.lanes import LANES, LaneRun, LaneSimulation, lane_rollout, simulate_many
+from objectives.loop import Simulation
 from objectives.measures import BOUND_MARGIN, RunningMeasures
 from objectives.models import SET_NAMES
 from objectives.runs import Evaluation, RunResult, RunSpec, role_specs, run_result, run_specs, spectral_radii
@@ -49,7 +50,7 @@ class Evaluator:
         Where the shares run (see :mod:`objectives.executor`); default: a
         pool of ``n_jobs`` threads kept for the evaluator's lifetime.
     lanes : {4, 1}, optional
-        Runs advanced side by side in one call (:class:`~objectives.loop.LaneRollout`;
+        Runs advanced side by side in one call (:class:`~objectives.lanes.LaneRollout`;
         the same numbers, bit for bit): a full evaluation's in groups of 4, a
         staged one's (:meth:`evaluate_role_until`) with one thread as its
         ``ahead`` says; 1: one
@@ -563,7 +564,7 @@ def _combine(v: dict[str, float], objective: str) -> float:
 def _run_group(specs: list[RunSpec], chosen: dict[str, Controller], compiled: bool,
                method: str) -> list[RunResult]:
     """Runs of one controller in an evaluation, side by side where they can
-    (:func:`~objectives.loop.simulate_many`); at module level, so that it
+    (:func:`~objectives.lanes.simulate_many`); at module level, so that it
     pickles for a process executor."""
     controller = chosen[specs[0].controller]
     responses = simulate_many([(s.model.parameter_vector, s.gain, s.delay_samples) for s in specs],

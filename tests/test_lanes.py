@@ -1,4 +1,4 @@
-"""The lockstep rollout (objectives.loop.LaneRollout) gives each run's numbers bit for bit,
+"""The lockstep rollout (objectives.lanes.LaneRollout) gives each run's numbers bit for bit,
 and a full evaluation through it is the one-run-at-a-time evaluation exactly."""
 
 import os
@@ -12,7 +12,8 @@ from test_early_stopping import neighbours  # random designs around the referenc
 import objectives.evaluate as evaluate_module
 from objectives.controller import load
 from objectives.evaluate import Evaluator, run_result, run_specs, summarize
-from objectives.loop import LANES, lane_rollout, loop_parameters, rollout, run_inputs, simulate
+from objectives.lanes import LANES, lane_rollout
+from objectives.loop import loop_parameters, rollout, run_inputs, simulate
 from objectives.models import model_sets
 from objectives.sensors import loop_of
 

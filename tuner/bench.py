@@ -17,7 +17,8 @@ from objectives import benchmark as bm
 from objectives.adaptive import simulate_adaptive
 from objectives.controller import Controller, from_dict
 from objectives.evaluate import Evaluator, run_specs
-from objectives.loop import LANES, benchmark_inputs, loop_parameters, rollout
+from objectives.lanes import LANES
+from objectives.loop import benchmark_inputs, loop_parameters, rollout
 from objectives.models import NOMINAL
 
 
