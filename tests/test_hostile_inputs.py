@@ -46,6 +46,9 @@ def test_enqueued_controller_outside_the_space_is_evaluated_and_stored(tmp_path,
     done = tuner(tmp_path, "run", study_file)
     assert done.returncode == 0, done.stderr
     assert "Traceback" not in done.stderr
+    notes = [line for line in done.stderr.splitlines() if line.startswith("note: enqueued ")]
+    assert len(notes) == 1 and "Kp = 22.9 lies outside the space's [30, 100]" in notes[0], \
+        done.stderr
     trials = load(tmp_path).trials
     start = trials[0]
     assert start.state == TrialState.COMPLETE and start.params == {}

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -145,21 +146,25 @@ def warm_start(study: optuna.Study, loaded: LoadedStudy) -> dict[str, float] | N
     if best is not None and set(best.params) == set(distributions):
         return dict(best.params)
     for _, controller in loaded.enqueued:
-        params = _params_in_space(loaded, controller)
+        params, _ = _params_in_space(loaded, controller)
         if params is not None:
             return params
     return None
 
 
-def _params_in_space(loaded: LoadedStudy, controller: Controller) -> dict[str, float] | None:
+def _params_in_space(loaded: LoadedStudy, controller: Controller
+                     ) -> tuple[dict[str, float] | None, str]:
     """The structure's parameters of ``controller`` if they lie inside the
-    study's space, else None (not a point of the structure, or outside a
-    narrowed range)."""
+    study's space, else None and why (not a point of the structure, or outside
+    a narrowed range)."""
     params = loaded.structure.params_of(controller, loaded.space)
-    distributions = loaded.structure.distributions(loaded.space)
-    if params is None or not all(d.low <= params[k] <= d.high for k, d in distributions.items()):
-        return None
-    return params
+    if params is None:
+        return None, f"it is not a point of the structure {loaded.study.structure!r}"
+    for name, d in loaded.structure.distributions(loaded.space).items():
+        if not d.low <= params[name] <= d.high:
+            return None, (f"its {name} = {params[name]:.6g} lies outside the space's "
+                          f"[{d.low:.6g}, {d.high:.6g}]")
+    return params, ""
 
 
 def study_sampler(study: optuna.Study, loaded: LoadedStudy, seed: int | None = None
@@ -193,8 +198,13 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
     """Evaluate the study file's controllers, then ``starts`` (label, the
     structure's parameters), first (once, when the study is new). A controller
     outside the space is evaluated and stored without parameters."""
-    files = [(entry, controller, _params_in_space(loaded, controller))
-             for entry, controller in loaded.enqueued]
+    files = []
+    for entry, controller in loaded.enqueued:
+        params, why = _params_in_space(loaded, controller)
+        if params is None:
+            print(f"note: enqueued {entry}: {why}; it is evaluated and stored as a trial "
+                  f"without parameters, and the search does not start from it", file=sys.stderr)
+        files.append((entry, controller, params))
     for entry, controller, params in [*files, *((e, None, p) for e, p in starts)]:
         source = f"enqueued: {entry}"
         if params is not None and isinstance(study.sampler, WarmStartCmaEs):
