@@ -17,7 +17,8 @@ database file removed mid-run (one line, exit 2, and the same command starts
 anew); the results folder read-only mid-run (a read-only bind mount); the
 disk full mid-run (a 3 MB tmpfs, where this user may mount one; the run must
 end with one line and exit code 2); a truncated, a garbage and an empty
-compiled rollout in the cache; the database's folder read-only mid-run.
+compiled rollout in the cache; the database's folder read-only mid-run; a
+PostgreSQL server stopped mid-run and started again (``bench/own_postgres.py``).
 """
 
 from __future__ import annotations
@@ -40,10 +41,16 @@ ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "studies" / "reference_pid.json"
 
 
+def storage_of(folder: Path) -> str:
+    """The folder's study storage: SQLite ``tiny.db``, or the URL in ``storage.url``."""
+    url = folder / "storage.url"
+    return url.read_text() if url.exists() else f"sqlite:///{folder}/tiny.db"
+
+
 def write_study(folder: Path, n_trials: int) -> Path:
     path = folder / "tiny.toml"
     path.write_text(
-        f'name = "tiny"\nstorage = "sqlite:///{folder}/tiny.db"\ntarget = "c2"\n'
+        f'name = "tiny"\nstorage = "{storage_of(folder)}"\ntarget = "c2"\n'
         f'structure = "pid"\nseed = 3\nn_trials = {n_trials}\nn_jobs = 1\n'
         f'heartbeat_interval = 1\ngrace_period = 2\nenqueue = ["{REFERENCE}"]\n'
         "[space]\nKp = [5.0, 100.0]\nKi = [5.0, 1000.0]\nKd = [0.3, 10.0]\nTf = [0.001, 0.02]\n")
@@ -58,6 +65,19 @@ def run(folder: Path, *args: str, env: dict | None = None) -> subprocess.Popen:
 
 def completed(folder: Path) -> dict[int, float]:
     """trial_id -> value of the complete trials (read only; {} before the tables exist)."""
+    if (folder / "storage.url").exists():
+        import sqlalchemy
+
+        engine = sqlalchemy.create_engine(storage_of(folder))
+        try:
+            with engine.connect() as db:
+                return dict(db.execute(sqlalchemy.text(
+                    "SELECT t.trial_id, v.value FROM trials t JOIN trial_values v "
+                    "ON v.trial_id = t.trial_id WHERE t.state = 'COMPLETE'")).all())
+        except sqlalchemy.exc.SQLAlchemyError:   # server down, or tables not created yet
+            return {}
+        finally:
+            engine.dispose()
     database = folder / "tiny.db"
     if not database.exists():
         return {}
@@ -164,6 +184,7 @@ def dashboard_first(folder: Path) -> dict[int, float]:
 
 #: tmpfs mounts to undo after the fault's check.
 MOUNTS: list[Path] = []
+SERVERS: list = []   # OwnPostgres servers of the fault running
 
 
 def disk_full(folder: Path) -> dict[int, float] | None:
@@ -256,6 +277,22 @@ def workers_sigterm(folder: Path) -> dict[int, float]:
     return completed(folder)
 
 
+def postgresql_stopped(folder: Path) -> dict[int, float]:
+    """A PostgreSQL server of its own stopped mid-run: one line, exit 2; started
+    again before the check, which must find every trial stored before."""
+    from own_postgres import OwnPostgres
+
+    server = OwnPostgres()
+    SERVERS.append(server)
+    (folder / "storage.url").write_text(server.new_database())
+    process = _mid_run(folder)
+    server.stop()
+    _, err = process.communicate(timeout=600)
+    _one_line_exit_2("PostgreSQL stopped", process, err)
+    server.start()
+    return completed(folder)
+
+
 def damaged_cache(folder: Path, damage: str) -> dict[int, float]:
     cache = folder / "cache"
     write_study(folder, n_trials=2)
@@ -285,7 +322,8 @@ def main() -> None:
                ("SIGTERM, three workers", workers_sigterm, None),
                ("database removed mid-run", database_removed, None),
                ("results read-only mid-run", lambda f: read_only_mid_run(f, "results"), None),
-               ("database folder read-only", lambda f: read_only_mid_run(f, "."), None)]
+               ("database folder read-only", lambda f: read_only_mid_run(f, "."), None),
+               ("PostgreSQL stopped mid-run", postgresql_stopped, None)]
     faults += [(f"{damage} compiled rollout", lambda f, d=damage: damaged_cache(f, d), damage)
                for damage in ("truncated", "garbage", "empty")]
     faults = [fault for fault in faults if args.only in fault[0]]
@@ -308,6 +346,8 @@ def main() -> None:
             finally:
                 while MOUNTS:
                     subprocess.run(["umount", "--lazy", str(MOUNTS.pop())], check=True)
+                while SERVERS:   # after the check, which needs the server
+                    SERVERS.pop().remove()
             lost_total += lost
             unusable += not usable
             print(f"{label:<28} trials before {len(before):>4}  lost {lost}  "

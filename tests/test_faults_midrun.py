@@ -3,7 +3,7 @@ removed, its folder or the results folder made read-only (a read-only bind
 mount: CI runs as root, which chmod does not stop), a PostgreSQL server
 stopped under a run and started again, three workers sent SIGTERM.
 
-The PostgreSQL server is the test's own (:class:`OwnPostgres`: pgserver's
+The PostgreSQL server is the test's own (``bench/own_postgres.py``: pgserver's
 binaries, its own data folder, socket folder and port), not the session's:
 stopping the session's server broke the later tests' connections, and a second
 ``pgserver.get_server`` shares the session's socket folder and port.
@@ -12,6 +12,7 @@ Each ends with one line and exit code 2 (or a clean exit), the trials stored
 before kept, and the same command continuing once the cause is gone.
 """
 
+import importlib.util
 import os
 import signal
 import subprocess
@@ -21,79 +22,23 @@ from contextlib import contextmanager
 
 import psutil
 import pytest
+from conftest import ROOT
 from optuna.trial import TrialState
 from test_run import ENV, write_study
 
 pytestmark = pytest.mark.slow
 
 
-class OwnPostgres:
-    """A PostgreSQL server that only its test uses, started and stopped with pg_ctl.
-
-    pgserver's binaries, run as its system user when the tests run as root (as
-    pgserver does: postgres refuses root); Unix socket only, in a folder of its own.
-    """
-
-    def __init__(self, port: int = 5439):
-        import tempfile
-        from pathlib import Path
-
-        import pgserver
-
-        self._pgserver = pgserver
-        self.user = None
-        if os.geteuid() == 0:
-            from pgserver.utils import ensure_user_exists
-
-            self.user = "pgserver"
-            ensure_user_exists(self.user)
-        # short paths: a socket's path is limited to about 100 characters
-        self.folder = Path(tempfile.mkdtemp(prefix="tuner-pg-", dir="/tmp"))
-        self.folder.chmod(0o755)
-        self.pgdata, self.sockets = self.folder / "data", self.folder / "s"
-        self.pgdata.mkdir(mode=0o700)
-        self.sockets.mkdir(mode=0o777)
-        self.sockets.chmod(0o777)
-        if self.user is not None:
-            import pwd
-
-            entry = pwd.getpwnam(self.user)
-            os.chown(self.pgdata, entry.pw_uid, entry.pw_gid)
-        self.port = port
-        pgserver.initdb(["--auth=trust", "--auth-local=trust", "--encoding=utf8", "-U", "postgres"],
-                        pgdata=self.pgdata, user=self.user)
-        self.start()
-
-    def start(self) -> None:
-        self._pgserver.pg_ctl(["-w", "-o", '-h ""', "-o", f"-k {self.sockets}", "-o",
-                               f"-p {self.port}", "-l", str(self.pgdata / "log"), "start"],
-                              pgdata=self.pgdata, user=self.user, timeout=60)
-
-    def stop(self) -> None:
-        self._pgserver.pg_ctl(["-w", "-m", "fast", "stop"], pgdata=self.pgdata, user=self.user,
-                              timeout=60)
-
-    def new_database(self) -> str:
-        import uuid
-
-        name = f"t_{uuid.uuid4().hex[:12]}"
-        self._pgserver.psql(["-h", str(self.sockets), "-p", str(self.port), "-U", "postgres",
-                             "-c", f"CREATE DATABASE {name};"])
-        return f"postgresql+psycopg://postgres@/{name}?host={self.sockets}&port={self.port}"
-
-    def remove(self) -> None:
-        import shutil
-
-        try:
-            self.stop()
-        except subprocess.CalledProcessError:   # already stopped
-            pass
-        shutil.rmtree(self.folder, ignore_errors=True)
+def _own_postgres_class():
+    spec = importlib.util.spec_from_file_location("own_postgres", ROOT / "bench" / "own_postgres.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.OwnPostgres
 
 
 @pytest.fixture
 def own_postgres():
-    server = OwnPostgres()
+    server = _own_postgres_class()()
     yield server
     server.remove()
 
@@ -209,9 +154,9 @@ def test_a_read_only_database_folder_mid_run_keeps_the_trials(tmp_path):
     continues(tmp_path, study_file, before, storage, more=10)
 
 
-def test_a_read_only_results_folder_mid_run_ends_cleanly(tmp_path):
-    storage = f"sqlite:///{tmp_path}/tiny.db"
-    study_file = write_study(tmp_path, n_trials=40)
+def test_a_read_only_results_folder_mid_run_ends_cleanly(tmp_path, storage_url):
+    storage = storage_url   # SQLite and PostgreSQL
+    study_file = write_study(tmp_path, n_trials=40, storage=storage)
     process = start(tmp_path, study_file)
     results = tmp_path / "results"
     wait_for(lambda: len(complete(storage)) >= 3 and (results / "tiny" / "run.log").exists())
@@ -243,9 +188,9 @@ def test_postgresql_stopped_mid_run_then_started_again(tmp_path, own_postgres):
     continues(tmp_path, study_file, before, storage)
 
 
-def test_three_workers_sent_sigterm_leave_no_process(tmp_path):
-    storage = f"sqlite:///{tmp_path}/tiny.db"
-    study_file = write_study(tmp_path, n_trials=100_000)
+def test_three_workers_sent_sigterm_leave_no_process(tmp_path, storage_url):
+    storage = storage_url   # SQLite and PostgreSQL
+    study_file = write_study(tmp_path, n_trials=100_000, storage=storage)
     process = start(tmp_path, study_file, "--workers", "3")
     log = tmp_path / "results" / "tiny" / "run.log"
     wait_for(lambda: log.exists() and all(f"(worker {k}/3): process " in log.read_text()
