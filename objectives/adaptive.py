@@ -22,7 +22,8 @@ from objectives.sensors import loop_of
 
 def simulate_adaptive(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
                       inputs: np.ndarray, delay_samples: int = bm.DELAY_SAMPLES, gain: float = 1.0,
-                      method: str = "RK45", rtol: float = 1e-3, atol: float = 1e-6) -> Response:
+                      method: str = "RK45", rtol: float = 1e-3, atol: float = 1e-6,
+                      torque_limit: float = bm.TORQUE_LIMIT) -> Response:
     """Simulate ``inputs`` (``n x (2 + sensors)``: w, v, each sensor's noise,
     :func:`objectives.loop.benchmark_inputs`) with one ``solve_ivp`` per sample."""
     f = rhs_function()
@@ -40,7 +41,7 @@ def simulate_adaptive(model_parameters: np.ndarray, controller: Controller | Mul
     u_out = np.empty(len(inputs))
     for k, (w, v, *noise) in enumerate(inputs):
         error = -(past[-1] + np.asarray(noise))
-        u = float(np.clip(gain * (C @ xc + D @ error), -bm.TORQUE_LIMIT, bm.TORQUE_LIMIT))
+        u = float(np.clip(gain * (C @ xc + D @ error), -torque_limit, torque_limit))
         xc = A @ xc + B @ error
         z[k], u_out[k] = float(z_of(x)), u
         past = np.vstack([np.array(y_of(x, u + w, v)).ravel(), past[:-1]])

@@ -29,7 +29,7 @@ from objectives.executor import StridedExecutor
 from objectives.lanes import LANES, LaneRun, LaneSimulation, lane_rollout, simulate_many
 from objectives.loop import Simulation
 from objectives.measures import BOUND_MARGIN, RunningMeasures
-from objectives.models import SET_NAMES
+from objectives.models import SET_NAMES, ModelSets, benchmark_model_sets
 from objectives.runs import Evaluation, RunResult, RunSpec, role_specs, run_result, run_specs, spectral_radii
 from objectives.sensors import loop_of
 
@@ -56,10 +56,14 @@ class Evaluator:
         ``ahead`` says; 1: one
         run at a time. Default: ``$TUNER_LANES`` if set, else 4. Only the
         compiled exact method has lanes.
+    models : ModelSets, optional
+        What designs are scored on: a plant's nominal model, its sets and its
+        limits (:class:`~objectives.models.ModelSets`); default the benchmark's.
     """
 
     def __init__(self, n_jobs: int | None = None, compiled: bool = True, method: str = "exact",
-                 executor: concurrent.futures.Executor | None = None, lanes: int | None = None):
+                 executor: concurrent.futures.Executor | None = None, lanes: int | None = None,
+                 models: ModelSets | None = None):
         if lanes is None:
             lanes = _lanes_from_environment()
         if lanes not in (1, LANES):
@@ -69,12 +73,13 @@ class Evaluator:
         self.compiled = compiled
         self.method = method
         self.lanes = lanes if compiled and method == "exact" else 1
+        self.models = models or benchmark_model_sets()
 
     def evaluate(self, c2: Controller, c1: Controller | None = None) -> Evaluation:
         """Evaluate the design; ``c1`` defaults to ``c2``."""
         same = c1 is None or c1.key() == c2.key()
         c1 = c2 if c1 is None else c1
-        return self._evaluate(run_specs(same), {"C1": c1, "C2": c2, "C1=C2": c2})
+        return self._evaluate(run_specs(same, self.models), {"C1": c1, "C2": c2, "C1=C2": c2})
 
     def _evaluate(self, specs: list[RunSpec], chosen: dict[str, Controller]) -> Evaluation:
         by_spec = {id(r.spec): r for r in self._run(specs, chosen)}
@@ -98,7 +103,7 @@ class Evaluator:
 
         Sets a role does not run have ``None`` measures and V.
         """
-        return self._evaluate(role_specs(role), {role: controller})
+        return self._evaluate(role_specs(role, self.models), {role: controller})
 
     def evaluate_role_until(self, controller: Controller, role: str, objective: str,
                             stop_above: float, first: tuple[str, ...] = (),
@@ -156,7 +161,7 @@ class Evaluator:
         A complete result carries its own :attr:`Evaluation.profile`; with
         ``stop_above = inf`` this is a full evaluation that has one.
         """
-        specs = role_specs(role)
+        specs = role_specs(role, self.models)
         sets = OBJECTIVE_SETS[objective]
         enters = [s for s in specs if s.scored and s.model.set_name in sets]
         rank = {name: i for i, name in enumerate(first)}
@@ -338,7 +343,7 @@ class _StagedEvaluation:
         """The run's simulation: its lane in its group's, or its own."""
         if self._lanes is None:
             return Simulation(spec.model.parameter_vector, self.controller, spec.gain,
-                              spec.delay_samples, self.compiled, self.method)
+                              spec.delay_samples, self.compiled, self.method, spec.torque_limit)
         index = self._index[id(spec)]
         first = index - index % self._lanes.lanes
         group = self._groups.get(first)
@@ -346,7 +351,7 @@ class _StagedEvaluation:
             group = self._groups[first] = LaneSimulation(
                 self._lanes, [(s.model.parameter_vector, s.gain, s.delay_samples)
                               for s in self.order[first:first + self._lanes.lanes]],
-                self.controller)
+                self.controller, spec.torque_limit)
         return group.run(index - first)
 
     def advance_current(self) -> None:
@@ -567,8 +572,9 @@ def _run_group(specs: list[RunSpec], chosen: dict[str, Controller], compiled: bo
     (:func:`~objectives.lanes.simulate_many`); at module level, so that it
     pickles for a process executor."""
     controller = chosen[specs[0].controller]
+    # the runs of one evaluation share their plant, and so its torque limit
     responses = simulate_many([(s.model.parameter_vector, s.gain, s.delay_samples) for s in specs],
-                              controller, compiled, method)
+                              controller, compiled, method, specs[0].torque_limit)
     radii = constraints.spectral_radii_many(
         [(s.model.parameters, s.gain, s.delay_samples) for s in specs], controller)
     return [run_result(s, controller, r, x) for s, r, x in zip(specs, responses, radii)]

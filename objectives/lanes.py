@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from objectives import benchmark as bm
 from objectives.compiled import compile_library, fill_template, load_symbol
 from objectives.controller import Controller, MultiSensorController
 from objectives.kernels import KERNEL_FLAGS, KernelError, zoh_kernel
@@ -152,11 +153,12 @@ class LaneSimulation:
     """
 
     def __init__(self, lanes: LaneRollout, cases: Sequence[tuple[np.ndarray, float, int]],
-                 controller: Controller | MultiSensorController):
+                 controller: Controller | MultiSensorController,
+                 torque_limit: float = bm.TORQUE_LIMIT):
         if not 1 <= len(cases) <= lanes.lanes:
             raise ValueError(f"1..{lanes.lanes} runs, got {len(cases)}")
         self._params, self._tables = lanes.stacked(
-            [loop_parameters(m, controller, g, d) for m, g, d in cases])
+            [loop_parameters(m, controller, g, d, torque_limit) for m, g, d in cases])
         self._inputs = run_inputs(lanes.sensors)
         self.n_samples = self._inputs.shape[0]
         self.tool_position = np.empty((lanes.lanes, self.n_samples))
@@ -227,7 +229,7 @@ def lane_rollout(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY,
 
 def simulate_many(cases: Sequence[tuple[np.ndarray, float, int]],
                   controller: Controller | MultiSensorController, compiled: bool = True,
-                  method: str = "exact") -> list[Response]:
+                  method: str = "exact", torque_limit: float = bm.TORQUE_LIMIT) -> list[Response]:
     """:func:`simulate` of one controller on several ``(model_parameters, gain,
     delay_samples)``, in groups of :data:`LANES` side by side where the lockstep
     rollout exists (same responses, bit for bit), else one at a time."""
@@ -235,9 +237,9 @@ def simulate_many(cases: Sequence[tuple[np.ndarray, float, int]],
     lanes = (lane_rollout(controller.order, sensors)
              if compiled and method == "exact" and len(cases) > 1 else None)
     if lanes is None:
-        return [simulate(m, controller, g, d, compiled=compiled, method=method)
-                for m, g, d in cases]
-    params = [loop_parameters(m, controller, g, d) for m, g, d in cases]
+        return [simulate(m, controller, g, d, compiled=compiled, method=method,
+                         torque_limit=torque_limit) for m, g, d in cases]
+    params = [loop_parameters(m, controller, g, d, torque_limit) for m, g, d in cases]
     inputs = run_inputs(sensors)
     responses = []
     for first in range(0, len(params), lanes.lanes):

@@ -131,6 +131,7 @@ def loop_symbols(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY,
     Dc = ca.SX.sym("Dc", k)
     tap = ca.SX.sym("tap", DELAY_LINE)
     gain = ca.SX.sym("gain")
+    torque_limit = ca.SX.sym("torque_limit")   # a run-time input: a plant file may change it
 
     lines = [line[j * DELAY_LINE:(j + 1) * DELAY_LINE] for j in range(k)]
     errors = [-(ca.dot(tap, lines[j]) + noise[j]) for j in range(k)]
@@ -139,13 +140,13 @@ def loop_symbols(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY,
     for j in range(1, k):
         controller_output += Dc[j] * errors[j]
         xc_next += Bc[:, j] * errors[j]
-    u = ca.fmin(ca.fmax(gain * controller_output, -bm.TORQUE_LIMIT), bm.TORQUE_LIMIT)
+    u = ca.fmin(ca.fmax(gain * controller_output, -torque_limit), torque_limit)
     measured = [OUTPUTS[s.output](x, u + w, v, p, smooth_width) for s in sensors]
     lines_next = [ca.vertcat(measured[j], lines[j][:DELAY_LINE - 1]) for j in range(k)]
 
     state = ca.vertcat(x, xc, line)
     inputs = ca.vertcat(w, v, noise)
-    params = ca.vertcat(p, ca.vec(Ac), ca.vec(Bc), ca.vec(Cc), Dc, tap, gain)
+    params = ca.vertcat(p, ca.vec(Ac), ca.vec(Bc), ca.vec(Cc), Dc, tap, gain, torque_limit)
     return LoopSymbols(state, inputs, params, x, u + w, v, p, ca.vertcat(xc_next, *lines_next),
                        ca.vertcat(tool_position(x, p), u))
 
@@ -156,8 +157,8 @@ def step_function(order: int, smooth_width: float | None = None,
 
     ``step(state, inputs, params) -> (next_state, [z_k, u_k])`` with
     ``inputs = [w_k, v_k, one noise per sensor]`` and ``params`` = plant
-    parameters, then ``vec(Ac), vec(Bc), Cc, Dc``, the delay-tap selector (4)
-    and the loop gain.
+    parameters, then ``vec(Ac), vec(Bc), Cc, Dc``, the delay-tap selector (4),
+    the loop gain and the torque limit [Nm].
     """
     s = loop_symbols(order, sensors, smooth_width)
     x_next = rk4_step(rhs_function(smooth_width), s.x, s.motor_torque, s.tool_torque, s.p,
@@ -170,7 +171,8 @@ def step_function(order: int, smooth_width: float | None = None,
 
 
 def loop_parameters(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
-                    gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES) -> np.ndarray:
+                    gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES,
+                    torque_limit: float = bm.TORQUE_LIMIT) -> np.ndarray:
     """The ``params`` vector of :func:`step_function`."""
     if not 1 <= delay_samples <= DELAY_LINE:
         raise ValueError(f"delay_samples must be 1..{DELAY_LINE}, got {delay_samples}")
@@ -178,7 +180,7 @@ def loop_parameters(model_parameters: np.ndarray, controller: Controller | Multi
     tap[delay_samples - 1] = 1.0
     A, B, C, D = controller.realization()
     return np.concatenate([model_parameters, A.ravel(order="F"), B.ravel(order="F"), C, D,
-                           tap, [gain]])
+                           tap, [gain, torque_limit]])
 
 
 # --- Exact discretization per gear segment ------------------------------------
@@ -550,12 +552,13 @@ class Simulation:
     def __init__(self, model_parameters: np.ndarray,
                  controller: Controller | MultiSensorController, gain: float = 1.0,
                  delay_samples: int = bm.DELAY_SAMPLES, compiled: bool = True,
-                 method: str = "exact"):
+                 method: str = "exact", torque_limit: float = bm.TORQUE_LIMIT):
         sensors = loop_of(controller.sensors)
         self._rollout = rollout(controller.order, compiled, method, sensors)
         self._inputs = run_inputs(sensors)
         self._params = np.ascontiguousarray(
-            loop_parameters(model_parameters, controller, gain, delay_samples), dtype=float)
+            loop_parameters(model_parameters, controller, gain, delay_samples, torque_limit),
+            dtype=float)
         self._table = self._rollout.table(self._params)
         self._state = np.zeros(self._rollout.n_state)
         self.n_samples = self._inputs.shape[0]
@@ -615,10 +618,11 @@ def run_inputs(sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> np.ndarray:
 def simulate(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
              gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES,
              n_samples: int = bm.N_SAMPLES, compiled: bool = True,
-             method: str = "exact") -> Response:
-    """Run the benchmark sequence through the closed loop of one model."""
+             method: str = "exact", torque_limit: float = bm.TORQUE_LIMIT) -> Response:
+    """Run the benchmark sequence through the closed loop of one model
+    (``torque_limit`` [Nm]: the saturation, the benchmark's by default)."""
     sensors = loop_of(controller.sensors)
-    params = loop_parameters(model_parameters, controller, gain, delay_samples)
+    params = loop_parameters(model_parameters, controller, gain, delay_samples, torque_limit)
     z, u = rollout(controller.order, compiled, method, sensors).run(
         params, run_inputs(sensors)[:n_samples])
     return Response(z, u)

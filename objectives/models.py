@@ -1,8 +1,10 @@
-"""The model sets: Mnom (Table III) and M1, M2 (``data/model_sets.csv``)."""
+"""The model sets: Mnom (Table III) and M1, M2 (``data/model_sets.csv``), and
+:class:`ModelSets`, what a design is scored on (the benchmark's, or a user's plant)."""
 
 from __future__ import annotations
 
 import csv
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
@@ -49,3 +51,38 @@ def all_models() -> tuple[Model, ...]:
     """Mnom, then M1 and M2 in file order: the 21 models."""
     sets = model_sets()
     return sets["nom"] + sets["M1"] + sets["M2"]
+
+
+@dataclass(frozen=True)
+class ModelSets:
+    """What a design is scored on: a plant's nominal model and its sets, with the
+    loop's torque limit [Nm] and measurement delay [samples of 0.5 ms].
+
+    ``models`` maps ``"nom"`` (one model), ``"M1"`` and ``"M2"`` to their models.
+    The robustness runs keep the benchmark's gain x2.5 and 2-ms delay.
+    """
+
+    name: str
+    models: Mapping[str, tuple[Model, ...]]
+    torque_limit: float = bm.TORQUE_LIMIT
+    delay_samples: int = bm.DELAY_SAMPLES
+
+    @property
+    def nominal(self) -> Model:
+        return self.models["nom"][0]
+
+    def all_models(self) -> tuple[Model, ...]:
+        """Mnom, then M1 and M2 in order."""
+        return self.models["nom"] + self.models["M1"] + self.models["M2"]
+
+    @property
+    def is_benchmark(self) -> bool:
+        """The benchmark's own models and limits (numbers compared, not names)."""
+        return (self.torque_limit == bm.TORQUE_LIMIT and self.delay_samples == bm.DELAY_SAMPLES
+                and dict(self.models) == model_sets())
+
+
+@lru_cache(maxsize=1)
+def benchmark_model_sets() -> ModelSets:
+    """The benchmark's :class:`ModelSets`: Mnom, the shipped M1 and M2, 20 Nm, 0.5 ms."""
+    return ModelSets("benchmark", model_sets())

@@ -20,7 +20,7 @@ from objectives.cost import c2_share
 from objectives.disturbances import disturbances
 from objectives.loop import Response
 from objectives.measures import is_bounded, limit_cycle_um, measures
-from objectives.models import Model, model_sets
+from objectives.models import Model, ModelSets, benchmark_model_sets
 
 if TYPE_CHECKING:   # a staged evaluation's bound profile, made by the evaluator
     from objectives.evaluate import Profile
@@ -36,16 +36,18 @@ class RunSpec:
     delay_samples: int = bm.DELAY_SAMPLES
     scored: bool = False             # its measures enter V_nom, V1 or V2
     settling_checked: bool = False   # its Ts_i are constrained
+    torque_limit: float = bm.TORQUE_LIMIT   # [Nm], the plant's
+    plant_delay: int = bm.DELAY_SAMPLES      # the plant's own delay: a regular run's
 
     @property
     def regular(self) -> bool:
-        return self.gain == 1.0 and self.delay_samples == bm.DELAY_SAMPLES
+        return self.gain == 1.0 and self.delay_samples == self.plant_delay
 
     @property
     def case(self) -> str:
         if self.gain != 1.0:
             return f"gain x{self.gain:g}"
-        if self.delay_samples != bm.DELAY_SAMPLES:
+        if self.delay_samples != self.plant_delay:
             return f"Td = {self.delay_samples * bm.SAMPLE_TIME * 1e3:g} ms"
         return "regular"
 
@@ -110,36 +112,47 @@ class Evaluation:
                 "units": {**bm.MEASURE_UNITS, **{v: "1" for v in bm.COSTS}}}
 
 
-def run_specs(same_controller: bool) -> list[RunSpec]:
-    """Every run of one evaluation of a design, without duplicates when C1 = C2."""
+def run_specs(same_controller: bool, models: ModelSets | None = None) -> list[RunSpec]:
+    """Every run of one evaluation of a design on ``models`` (default the
+    benchmark's), without duplicates when C1 = C2."""
+    models = models or benchmark_model_sets()
     if same_controller:
-        return _nominal_specs("C1=C2", scored=True, settling=True) + _set_specs()
-    return (_nominal_specs("C1", scored=True, settling=True)
-            + _nominal_specs("C2", scored=False, settling=False) + _set_specs())
+        return _nominal_specs("C1=C2", True, True, models) + _set_specs(models)
+    return (_nominal_specs("C1", True, True, models)
+            + _nominal_specs("C2", False, False, models) + _set_specs(models))
 
 
-def role_specs(role: str) -> list[RunSpec]:
-    """The runs that score one controller alone: ``"C1"`` (Mnom, its settling
-    times and robustness) or ``"C2"`` (M1, M2, and Mnom for stability, T_NOISE
-    and robustness; its Mnom measures give V_nom as if C1 = C2)."""
+def role_specs(role: str, models: ModelSets | None = None) -> list[RunSpec]:
+    """The runs that score one controller alone on ``models`` (default the
+    benchmark's): ``"C1"`` (Mnom, its settling times and robustness) or ``"C2"``
+    (M1, M2, and Mnom for stability, T_NOISE and robustness; its Mnom measures
+    give V_nom as if C1 = C2)."""
+    models = models or benchmark_model_sets()
     if role == "C1":
-        return _nominal_specs("C1", scored=True, settling=True)
+        return _nominal_specs("C1", True, True, models)
     if role == "C2":
-        return _nominal_specs("C2", scored=True, settling=False) + _set_specs()
+        return _nominal_specs("C2", True, False, models) + _set_specs(models)
     raise ValueError(f"role must be 'C1' or 'C2', got {role!r}")
 
 
-def _nominal_specs(label: str, scored: bool, settling: bool) -> list[RunSpec]:
-    """The regular Mnom run of one controller and its two robustness runs."""
-    nominal = model_sets()["nom"][0]
-    return [RunSpec(label, nominal, scored=scored, settling_checked=settling),
-            RunSpec(label, nominal, gain=bm.ROBUST_GAIN),
-            RunSpec(label, nominal, delay_samples=bm.ROBUST_DELAY_SAMPLES)]
+def _spec(label: str, model: Model, models: ModelSets, **kwargs: Any) -> RunSpec:
+    kwargs.setdefault("delay_samples", models.delay_samples)
+    return RunSpec(label, model, torque_limit=models.torque_limit,
+                   plant_delay=models.delay_samples, **kwargs)
 
 
-def _set_specs() -> list[RunSpec]:
-    return [RunSpec("C2", m, scored=True, settling_checked=True)
-            for set_name in ("M1", "M2") for m in model_sets()[set_name]]
+def _nominal_specs(label: str, scored: bool, settling: bool, models: ModelSets) -> list[RunSpec]:
+    """The regular Mnom run of one controller and its two robustness runs (the
+    benchmark's gain x2.5 and 2-ms delay, whatever the plant's own delay)."""
+    nominal = models.nominal
+    return [_spec(label, nominal, models, scored=scored, settling_checked=settling),
+            _spec(label, nominal, models, gain=bm.ROBUST_GAIN),
+            _spec(label, nominal, models, delay_samples=bm.ROBUST_DELAY_SAMPLES)]
+
+
+def _set_specs(models: ModelSets) -> list[RunSpec]:
+    return [_spec("C2", m, models, scored=True, settling_checked=True)
+            for set_name in ("M1", "M2") for m in models.models[set_name]]
 
 
 def spectral_radii(spec: RunSpec, controller: Controller) -> dict[str, float]:

@@ -16,6 +16,7 @@ The names ``tuner`` gives are ``tuner.API``.
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -107,8 +108,10 @@ def _controller_of(value: ControllerLike) -> AnyController:
 
 
 def evaluate(c2: ControllerLike, c1: ControllerLike | None = None,
-             n_jobs: int | None = None) -> Evaluation:
-    """Score a design on the benchmark, as ``python -m tuner evaluate`` does.
+             n_jobs: int | None = None, plant: str | os.PathLike = "benchmark",
+             sets: str | os.PathLike | None = None) -> Evaluation:
+    """Score a design on the benchmark (or a plant of one's own), as ``python -m
+    tuner evaluate`` does.
 
     Parameters
     ----------
@@ -118,6 +121,9 @@ def evaluate(c2: ControllerLike, c1: ControllerLike | None = None,
         C1 (for Mnom).
     n_jobs : int, optional
         Threads for the runs (default: all cores).
+    plant, sets : path, optional
+        A plant file and its sets (docs/plants.md), as ``evaluate --plant
+        --sets``; default the benchmark's.
 
     Returns
     -------
@@ -136,7 +142,15 @@ def evaluate(c2: ControllerLike, c1: ControllerLike | None = None,
                          "all cores")
     design_c2 = _controller_of(c2)
     design_c1 = None if c1 is None else _controller_of(c1)
-    evaluator = Evaluator(n_jobs=n_jobs)
+    from objectives.plant_file import PlantFileError
+    from objectives.plant_models import load_model_sets
+    from objectives.uncertainty import SetsFileError
+
+    try:
+        models = load_model_sets(plant, sets)
+    except (PlantFileError, SetsFileError) as exc:
+        raise InputError(str(exc)) from None
+    evaluator = Evaluator(n_jobs=n_jobs, models=models)
     try:
         return evaluator.evaluate(design_c2, design_c1)
     finally:

@@ -101,6 +101,29 @@ def _port(text: str) -> int:
     return value
 
 
+def _plant_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--plant", metavar="PLANT.toml", default="benchmark",
+                        help="the plant to score on: a plant file (docs/plants.md) or the "
+                             "built-in 'benchmark' (default)")
+    parser.add_argument("--sets", metavar="SETS",
+                        help="its uncertainty sets: a CSV of models or a TOML recipe (default: "
+                             "the benchmark's, or its recipe drawn around --plant)")
+
+
+def _models(args: argparse.Namespace):   # -> ModelSets, imported lazily
+    """The plant and sets of ``--plant`` and ``--sets``; one-line errors."""
+    from objectives.plant_file import PlantFileError
+    from objectives.plant_models import load_model_sets
+    from objectives.uncertainty import SetsFileError
+
+    try:
+        return load_model_sets(args.plant, args.sets)
+    except PlantFileError as exc:
+        raise InputError(f"--plant: {exc}") from None
+    except SetsFileError as exc:
+        raise InputError(f"--sets: {exc}") from None
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import json
 
@@ -122,7 +145,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             problem = mismatch(controller)
             if problem:
                 print(f"warning: {path}: {problem}", file=sys.stderr)
-    evaluator = Evaluator(n_jobs=args.jobs)
+    evaluator = Evaluator(n_jobs=args.jobs, models=_models(args))
     for _ in range(args.repeat):
         result = evaluator.evaluate(c2, c1)
     if args.json:
@@ -198,11 +221,13 @@ def cmd_export(args: argparse.Namespace) -> int:
     from tuner.export import export
     from tuner.study import load_study_file
 
-    study = load_study_file(args.study).study
+    loaded = load_study_file(args.study)
+    study = loaded.study
     out_dir = Path(args.out) if args.out else study.results_dir
     c_form = args.c_form if args.format == "c" else None
     try:
-        written = export(study.storage_url, study.name, study.target, out_dir, c_form)
+        written = export(study.storage_url, study.name, study.target, out_dir, c_form,
+                         loaded.models)
     except InputError as exc:
         raise InputError(f"{args.study}: {exc}") from None
     for path in written:
@@ -235,9 +260,10 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    from objectives.evaluate import Evaluator
     from tuner.compare import compare_files
 
-    report = compare_files(args.controllers, args.out)
+    report = compare_files(args.controllers, args.out, Evaluator(models=_models(args)))
     for line in report.summary:
         print(line)
     for path in report.files:
@@ -252,9 +278,15 @@ def cmd_report(args: argparse.Namespace) -> int:
         if args.c1:
             raise InputError(f"{args.input}: --c1 is for controller files; a study report shows "
                              "the study's own best controllers")
+        if args.plant != "benchmark" or args.sets:
+            raise InputError(f"{args.input}: --plant and --sets are for controller files; a "
+                             "study report uses the study file's own plant and sets")
         report = report_study_file(args.input, args.out)
     else:
-        report = report_controller_files(args.input, args.c1, args.out)
+        from objectives.evaluate import Evaluator
+
+        report = report_controller_files(args.input, args.c1, args.out,
+                                         Evaluator(models=_models(args)))
     for path in report.files:
         print(path)
     for note in report.notes:
@@ -328,6 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
                           help="evaluate N times in this process, print once (for timing)")
     evaluate.add_argument("--jobs", type=_positive_int, default=None, metavar="N",
                           help="parallel runs (default: all cores)")
+    _plant_options(evaluate)
     evaluate.set_defaults(handler=cmd_evaluate)
 
     run = commands.add_parser("run", help="run (or continue) a tuning study",
@@ -422,6 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", metavar="DIR",
                         help="output folder (default results/<name>/report, <name> the study "
                              "name or the controller file's stem)")
+    _plant_options(report)
     report.set_defaults(handler=cmd_report)
 
     compare = commands.add_parser(
@@ -435,6 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("controllers", nargs="+", metavar="CONTROLLER.json",
                          help="two or more controller files")
     compare.add_argument("--out", metavar="DIR", help="output folder (default results/compare)")
+    _plant_options(compare)
     compare.set_defaults(handler=cmd_compare)
 
     bench = commands.add_parser(

@@ -32,7 +32,6 @@ from objectives.linear_analysis import (
     analyze_loop,
     is_multi_sensor,
 )
-from objectives.models import NOMINAL
 from tuner.errors import InputError
 from tuner.provenance import describe
 from tuner.report import (
@@ -136,7 +135,8 @@ def draw_time_overlay(designs: Sequence[Design], key: str) -> Figure:
                  " (each design's own worst model)"), fontsize=13)
     ax_z.set_ylabel("tool position z [mm]")
     ax_u.set_ylabel("motor torque u [Nm]")
-    for limit in (bm.TORQUE_LIMIT, -bm.TORQUE_LIMIT):
+    saturation = designs[0].evaluation.runs[0].spec.torque_limit   # the plant's, one for all
+    for limit in (saturation, -saturation):
         ax_u.axhline(limit, color="0.4", linestyle=":", linewidth=1.0)
     disturbance_panel(ax_d, n)
     for ax in (ax_z, ax_u):
@@ -144,7 +144,7 @@ def draw_time_overlay(designs: Sequence[Design], key: str) -> Figure:
         ax.tick_params(labelbottom=False)
     ax_z.legend(fontsize=9, loc="lower right", framealpha=0.9)
     ax_u.legend(fontsize=8.5, loc="upper right", ncols=len(designs), framealpha=0.9,
-                title=f"saturation ±{bm.TORQUE_LIMIT:g} Nm dotted", title_fontsize=8.5)
+                title=f"saturation ±{saturation:g} Nm dotted", title_fontsize=8.5)
     return fig
 
 
@@ -231,12 +231,13 @@ def evaluate_designs(paths: Sequence[Path], controllers: Sequence[AnyController]
                      evaluator: Evaluator | None = None) -> list[Design]:
     """Each controller (C1 = C2) evaluated, its shown runs simulated and its loop analysed."""
     evaluator = evaluator or Evaluator()
+    nominal = evaluator.models.nominal
     designs = []
     for label, controller in zip(_labels(paths, controllers), controllers):
         evaluation = evaluator.evaluate(controller)
         runs = simulate_runs(evaluation, {"C1": controller, "C2": controller, "C1=C2": controller},
                              {"C1": label, "C2": label, "C1=C2": label})
-        loops = [analyze_loop(NOMINAL, controller, s) for s in LOOP_SLOPES]
+        loops = [analyze_loop(nominal, controller, s) for s in LOOP_SLOPES]
         designs.append(Design(label, controller, evaluation, runs, loops))
     return designs
 

@@ -43,6 +43,7 @@ from objectives.controller import (
     from_dict,
     save,
 )
+from objectives.models import ModelSets
 from objectives.sensors import SensorView
 from tuner.ccode import c_identifier, write_c
 from tuner.deploy import FORMS_FILE, TABLE_FILE, FormCheck, verdict_lines, verdicts_in, write_forms
@@ -481,7 +482,7 @@ def described(exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial,
 
 
 def export(storage: str, name: str, target: str, out_dir: Path,
-           c_form: str | None = None) -> list[Path]:
+           c_form: str | None = None, models: ModelSets | None = None) -> list[Path]:
     """Write the best controller(s), the Pareto set(s), the trial table(s)
     and the deployable forms, checked.
 
@@ -507,6 +508,9 @@ def export(storage: str, name: str, target: str, out_dir: Path,
         Output folder.
     c_form : str or None
         The form of the C code, or None for none.
+    models : ModelSets or None
+        The study's plant and sets, which the forms are checked on (default
+        the benchmark's).
 
     Returns
     -------
@@ -547,7 +551,10 @@ def export(storage: str, name: str, target: str, out_dir: Path,
             path = out_dir / f"{kind}.csv"
             tables[role][index].to_csv(path, index=False)
             written.append(path)
-    forms_files, checks = write_forms(name, design, out_dir)
+    from objectives.evaluate import Evaluator  # not at import: show needs no simulation
+
+    forms_files, checks = write_forms(name, design, out_dir,
+                                      None if models is None else Evaluator(models=models))
     path = out_dir / "coefficients.txt"
     path.write_text(coefficients_text(name, target, storage, exported, checks))
     written += [path, *forms_files]

@@ -18,6 +18,7 @@ import logging
 import optuna
 
 from objectives.evaluate import Evaluator
+from objectives.uncertainty import write_sets_csv
 from tuner import ahead
 from tuner.cluster_url import cluster_problem, unreachable
 from tuner.errors import InputError
@@ -51,7 +52,18 @@ def check_resumable(loaded: LoadedStudy) -> None:
     for role, stored in existing_definitions(loaded).items():
         if stored is None:
             continue
-        wanted = loaded.study.definition(role, loaded.space)
+        wanted = loaded.definition(role)
+        if stored.get("plant") != wanted.get("plant"):
+            # a digest of every model's numbers: name the plants, not the digests
+            def plant_of(definition: dict) -> str:
+                record = definition.get("plant")
+                return "benchmark" if record is None else f"{record['name']!r} ({record['sha256'][:12]})"
+
+            raise StudyFileError(
+                f"{loaded.path}: field 'plant': the stored study '{loaded.study.study_name(role)}' "
+                f"in {loaded.study.storage_url} was made for the plant and sets "
+                f"{plant_of(stored)}, this file gives {plant_of(wanted)} (use another name or "
+                "storage, or restore the plant and sets files)")
         for key in ("target", "role", "structure", "space", "objectives"):
             if stored.get(key) != wanted[key]:
                 field = "space" if key == "space" else ("target" if key == "role" else key)
@@ -80,6 +92,20 @@ def check_cluster(loaded: LoadedStudy, option: str | None = None) -> None:
     raise InputError(f"{where}: {problem}")
 
 
+def write_model_sets(loaded: LoadedStudy) -> None:
+    """A plant's sets as a CSV of models beside the results (``model_sets.csv``,
+    :func:`objectives.uncertainty.write_sets_csv`), so that the study can be
+    reproduced with ``sets = "results/NAME/model_sets.csv"`` without drawing
+    them again; nothing for the benchmark's shipped sets."""
+    if loaded.models.is_benchmark:
+        return
+    path = loaded.study.results_dir / "model_sets.csv"
+    loaded.study.results_dir.mkdir(parents=True, exist_ok=True)
+    write_sets_csv({name: loaded.models.models[name] for name in ("M1", "M2")}, path)
+    log.info("plant %s: its sets M1 (%d models) and M2 (%d) in %s", loaded.models.name,
+             len(loaded.models.models["M1"]), len(loaded.models.models["M2"]), path)
+
+
 def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | None = None) -> int:
     """Run (or continue) every search of a study file; returns the exit code.
 
@@ -94,7 +120,8 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
     handler = setup_log(settings.results_dir)
     try:
         storage = settings.open_storage()
-        evaluator = Evaluator(n_jobs=settings.n_jobs)
+        evaluator = Evaluator(n_jobs=settings.n_jobs, models=loaded.models)
+        write_model_sets(loaded)
         if (workers == 1 and cluster is None and settings.sampler_name == "cmaes"
                 and settings.early_stopping_on
                 and any(len(settings.objective_names(role)) == 1 for role in settings.roles)):

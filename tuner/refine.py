@@ -277,7 +277,7 @@ def refine_study(loaded: LoadedStudy, top: int, max_iterations: int = 30) -> int
     settings = loaded.study
     studies = load_studies(settings.storage_url, settings.name, settings.target)
     storage = settings.open_storage()
-    evaluator = Evaluator(n_jobs=settings.n_jobs)
+    evaluator = Evaluator(n_jobs=settings.n_jobs, models=loaded.models)
     for role, stored in studies.items():
         study = optuna.load_study(study_name=stored.study_name, storage=storage)
         name = refine_objective(loaded, role)
@@ -285,7 +285,7 @@ def refine_study(loaded: LoadedStudy, top: int, max_iterations: int = 30) -> int
         if not candidates:
             raise InputError(f"{loaded.path}: study '{study.study_name}' has no feasible trial "
                              "with parameters to refine; run it first")
-        surrogate = Surrogate(role, name, n_jobs=settings.n_jobs)
+        surrogate = Surrogate(role, name, n_jobs=settings.n_jobs, models=loaded.models)
         objective = Objective(loaded, role, evaluator)
         print(f"{study.study_name}: refining {len(candidates)} trial(s) on the surrogate "
               f"of {name} (L-BFGS-B, at most {max_iterations} iterations each)")

@@ -247,7 +247,7 @@ def open_role(loaded: LoadedStudy, role: str, storage: TunerStorage, evaluator: 
         # The dashboard's axis labels are a system attribute (set_metric_names).
         storage.create_study_with_attrs(
             study_name, [StudyDirection.MINIMIZE] * len(names),
-            user_attrs={"definition": settings.definition(role, loaded.space)},
+            user_attrs={"definition": loaded.definition(role)},
             system_attrs={"study:metric_names": names})
     except optuna.exceptions.DuplicatedStudyError:
         study = optuna.load_study(study_name=study_name, storage=storage)

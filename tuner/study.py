@@ -24,6 +24,10 @@ from pydantic import (
 
 from objectives import benchmark as bm
 from objectives.controller import Controller, ControllerFileError, load
+from objectives.models import ModelSets, benchmark_model_sets
+from objectives.plant_file import BENCHMARK, PlantFileError
+from objectives.plant_models import load_model_sets, models_record
+from objectives.uncertainty import SetsFileError
 from tuner.cluster_url import cluster_problem
 from tuner.errors import InputError
 from tuner.sampler_kinds import RESTARTS, SAMPLERS, sampler_help
@@ -100,6 +104,11 @@ class Study(BaseModel):
     enqueue: list[str] = Field(default_factory=list)   # controller files, relative to this file
     refine_top: int = Field(default=0, ge=0)      # refine the K best trials after the run
     heartbeat_interval: PositiveInt = 10          # seconds between trial heartbeats
+    plant: str = Field(default="benchmark", min_length=1)   # a plant file, relative to this
+                                                  # file, or the built-in "benchmark"
+    sets: str | None = Field(default=None, min_length=1)   # its uncertainty sets: a CSV of
+                                                  # models or a TOML recipe (default: the
+                                                  # benchmark's, or its recipe around the plant)
     grace_period: PositiveInt | None = None       # seconds before a silent trial is failed
 
     @field_validator("storage")
@@ -223,24 +232,36 @@ class Study(BaseModel):
 
         return open_storage(self.storage_url, self.heartbeat_interval, self.grace_period_s)
 
-    def definition(self, role: str, space: dict) -> dict[str, Any]:
-        """What must not change between runs of one stored study."""
-        return {"name": self.name, "target": self.target, "role": role,
-                "structure": self.structure, "space": space,
-                "objectives": self.objective_names(role),
-                "directions": ["minimize"] * len(self.objective_names(role))}
+    def definition(self, role: str, space: dict, models: ModelSets | None = None
+                   ) -> dict[str, Any]:
+        """What must not change between runs of one stored study; a plant other
+        than the benchmark's adds its record (:func:`objectives.plant_models.models_record`)."""
+        definition = {"name": self.name, "target": self.target, "role": role,
+                      "structure": self.structure, "space": space,
+                      "objectives": self.objective_names(role),
+                      "directions": ["minimize"] * len(self.objective_names(role))}
+        record = None if models is None else models_record(models)
+        if record is not None:
+            definition["plant"] = record
+        return definition
 
 
 class LoadedStudy:
     """A validated study file with its structure, space and enqueued controllers."""
 
     def __init__(self, path: Path, study: Study, structure: Structure, space: dict,
-                 enqueued: list[tuple[str, Controller]]):
+                 enqueued: list[tuple[str, Controller]], models: ModelSets | None = None):
         self.path = path
         self.study = study
         self.structure = structure
         self.space = space
         self.enqueued = enqueued
+        #: What its designs are scored on: the plant's nominal model, sets and limits.
+        self.models = models or benchmark_model_sets()
+
+    def definition(self, role: str) -> dict[str, Any]:
+        """The stored definition of one role's study (:meth:`Study.definition`)."""
+        return self.study.definition(role, self.space, self.models)
 
     def __getstate__(self) -> dict:
         # A structure holds functions made at import; the registry has it by name.
@@ -310,6 +331,7 @@ def load_study_file(path: str | Path) -> LoadedStudy:
     except SpaceError as exc:
         raise StudyFileError(f"{path}: field 'space.{exc.field}': {exc}") from None
 
+    models = _model_sets(path, study)
     enqueued = []
     for i, entry in enumerate(study.enqueue):
         try:  # relative paths are relative to the study file's folder
@@ -323,4 +345,15 @@ def load_study_file(path: str | Path) -> LoadedStudy:
     problem = storage_problem(study.storage_url)
     if problem is not None:
         raise StudyFileError(f"{path}: field 'storage': {problem}")
-    return LoadedStudy(path, study, structure, space, enqueued)
+    return LoadedStudy(path, study, structure, space, enqueued, models)
+
+
+def _model_sets(path: Path, study: Study) -> ModelSets:
+    """The study's plant and sets, paths relative to the study file."""
+    plant = study.plant if study.plant == BENCHMARK else path.parent / study.plant
+    try:
+        return load_model_sets(plant, None if study.sets is None else path.parent / study.sets)
+    except PlantFileError as exc:
+        raise StudyFileError(f"{path}: field 'plant': {exc}") from None
+    except SetsFileError as exc:
+        raise StudyFileError(f"{path}: field 'sets': {exc}") from None

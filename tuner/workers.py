@@ -73,7 +73,8 @@ def work(loaded: LoadedStudy, role: str, seed: int | None, index: int, workers: 
         storage = settings.open_storage()
         study = optuna.load_study(study_name=settings.study_name(role), storage=storage)
         study.sampler = study_sampler(study, loaded, worker_seed(seed, index))
-        evaluator = Evaluator(n_jobs=worker_threads(settings.n_jobs, workers))
+        evaluator = Evaluator(n_jobs=worker_threads(settings.n_jobs, workers),
+                              models=loaded.models)
         if submitted is not None:   # the process's start and imports, or only the queue's
             # (on a cluster, the difference of two machines' clocks as well)
             log.info("process %d: searching %.1f s after the worker was submitted (%.1f s "
@@ -250,7 +251,8 @@ def run_workers(loaded: LoadedStudy, role: str, study: optuna.Study, seed: int |
             if log_handler is not None:
                 label_log(log_handler, f"worker 1/{workers}")
             try:
-                search_role(loaded, role, study, Evaluator(n_jobs=threads), stopper, quiet=True,
+                search_role(loaded, role, study, Evaluator(n_jobs=threads, models=loaded.models),
+                            stopper, quiet=True,
                             callbacks=[watch])
             finally:
                 if log_handler is not None:

@@ -16,7 +16,7 @@ from objectives.controller import Controller, MultiSensorController
 from objectives.cost import c2_share, total_cost
 from objectives.evaluate import RunSpec, role_specs
 from objectives.executor import StridedExecutor
-from objectives.models import Model
+from objectives.models import Model, ModelSets
 from objectives.sensors import Sensor, loop_of
 from objectives.surrogate.realizations import realization_size
 from objectives.surrogate.settings import C2_OBJECTIVES, OBJECTIVES, N, SurrogateSettings
@@ -89,11 +89,15 @@ class Surrogate:
         sweep (fast; about 6 MB per run for a 2-state controller, 140 MB for
         role C2), or recompute each run's forward rollout in the reverse pass
         (slower, a few MB per thread).
+    models : ModelSets, optional
+        The plant's models and limits (default the benchmark's), as the
+        evaluator's.
     """
 
     def __init__(self, role: str, objective: str | None = None,
                  settings: SurrogateSettings = SurrogateSettings(), n_jobs: int | None = None,
-                 n_samples: int = N, compiled: bool = True, store_states: bool = True):
+                 n_samples: int = N, compiled: bool = True, store_states: bool = True,
+                 models: ModelSets | None = None):
         if role not in ("C1", "C2"):
             raise ValueError(f"role must be 'C1' or 'C2', got {role!r}")
         objective = objective or bm.DEFAULT_OBJECTIVE[role]
@@ -109,7 +113,8 @@ class Surrogate:
         self.n_samples = n_samples
         self.compiled = compiled
         self.store_states = store_states
-        self.runs: list[RunSpec] = [s for s in role_specs(role)
+        self.models = models
+        self.runs: list[RunSpec] = [s for s in role_specs(role, models)
                                     if s.regular or settings.robustness_runs]
         self._inputs: dict[tuple[Sensor, ...], np.ndarray] = {}
         self._inputs_lock = threading.Lock()
@@ -190,7 +195,7 @@ class Surrogate:
     @staticmethod
     def _params(controller: Controller | MultiSensorController, run: RunSpec) -> np.ndarray:
         return loop.loop_parameters(run.model.parameter_vector, controller, run.gain,
-                                    run.delay_samples)
+                                    run.delay_samples, run.torque_limit)
 
     def _soft_run(self, controller: Controller | MultiSensorController, run: RunSpec,
                   store: bool) -> tuple[SoftRun | None, np.ndarray | None]:
@@ -240,7 +245,7 @@ class Surrogate:
         if s.spectral_margin_per_s is None:
             return total, grad
         threshold = math.exp(-s.spectral_margin_per_s * bm.SAMPLE_TIME)
-        for run in role_specs(self.role):           # every run, robustness included
+        for run in role_specs(self.role, self.models):   # every run, robustness included
             for slope in constraints.GEAR_SLOPES:
                 rho, _ = spectral_radius_and_gradient(run.model.parameters, controller, slope,
                                                       run.gain, run.delay_samples, gradient=False)

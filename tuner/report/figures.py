@@ -158,10 +158,11 @@ def time_response_figure(time_run: TimeRun, path: Path) -> Path:
               label="u_static (holds the static loads)")
     finite = u[np.isfinite(u)]
     peak = float(np.abs(finite).max()) if finite.size else 1.0
-    ax_u.axhline(bm.TORQUE_LIMIT, color="0.4", linestyle=":", linewidth=1.0)
-    ax_u.axhline(-bm.TORQUE_LIMIT, color="0.4", linestyle=":", linewidth=1.0,
-                 label=f"saturation ±{bm.TORQUE_LIMIT:g} Nm")
-    limit = min(max(peak, 1.0), bm.TORQUE_LIMIT * 1.05)
+    saturation = run.spec.torque_limit   # the plant's
+    ax_u.axhline(saturation, color="0.4", linestyle=":", linewidth=1.0)
+    ax_u.axhline(-saturation, color="0.4", linestyle=":", linewidth=1.0,
+                 label=f"saturation ±{saturation:g} Nm")
+    limit = min(max(peak, 1.0), saturation * 1.05)
     ax_u.set_ylim(-limit * 1.15, limit * 1.6)
     if measures is not None:
         text = (f"T_NOISE = {measures['T_NOISE']:.2f} Nm\nT_MAX = {measures['T_MAX']:.2f} Nm\n"

@@ -21,7 +21,6 @@ from objectives.linear_analysis import (
     analyze_loop,
     is_multi_sensor,
 )
-from objectives.models import NOMINAL, model_sets
 from tuner.errors import InputError
 from tuner.export import best_trial, load_studies, pareto_criteria
 from tuner.records import CONTROLLER
@@ -89,7 +88,9 @@ def design_report(out_dir: Path, c2: AnyController, c1: AnyController | None,
     report = report or Report(out_dir)
     same = c1 is None or c1.key() == c2.key()
     c1 = c2 if c1 is None else c1
-    evaluation = (evaluator or Evaluator()).evaluate(c2, None if same else c1)
+    evaluator = evaluator or Evaluator()
+    models = evaluator.models   # the plant's: the benchmark's unless a plant file says
+    evaluation = evaluator.evaluate(c2, None if same else c1)
     report.evaluation = evaluation
     controllers = {"C1": c1, "C2": c2, "C1=C2": c2}
     if same:
@@ -134,7 +135,7 @@ def design_report(out_dir: Path, c2: AnyController, c1: AnyController | None,
     loops: dict[str, list[LoopAnalysis]] = {}
     blocks.append(Heading("Loop gain, margins and sensitivity (Mnom, linearized)"))
     for role, controller in roles.items():
-        analyses = [analyze_loop(NOMINAL, controller, s) for s in LOOP_SLOPES]
+        analyses = [analyze_loop(models.nominal, controller, s) for s in LOOP_SLOPES]
         loops[role] = analyses
         for a in analyses:
             report.margins[(role, a.slope)] = a.margins
@@ -170,10 +171,10 @@ def design_report(out_dir: Path, c2: AnyController, c1: AnyController | None,
                          "conditionally stable: it goes unstable when its gain drops); the delay margin is the least extra delay that puts a "
                          "gain crossover at -180°.")]
 
-    sets = model_sets()
+    sets = models.models
     highlight = {r.key: r.model.name for r in runs}
     name = FIGURE_FILES["plant"]
-    files.append(plant_figure(NOMINAL, {"M1": sets["M1"], "M2": sets["M2"]}, highlight,
+    files.append(plant_figure(models.nominal, {"M1": sets["M1"], "M2": sets["M2"]}, highlight,
                                       out_dir / name))
     blocks += [Heading("Plant frequency responses (paper Fig. 11-13)"),
                FigureRef(name, "Motor torque to motor acceleration of the linearized plant: Mnom in "
@@ -281,6 +282,7 @@ def study_report(path: Path, out_dir: str | Path | None,
                  evaluator: Evaluator | None = None) -> Report:
     loaded = load_study_file(path)
     settings = loaded.study
+    evaluator = evaluator or Evaluator(models=loaded.models)
     try:
         studies = load_studies(settings.storage_url, settings.name, settings.target)
     except InputError as exc:

@@ -63,6 +63,6 @@ def simulate_runs(evaluation: Evaluation, controllers: dict[str, AnyController],
         controller = controllers[run.spec.controller]
         with np.errstate(all="ignore"):
             response = simulate(run.spec.model.parameter_vector, controller, run.spec.gain,
-                                run.spec.delay_samples)
+                                run.spec.delay_samples, torque_limit=run.spec.torque_limit)
         result.append(TimeRun(key, run, labels[run.spec.controller], response))
     return result
