@@ -8,6 +8,8 @@ floating-point times.
 
 from __future__ import annotations
 
+import tomllib
+from importlib import resources
 from types import MappingProxyType
 
 # --- Plant (paper Table III) -------------------------------------------------
@@ -23,15 +25,11 @@ PARAMETER_NAMES: tuple[str, ...] = (
     "l1", "l2", "l3",                   # mass-to-tool distances [m]
 )
 
-NOMINAL_PARAMETERS = MappingProxyType({
-    "Jm": 5e-3, "Ja1": 2e-3, "Ja2": 0.02, "Ja3": 0.02,
-    "k1_high": 100.0, "k1_low": 16.7, "k1_pos": 0.064,
-    "k2": 110.0, "k3": 80.0,
-    "d1": 0.08, "d2": 0.06, "d3": 0.08,
-    "fm": 6e-3, "fa1": 1e-3, "fa2": 1e-3, "fa3": 1e-3,
-    "n": 220.0,
-    "l1": 0.020, "l2": 0.600, "l3": 1.530,
-})
+#: The plant file ``plants/benchmark.toml`` holds the numbers (read here with
+#: tomllib alone, so this module stays the first to import).
+_PLANT = tomllib.loads(resources.files("objectives").joinpath("plants/benchmark.toml").read_text("utf-8"))
+
+NOMINAL_PARAMETERS = MappingProxyType({k: float(_PLANT["parameters"][k]) for k in PARAMETER_NAMES})
 
 #: Default width [rad] of the softplus-smoothed gear used for gradients only.
 SMOOTH_GEAR_WIDTH = 2e-3
@@ -40,8 +38,8 @@ SMOOTH_GEAR_WIDTH = 2e-3
 
 SAMPLE_TIME = 5e-4            # Ts [s]
 N_SAMPLES = 54_000            # 27 s
-TORQUE_LIMIT = 20.0           # motor torque saturation [Nm]
-DELAY_SAMPLES = 1             # Td = 0.5 ms
+TORQUE_LIMIT = float(_PLANT["torque_limit"])   # motor torque saturation [Nm]: 20
+DELAY_SAMPLES = int(_PLANT["delay_samples"])   # Td = 0.5 ms: 1
 ROBUST_DELAY_SAMPLES = 4      # Td = 2 ms for the delay check
 ROBUST_GAIN = 2.5             # loop-gain factor for the gain check
 #: RK4 substeps per sample (the accuracy floor of BENCHMARK.md §2).
