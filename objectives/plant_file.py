@@ -94,6 +94,11 @@ class Plant:
     source: str = BENCHMARK            # "benchmark" or the file's resolved path
     description: str = ""
 
+    def __post_init__(self) -> None:
+        if len(self.parameters) != len(bm.PARAMETER_NAMES):
+            raise ValueError(f"Plant {self.name!r}: parameters has {len(self.parameters)} values; give the "
+                             f"{len(bm.PARAMETER_NAMES)} of PARAMETER_NAMES in that order")
+
     @property
     def parameter_vector(self) -> np.ndarray:
         return np.array(self.parameters, dtype=float)

@@ -91,6 +91,9 @@ def draw_set(nominal: Sequence[float], recipe: SetRecipe) -> tuple[Model, ...]:
     draw ``u`` of row ``i``, column ``DRAWN_PARAMETERS.index(p)`` of a scrambled
     Sobol design, rounded to four significant digits; k1_pos, n and l1..l3 stay nominal.
     """
+    if len(nominal) != len(bm.PARAMETER_NAMES):
+        raise ValueError(f"draw_set: nominal has {len(nominal)} values; give the "
+                         f"{len(bm.PARAMETER_NAMES)} of PARAMETER_NAMES in that order")
     n = 2 ** math.ceil(math.log2(recipe.count))   # a power of two keeps Sobol's balance
     draws = qmc.Sobol(d=len(DRAWN_PARAMETERS), scramble=True, seed=recipe.seed).random(n)[:recipe.count]
     column = {p: j for j, p in enumerate(DRAWN_PARAMETERS)}

@@ -96,6 +96,8 @@ def test_defaults_and_a_copy_of_the_benchmark(tmp_path):
     assert plant.name == "copy" and plant.torque_limit == bm.TORQUE_LIMIT
     assert plant.delay_samples == bm.DELAY_SAMPLES and plant.is_benchmark
     assert not Plant("x", plant.parameters, delay_samples=2).is_benchmark
+    with pytest.raises(ValueError, match="parameters has 19 values"):
+        Plant("short", plant.parameters[:-1])
 
 
 BAD_FILES = {

@@ -112,6 +112,8 @@ def test_one_model_and_bad_recipes():
     assert len(draw_set(benchmark_plant().parameters, SetRecipe("M1", 1, 0, dict.fromkeys(GROUPS, 0.1)))) == 1
     with pytest.raises(ValueError, match="missing"):
         SetRecipe("M1", 3, 0, {"Jm": 0.1})
+    with pytest.raises(ValueError, match="nominal has 19 values"):
+        draw_set(benchmark_plant().parameters[:-1], BENCHMARK_RECIPES[0])
     with pytest.raises(ValueError, match="count 0"):
         SetRecipe("M1", 0, 0, dict.fromkeys(GROUPS, 0.1))
 
