@@ -262,6 +262,32 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plant(args: argparse.Namespace) -> int:
+    from objectives.models import NOMINAL, model_sets
+    from objectives.plant_file import PlantFileError, load_plant
+    from objectives.uncertainty import SetsFileError, load_sets
+    from tuner.plant_report import check_plant, write_plant_report
+
+    try:
+        plant = load_plant(args.plant)
+        if args.sets:
+            sets, note = load_sets(args.sets, plant), f"sets: {args.sets}"
+        elif plant.parameters == NOMINAL.parameters:   # the shipped sets scale these values
+            sets, note = model_sets(), "sets: the benchmark's M1 and M2 (BENCHMARK.md §7)"
+        else:
+            sets, note = {}, f"no spread: plant {plant.name} has no model sets (give --sets SETS)"
+    except (PlantFileError, SetsFileError) as exc:
+        raise InputError(str(exc)) from None
+    sets = {name: models for name, models in sets.items() if name != "nom"}
+    out_dir = Path(args.out) if args.out else Path("results") / f"plant_{plant.name}"
+    report = write_plant_report(check_plant(plant.name, plant.nominal_model(), sets, [note]),
+                                out_dir)
+    print(report.text)
+    for path in report.files:
+        print(path)
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """A command's parser whose description may be written only when its help
     is shown (``describe``): ``run``'s lists the structures and samplers,
@@ -436,6 +462,26 @@ def build_parser() -> argparse.ArgumentParser:
                          help="two or more controller files")
     compare.add_argument("--out", metavar="DIR", help="output folder (default results/compare)")
     compare.set_defaults(handler=cmd_compare)
+
+    plant = commands.add_parser(
+        "plant", help="check a plant file: resonances, antiresonances and Bode plots",
+        description="Linearize the plant at each gear slope (low, mid, high) and list its "
+                    "resonances (eigenvalues) and antiresonances (zeros of motor torque to "
+                    "motor angle): natural and damped frequency and damping ratio of the "
+                    "nominal model, and their range over the model sets. Writes plant.md and "
+                    "plant.png (Bode magnitude of motor torque to motor angle and to tool "
+                    "position at the low and high slope, the sets' models in grey), to compare "
+                    "with a measured frequency response before tuning.",
+        epilog=_examples("plant benchmark", "plant my_axis.toml --sets my_sets.toml --out "
+                         "results/my_axis_check"))
+    plant.add_argument("plant", metavar="PLANT.toml",
+                       help="plant file, or the word benchmark for the built-in plant")
+    plant.add_argument("--sets", metavar="SETS",
+                       help="model sets file for the spread (default: the benchmark's M1 and "
+                            "M2 for its own plant, none for another)")
+    plant.add_argument("--out", metavar="DIR",
+                       help="output folder (default results/plant_<name>)")
+    plant.set_defaults(handler=cmd_plant)
 
     bench = commands.add_parser(
         "bench", help="measure full evaluations per second",
