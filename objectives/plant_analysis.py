@@ -28,6 +28,7 @@ from typing import Literal
 
 import control
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from objectives.linear_analysis import FrequencyResponse, frequency_response
 from objectives.plant import Slope, linearize
@@ -111,16 +112,52 @@ def modes(parameters: np.ndarray, slope: Slope) -> tuple[Mode, ...]:
     return resonances(parameters, slope) + antiresonances(parameters, slope)
 
 
-def spread(parameter_vectors: Iterable[np.ndarray], slope: Slope) -> tuple[ModeSpread, ...]:
+def _matched(found: Sequence[Mode], reference: Sequence[Mode] | None) -> list[tuple[int, Mode]]:
+    """Each of ``found`` with the index of the ``reference`` mode of its kind it stands for.
+
+    The assignment minimizes the summed distance in log natural frequency
+    (:func:`scipy.optimize.linear_sum_assignment`): with as many modes as the
+    reference it is the order by frequency; a model that lost a mode (one
+    overdamped) keeps the others beside their own reference modes. Without a
+    reference every mode keeps its own index.
+    """
+    if reference is None:
+        return [(mode.index, mode) for mode in found]
+    matched = []
+    for kind in MODE_KINDS:
+        ours = [m for m in found if m.kind == kind]
+        theirs = [m for m in reference if m.kind == kind]
+        if ours and theirs:
+            cost = np.abs(np.log([[m.natural_hz] for m in ours])
+                          - np.log([[r.natural_hz for r in theirs]]))
+            matched += [(theirs[j].index, ours[i]) for i, j in zip(*linear_sum_assignment(cost))]
+    return matched
+
+
+def spread(parameter_vectors: Iterable[np.ndarray], slope: Slope,
+           reference: Sequence[Mode] | None = None) -> tuple[ModeSpread, ...]:
     """Min and max of every mode's natural frequency and damping over the models.
 
-    Modes are matched by kind and index (the i-th resonance of every model);
-    the result is ordered as :func:`modes` is, and empty without models.
+    Parameters
+    ----------
+    parameter_vectors : iterable of numpy.ndarray
+        The models' parameter vectors.
+    slope : str
+        The gear slope.
+    reference : sequence of Mode, optional
+        The modes to match against, e.g. the nominal model's :func:`modes` at
+        ``slope`` (:func:`_matched`); by default a model's i-th mode of a kind
+        counts as mode i (the two agree when no model lost a mode).
+
+    Returns
+    -------
+    tuple of ModeSpread
+        Ordered as :func:`modes` is; empty without models.
     """
     found: dict[tuple[ModeKind, int], list[Mode]] = {}
     for parameters in parameter_vectors:
-        for mode in modes(parameters, slope):
-            found.setdefault((mode.kind, mode.index), []).append(mode)
+        for index, mode in _matched(modes(parameters, slope), reference):
+            found.setdefault((mode.kind, index), []).append(mode)
     return tuple(
         ModeSpread(kind, slope, index,
                    (min(m.natural_hz for m in group), max(m.natural_hz for m in group)),

@@ -144,6 +144,23 @@ def test_spread_brackets_every_model():
     assert spread([], "low") == ()
 
 
+def test_spread_against_a_reference():
+    """Matched to the nominal modes: the same as by order for M2; a model that lost a
+    mode (d3 x 100: the third resonance overdamped) leaves that mode's range alone."""
+    nominal = modes(NOMINAL.parameter_vector, "high")
+    vectors = [m.parameter_vector for m in model_sets()["M2"]]
+    assert spread(vectors, "high", nominal) == spread(vectors, "high")
+    values = dict(bm.NOMINAL_PARAMETERS, d3=100 * bm.NOMINAL_PARAMETERS["d3"])
+    damped = np.array([values[name] for name in bm.PARAMETER_NAMES])
+    lost = modes(damped, "high")
+    assert sum(m.kind == "resonance" for m in lost) == 2
+    ranges = {(r.kind, r.index): r for r in spread([NOMINAL.parameter_vector, damped], "high",
+                                                   nominal)}
+    assert ranges["resonance", 1].models == 1     # the 12.4 Hz mode is the one damped away
+    assert ranges["resonance", 2].models == ranges["resonance", 3].models == 2
+    assert ranges["resonance", 3].natural_hz[0] > 50
+
+
 # --- the command ---------------------------------------------------------------------
 
 

@@ -272,7 +272,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
         plant = load_plant(args.plant)
         if args.sets:
             sets, note = load_sets(args.sets, plant), f"sets: {args.sets}"
-        elif plant.parameters == NOMINAL.parameters:   # the shipped sets scale these values
+        elif args.plant == "benchmark" or tuple(plant.parameters) == NOMINAL.parameters:
+            # the shipped sets scale exactly these values
             sets, note = model_sets(), "sets: the benchmark's M1 and M2 (BENCHMARK.md §7)"
         else:
             sets, note = {}, f"no spread: plant {plant.name} has no model sets (give --sets SETS)"

@@ -71,8 +71,9 @@ def check_plant(name: str, nominal: Model, sets: Mapping[str, Sequence[Model]],
                 notes: Sequence[str] = ()) -> PlantCheck:
     """The modes of ``nominal`` and their spread over each of ``sets`` at every slope."""
     nominal_modes = tuple(m for slope in SLOPES for m in modes(nominal.parameter_vector, slope))
-    spreads = {set_name: tuple(s for slope in SLOPES
-                               for s in spread((m.parameter_vector for m in models), slope))
+    spreads = {set_name: tuple(s for slope in SLOPES for s in spread(
+                   (m.parameter_vector for m in models), slope,
+                   [m for m in nominal_modes if m.slope == slope]))
                for set_name, models in sets.items()}
     return PlantCheck(name, nominal, nominal_modes, {k: tuple(v) for k, v in sets.items()},
                       spreads, tuple(notes))
@@ -80,6 +81,11 @@ def check_plant(name: str, nominal: Model, sets: Mapping[str, Sequence[Model]],
 
 def _range(low: float, high: float, digits: int) -> str:
     return f"{low:.{digits}f}..{high:.{digits}f}"
+
+
+def _partial(spread: ModeSpread, models: int) -> str:
+    """`` (9/10)`` when some of the set's ``models`` lack the mode (overdamped), else ``""``."""
+    return f" ({spread.models}/{models})" if spread.models < models else ""
 
 
 def mode_table(check: PlantCheck) -> Table:
@@ -93,9 +99,11 @@ def mode_table(check: PlantCheck) -> Table:
                           == (mode.kind, mode.slope, mode.index)), None) for s in set_names}
         rows.append([mode.slope, f"{_MODE_LABEL[mode.kind]} {mode.index}",
                      f"{mode.natural_hz:.2f}", f"{mode.damped_hz:.2f}"]
-                    + [_range(*r.natural_hz, 2) if r else "-" for r in found.values()]
+                    + [_range(*r.natural_hz, 2) + _partial(r, len(check.sets[s])) if r else "-"
+                       for s, r in found.items()]
                     + [f"{mode.damping:.3f}"]
-                    + [_range(*r.damping, 3) if r else "-" for r in found.values()])
+                    + [_range(*r.damping, 3) + _partial(r, len(check.sets[s])) if r else "-"
+                       for s, r in found.items()])
     return Table(header, rows, caption=f"Modes of {check.name}, linearized at each gear slope",
                  align="ll" + "r" * (len(header) - 2))
 
