@@ -31,8 +31,6 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from scipy.stats import qmc
-
 from objectives import benchmark as bm
 from objectives.models import Model
 from objectives.plant_file import (
@@ -95,6 +93,8 @@ def draw_set(nominal: Sequence[float], recipe: SetRecipe) -> tuple[Model, ...]:
         raise ValueError(f"draw_set: nominal has {len(nominal)} values; give the "
                          f"{len(bm.PARAMETER_NAMES)} of PARAMETER_NAMES in that order")
     n = 2 ** math.ceil(math.log2(recipe.count))   # a power of two keeps Sobol's balance
+    from scipy.stats import qmc  # 0.8 s to import: only where sets are drawn (not for show)
+
     draws = qmc.Sobol(d=len(DRAWN_PARAMETERS), scramble=True, seed=recipe.seed).random(n)[:recipe.count]
     column = {p: j for j, p in enumerate(DRAWN_PARAMETERS)}
     spread = {p: math.log1p(recipe.ranges[g]) for g, group in GROUPS.items() for p in group}

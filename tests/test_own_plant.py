@@ -77,7 +77,8 @@ def own_study(folder, plant: str, sets: str | None = None, n_trials: int = 6):
 
 
 def test_a_study_on_its_own_plant_runs_exports_and_its_export_re_evaluates_exactly(tmp_path):
-    (tmp_path / "stiff.toml").write_text(plant_text({"k2": 110.0 * 1.3, "Ja2": 0.02 * 0.7}))
+    # a stiffer spring and a heavier arm, on which the reference PID stays feasible
+    (tmp_path / "stiff.toml").write_text(plant_text({"k2": 132.0, "Ja2": 0.024}))
     study_file = own_study(tmp_path, "stiff.toml")
     done = tuner(tmp_path, "run", study_file)
     assert done.returncode == 0, done.stderr
