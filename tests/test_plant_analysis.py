@@ -10,9 +10,6 @@ motor and the first arm mass with the slope of the segment linearized at.
 
 from __future__ import annotations
 
-import dataclasses
-import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -164,61 +161,6 @@ def test_spread_against_a_reference():
 # --- the command ---------------------------------------------------------------------
 
 
-def _stand_in_modules() -> dict[str, types.ModuleType]:
-    """A private stand-in of objectives.plant_file and objectives.uncertainty
-    (their interface only), for as long as they are not in this checkout."""
-    plant_file = types.ModuleType("objectives.plant_file")
-    uncertainty = types.ModuleType("objectives.uncertainty")
-
-    class PlantFileError(ValueError):
-        pass
-
-    class SetsFileError(ValueError):
-        pass
-
-    @dataclasses.dataclass(frozen=True)
-    class Plant:
-        name: str
-        parameters: tuple[float, ...]
-        torque_limit: float
-        delay_samples: int
-        source: str
-
-        @property
-        def parameter_vector(self) -> np.ndarray:
-            return np.array(self.parameters)
-
-        def nominal_model(self):
-            return dataclasses.replace(NOMINAL, parameters=self.parameters)
-
-    def load_plant(path):
-        if str(path) == "benchmark":
-            return Plant("benchmark", NOMINAL.parameters, bm.TORQUE_LIMIT, bm.DELAY_SAMPLES,
-                         "benchmark")
-        raise PlantFileError(f"{path}: no such plant file (stand-in: only 'benchmark')")
-
-    def load_sets(path, plant):
-        raise SetsFileError(f"{path}: no such sets file (stand-in)")
-
-    plant_file.PlantFileError, plant_file.Plant, plant_file.load_plant = (
-        PlantFileError, Plant, load_plant)
-    uncertainty.SetsFileError, uncertainty.load_sets = SetsFileError, load_sets
-    return {"objectives.plant_file": plant_file, "objectives.uncertainty": uncertainty}
-
-
-@pytest.fixture
-def plant_file(monkeypatch):
-    """objectives.plant_file: the real one once merged, else the stand-in."""
-    try:
-        import objectives.plant_file as module
-        import objectives.uncertainty  # noqa: F401
-    except ImportError:
-        for name, stand_in in _stand_in_modules().items():
-            monkeypatch.setitem(sys.modules, name, stand_in)
-        module = sys.modules["objectives.plant_file"]
-    return module
-
-
 def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
     from tuner import cli
 
@@ -227,7 +169,7 @@ def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
     return code, captured.out, captured.err
 
 
-def test_plant_benchmark_prints_the_table_and_writes_its_files(plant_file, tmp_path, capsys):
+def test_plant_benchmark_prints_the_table_and_writes_its_files(tmp_path, capsys):
     code, out, err = run_cli(["plant", "benchmark", "--out", str(tmp_path / "check")], capsys)
     assert (code, err) == (0, "")
     lines = out.splitlines()
@@ -245,7 +187,7 @@ def test_plant_benchmark_prints_the_table_and_writes_its_files(plant_file, tmp_p
     assert "| high | res 1 |" in text and "![" in text
 
 
-def test_plant_default_out_dir(plant_file, tmp_path, capsys, monkeypatch):
+def test_plant_default_out_dir(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     code, out, _ = run_cli(["plant", "benchmark"], capsys)
     assert code == 0
@@ -253,23 +195,35 @@ def test_plant_default_out_dir(plant_file, tmp_path, capsys, monkeypatch):
     assert str(Path("results") / "plant_benchmark" / "plant.png") in out.splitlines()
 
 
-def test_another_plant_has_no_spread_without_sets(plant_file, tmp_path, capsys, monkeypatch):
-    other = plant_file.Plant(name="axis2", parameters=tuple(changed_parameters()),
-                             torque_limit=20.0, delay_samples=1, source="axis2.toml")
-    monkeypatch.setattr(plant_file, "load_plant", lambda path: other)
-    code, out, err = run_cli(["plant", "axis2.toml", "--out", str(tmp_path)], capsys)
+def test_another_plant_gets_the_spread_of_sets_drawn_around_it(tmp_path, capsys):
+    plant = tmp_path / "axis2.toml"
+    values = dict(zip(bm.PARAMETER_NAMES, changed_parameters()))
+    plant.write_text('name = "axis2"\n[parameters]\n'
+                     + "".join(f"{k} = {float(v)!r}\n" for k, v in values.items()))
+    code, out, err = run_cli(["plant", str(plant), "--out", str(tmp_path / "out")], capsys)
     assert (code, err) == (0, "")
-    assert "no spread" in out and "--sets" in out
-    assert "M1" not in next(line for line in out.splitlines() if line.startswith("slope"))
+    assert "drawn around this plant" in out
+    assert "M1 f_n [Hz]" in next(line for line in out.splitlines() if line.startswith("slope"))
+    # the sets of a study on this plant, written as CSV, give the same table
+    from objectives.plant_models import load_model_sets
+    from objectives.uncertainty import write_sets_csv
+
+    drawn = load_model_sets(plant)
+    write_sets_csv({k: drawn.models[k] for k in ("M1", "M2")}, tmp_path / "sets.csv")
+    code, again, _ = run_cli(["plant", str(plant), "--sets", str(tmp_path / "sets.csv"),
+                              "--out", str(tmp_path / "out")], capsys)
+    table = [line for line in out.splitlines() if line.split()[:1] in (["low"], ["high"])]
+    assert code == 0 and table == [line for line in again.splitlines()
+                                   if line.split()[:1] in (["low"], ["high"])]
 
 
-def test_plant_bad_path_is_one_line(plant_file, tmp_path):
+def test_plant_bad_path_is_one_line(tmp_path):
     code, err = cli_in_process(["plant", str(tmp_path / "missing.toml")])
     assert code == 2
     assert err.count("\n") == 1 and "missing.toml" in err and "Traceback" not in err
 
 
-def test_plant_unwritable_out_is_one_line(plant_file, tmp_path):
+def test_plant_unwritable_out_is_one_line(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     code, err = cli_in_process(["plant", "benchmark", "--out", str(blocker / "sub")])

@@ -110,7 +110,7 @@ def _plant_options(parser: argparse.ArgumentParser) -> None:
                              "the benchmark's, or its recipe drawn around --plant)")
 
 
-def _models(args: argparse.Namespace):   # -> ModelSets, imported lazily
+def _models(args: argparse.Namespace, plant_option: str = "--plant: "):   # -> ModelSets
     """The plant and sets of ``--plant`` and ``--sets``; one-line errors."""
     from objectives.plant_file import PlantFileError
     from objectives.plant_models import load_model_sets
@@ -119,7 +119,7 @@ def _models(args: argparse.Namespace):   # -> ModelSets, imported lazily
     try:
         return load_model_sets(args.plant, args.sets)
     except PlantFileError as exc:
-        raise InputError(f"--plant: {exc}") from None
+        raise InputError(f"{plant_option}{exc}") from None
     except SetsFileError as exc:
         raise InputError(f"--sets: {exc}") from None
 
@@ -295,26 +295,19 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_plant(args: argparse.Namespace) -> int:
-    from objectives.models import NOMINAL, model_sets
-    from objectives.plant_file import PlantFileError, load_plant
-    from objectives.uncertainty import SetsFileError, load_sets
     from tuner.plant_report import check_plant, write_plant_report
 
-    try:
-        plant = load_plant(args.plant)
-        if args.sets:
-            sets, note = load_sets(args.sets, plant), f"sets: {args.sets}"
-        elif args.plant == "benchmark" or tuple(plant.parameters) == NOMINAL.parameters:
-            # the shipped sets scale exactly these values
-            sets, note = model_sets(), "sets: the benchmark's M1 and M2 (BENCHMARK.md §7)"
-        else:
-            sets, note = {}, f"no spread: plant {plant.name} has no model sets (give --sets SETS)"
-    except (PlantFileError, SetsFileError) as exc:
-        raise InputError(str(exc)) from None
-    sets = {name: models for name, models in sets.items() if name != "nom"}
-    out_dir = Path(args.out) if args.out else Path("results") / f"plant_{plant.name}"
-    report = write_plant_report(check_plant(plant.name, plant.nominal_model(), sets, [note]),
-                                out_dir)
+    models = _models(args, plant_option="")   # the plant file is the argument
+    if args.sets:
+        note = f"sets: {args.sets}"
+    elif models.is_benchmark:
+        note = "sets: the benchmark's M1 and M2 (BENCHMARK.md §7)"
+    else:
+        note = ("sets: M1 and M2 drawn around this plant by the benchmark's recipe "
+                "(BENCHMARK.md §7), as a study without 'sets' draws them")
+    sets = {name: models.models[name] for name in ("M1", "M2")}
+    out_dir = Path(args.out) if args.out else Path("results") / f"plant_{models.name}"
+    report = write_plant_report(check_plant(models.name, models.nominal, sets, [note]), out_dir)
     print(report.text)
     for path in report.files:
         print(path)
