@@ -15,7 +15,7 @@ the medians over the pairs of
 and the ratios new / old. ``--jobs 2`` (both cores) is the issue's setting
 for trials/s; ms outside simulation is measured with one thread.
 
-    python bench/trial_cost.py [--seconds 60] [--pairs 3] [--jobs 2]
+    python bench/trial_cost.py [--seconds 60] [--pairs 3] [--jobs 2] [--jobs-only]
 """
 
 from __future__ import annotations
@@ -152,6 +152,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="wall time of each run")
     parser.add_argument("--pairs", type=int, default=3, help="alternating pairs per setting")
     parser.add_argument("--jobs", type=int, default=2, help="threads per evaluation")
+    parser.add_argument("--jobs-only", action="store_true",
+                        help="measure n_jobs = --jobs alone (skip the one-thread setting)")
     args = parser.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     folder = Path(tempfile.mkdtemp(prefix="trial_cost_"))
@@ -163,7 +165,7 @@ def main() -> None:
         print(f"{STUDY}, seed 1, {args.seconds:g} s per run, {args.pairs} alternating pairs "
               f"per setting; one run (54,000 samples, compiled): "
               + ", ".join(f"{name} {t * 1e3:.2f} ms" for name, t in run_s.items()))
-        for jobs in sorted({1, args.jobs}):
+        for jobs in [args.jobs] if args.jobs_only else sorted({1, args.jobs}):
             rows: dict[str, list[Outcome]] = {name: [] for name in engines}
             for pair in range(args.pairs):
                 names = list(engines) if pair % 2 == 0 else list(reversed(engines))

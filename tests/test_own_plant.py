@@ -147,3 +147,45 @@ def test_evaluate_and_compare_take_a_plant_and_refuse_a_bad_one_in_one_line(tmp_
         assert done.returncode == 2, done.stderr
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and "--plant" in lines[0] and "k1_low" in lines[0], lines
+
+
+def test_a_two_sensor_design_scores_on_its_own_plant(tmp_path):
+    # tool-acceleration feedback: the second sensor reads the same plant
+    acc_best = ROOT / "results" / "designs" / "acc_best" / "controller.json"
+    (tmp_path / "stiff.toml").write_text(plant_text({"k2": 132.0, "Ja2": 0.024}))
+    own = tuner(tmp_path, "evaluate", acc_best, "--plant", tmp_path / "stiff.toml", "--json")
+    assert own.returncode == 0, own.stderr
+    models = load_model_sets(tmp_path / "stiff.toml")
+    expected = Evaluator(models=models).evaluate(load_controller(acc_best)).to_dict()
+    assert json.loads(own.stdout)["V"] == expected["V"]
+    built_in = json.loads(tuner(tmp_path, "evaluate", acc_best, "--json").stdout)
+    assert built_in["V"] != expected["V"]
+
+
+@pytest.mark.slow
+def test_refine_on_its_own_plant_scores_on_that_plant(tmp_path):
+    (tmp_path / "stiff.toml").write_text(plant_text({"k2": 132.0, "Ja2": 0.024}))
+    study_file = own_study(tmp_path, "stiff.toml", n_trials=1)
+    assert tuner(tmp_path, "run", study_file).returncode == 0
+    refined = tuner(tmp_path, "refine", study_file, "--top", "1", "--iterations", "3",
+                    timeout=900)
+    assert refined.returncode == 0, refined.stderr
+    import optuna
+
+    study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{tmp_path}/tiny.db")
+    models = load_model_sets(tmp_path / "stiff.toml")
+    from objectives.controller import from_dict
+
+    for trial in study.trials:
+        if trial.values and "controller" in trial.user_attrs:
+            evaluation = Evaluator(n_jobs=1, models=models).evaluate_role(
+                from_dict(trial.user_attrs["controller"]), "C2")
+            assert trial.user_attrs["V_C2"] == evaluation.V_C2, trial.number
+    # the surrogate it refined on is this plant's, not the benchmark's
+    from objectives.surrogate import Surrogate
+
+    start = from_dict(study.trials[0].user_attrs["controller"])
+    printed = float(refined.stdout.split("trial 0: surrogate ")[1].split(" ->")[0])
+    own = Surrogate("C2", n_jobs=2, models=models).value(start)
+    benchmark = Surrogate("C2", n_jobs=2).value(start)
+    assert abs(own - printed) <= 5.1e-5 and abs(benchmark - own) > 1e-3, (own, benchmark, printed)
