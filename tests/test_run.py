@@ -303,7 +303,7 @@ def test_ctrl_c_sigterm_and_sighup_stop_after_the_current_trial(tmp_path, sent):
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "studies").glob("*.toml")))
 def test_shipped_studies_run(tmp_path, name):
     """Each shipped study, cut to three trials, runs and exports; its first
-    trial is the reference PID, feasible."""
+    trial is the reference PID, feasible on the benchmark's plant."""
     import tomllib
 
     settings = tomllib.loads((ROOT / "studies" / f"{name}.toml").read_text())
@@ -311,6 +311,9 @@ def test_shipped_studies_run(tmp_path, name):
                     enqueue=[str(REFERENCE)])
     settings.pop("timeout", None)
     settings.pop("results", None)
+    for key in ("plant", "sets"):   # relative to the shipped file's folder
+        if key in settings and settings[key] != "benchmark":
+            settings[key] = str(ROOT / "studies" / settings[key])
     lines = [f"{k} = {json.dumps(v)}" for k, v in settings.items() if k != "space"]
     lines += ["[space]"] + [f"{k} = {json.dumps(v)}" for k, v in settings.get("space", {}).items()]
     study_file = tmp_path / f"{name}.toml"
@@ -323,7 +326,9 @@ def test_shipped_studies_run(tmp_path, name):
         # n_trials counts trials completed and stopped early.
         assert len(trials) == 3
         assert all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials)
-        assert trials[0].user_attrs["source"].startswith("enqueued") and trials[0].user_attrs["feasible"]
+        assert trials[0].user_attrs["source"].startswith("enqueued")
+        # the reference PID is feasible on the benchmark's plant (not on stiff_axis)
+        assert trials[0].user_attrs["feasible"] == ("plant" not in settings)
     assert tuner(tmp_path, "export", study_file).returncode == 0
     assert any((tmp_path / "results" / name).glob("best_controller*.json"))
 
