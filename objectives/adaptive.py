@@ -14,13 +14,13 @@ import numpy as np
 import scipy.integrate
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import AnyController
 from objectives.loop import Response
 from objectives.plant import N_STATES, OUTPUTS, rhs_function, tool_position
 from objectives.sensors import loop_of
 
 
-def simulate_adaptive(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
+def simulate_adaptive(model_parameters: np.ndarray, controller: AnyController,
                       inputs: np.ndarray, delay_samples: int = bm.DELAY_SAMPLES, gain: float = 1.0,
                       method: str = "RK45", rtol: float = 1e-3, atol: float = 1e-6,
                       torque_limit: float = bm.TORQUE_LIMIT) -> Response:

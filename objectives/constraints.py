@@ -21,7 +21,7 @@ import numpy as np
 import scipy.linalg
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import AnyController, MultiSensorController
 from objectives.plant import Slope, linearize, linearize_output
 from objectives.sensors import loop_of
 
@@ -70,7 +70,7 @@ def discrete_plant(parameters: tuple[float, ...], slope: Slope) -> tuple[np.ndar
     return exponential[:n, :n], exponential[:n, n]
 
 
-def closed_loop_matrix(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
+def closed_loop_matrix(parameters: tuple[float, ...], controller: AnyController,
                        slope: Slope, gain: float = 1.0,
                        delay_samples: int = bm.DELAY_SAMPLES) -> np.ndarray:
     """Linear discrete closed loop, states ``[x (8), one delay line (d) per sensor, xc]``.
@@ -119,7 +119,7 @@ def spectral_radius_name(slope: str) -> str:
     return f"spectral radius < {bm.SPECTRAL_RADIUS_LIMIT:g} (k1_{slope})"
 
 
-def spectral_radius(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
+def spectral_radius(parameters: tuple[float, ...], controller: AnyController,
                     slope: Slope, gain: float = 1.0,
                     delay_samples: int = bm.DELAY_SAMPLES) -> float:
     """max |eig| of :func:`closed_loop_matrix` (inf if it has non-finite entries).
@@ -136,7 +136,7 @@ def spectral_radius(parameters: tuple[float, ...], controller: Controller | Mult
                                                   delay_samples)))
 
 
-def spectral_radii(parameters: tuple[float, ...], controller: Controller | MultiSensorController,
+def spectral_radii(parameters: tuple[float, ...], controller: AnyController,
                    gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES) -> dict[str, float]:
     """``{slope: spectral_radius(parameters, controller, slope, gain, delay_samples)}``
     for every slope of :data:`GEAR_SLOPES`, the same values bit for bit.
@@ -149,7 +149,7 @@ def spectral_radii(parameters: tuple[float, ...], controller: Controller | Multi
 
 
 def spectral_radii_many(cases: Sequence[tuple[tuple[float, ...], float, int]],
-                        controller: Controller | MultiSensorController) -> list[dict[str, float]]:
+                        controller: AnyController) -> list[dict[str, float]]:
     """:func:`spectral_radii` of each ``(parameters, gain, delay_samples)`` in
     ``cases`` (e.g. every run of an evaluation), in order.
 
@@ -171,8 +171,8 @@ def spectral_radii_many(cases: Sequence[tuple[tuple[float, ...], float, int]],
     return [{slope: max(silent, r) for slope, r in zip(GEAR_SLOPES, row)} for row in per_case]
 
 
-def _acting(controller: Controller | MultiSensorController
-            ) -> tuple[float, Controller | MultiSensorController]:
+def _acting(controller: AnyController
+            ) -> tuple[float, AnyController]:
     """``(radius, controller)``: of a multi-sensor controller whose only acting
     part is the motor's, the largest radius of its silent parts and that part
     (see :func:`spectral_radius`); of any other controller, 0 and itself."""

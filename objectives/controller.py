@@ -5,7 +5,10 @@ LTI system with zero initial state; :class:`Controller` keeps the file form
 and its state-space realization ``xc+ = A xc + B e``, ``u = C xc + D e``.
 A ``two_sensor`` file (BENCHMARK.md §9) holds one such controller per sensor
 of the tool-acceleration loop, ``u = Cm(e_m) + Ca(e_a)``:
-:class:`MultiSensorController`. This module is the only reader and writer of
+:class:`MultiSensorController`. An ``ss_multi`` file is one state space with
+an input per sensor and a shared state, ``xc+ = A xc + B e``, ``u = C xc + D e``
+with ``e = (e_m, e_a, ..)``: :class:`MultiInputController` (e.g. an observer
+reading both sensors). This module is the only reader and writer of
 controller files.
 """
 
@@ -29,7 +32,9 @@ STRUCTURES = ("pid", "tf", "ss")
 #: parts they hold, in the order of the controller's inputs
 #: (:func:`register_controller_type` adds one).
 MULTI_SENSOR_TYPES: dict[str, tuple[str, ...]] = {"two_sensor": ("motor", "tool_acceleration")}
-_BUILTIN_TYPES = frozenset(MULTI_SENSOR_TYPES)
+#: The general multi-input state-space file type (:class:`MultiInputController`).
+SS_MULTI = "ss_multi"
+_BUILTIN_TYPES = frozenset(MULTI_SENSOR_TYPES) | {SS_MULTI}
 #: The highest controller order accepted. The compiled loop's size and build
 #: time grow with it (order 60 takes 20 s to build, order 500 over 400 s and
 #: 3 GB); the benchmark's own designs are of order 3 to 13.
@@ -43,7 +48,8 @@ MAX_MAGNITUDE = 1e50
 MAX_FILE_BYTES = 1_000_000
 #: The longest ``name`` or ``description`` accepted, characters.
 MAX_TEXT_CHARS = 10_000
-_REQUIRED = {"pid": ("Kp", "Ki", "Kd", "Tf"), "tf": ("num", "den"), "ss": ("A", "B", "C", "D")}
+_REQUIRED = {"pid": ("Kp", "Ki", "Kd", "Tf"), "tf": ("num", "den"), "ss": ("A", "B", "C", "D"),
+             SS_MULTI: ("sensors", "A", "B", "C", "D")}
 _OPTIONAL = ("type", "Ts", "name", "description", "provenance")
 #: The key of a controller file's provenance (:class:`Provenance`): the
 #: structure and parameters it was realized from. Only the matrices (or the
@@ -66,7 +72,7 @@ class Provenance:
                 "space": self.space}
 
 
-def provenance_of(controller: Controller | MultiSensorController) -> Provenance | None:
+def provenance_of(controller: AnyController) -> Provenance | None:
     """The controller file's :class:`Provenance`, None if it has none."""
     value = controller.spec.get(PROVENANCE)
     if value is None:
@@ -111,8 +117,28 @@ class ControllerFileError(ControllerError):
         self.problem = problem
 
 
+class _StateSpaceFile:
+    """What a controller held as one state space (``spec`` and ``A``) shares:
+    its order, its file type and its file form."""
+
+    spec: dict[str, Any]
+    A: np.ndarray
+
+    @property
+    def order(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def structure(self) -> str:
+        return self.spec["type"]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The controller-file form, with ``Ts``."""
+        return {**self.spec, "Ts": bm.SAMPLE_TIME}
+
+
 @dataclass(frozen=True, eq=False)
-class Controller:
+class Controller(_StateSpaceFile):
     """A discrete controller, as written in its file and as a state space."""
 
     spec: dict[str, Any]
@@ -124,14 +150,6 @@ class Controller:
     #: The sensors it reads (:mod:`objectives.sensors`), in input order.
     sensors = ("motor",)
 
-    @property
-    def order(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def structure(self) -> str:
-        return self.spec["type"]
-
     def realization(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(A, B, C, D)`` with one column of ``B`` (order x 1) and entry of ``D``
         per sensor: the form the loop is built from."""
@@ -141,10 +159,6 @@ class Controller:
     def silent(self) -> bool:
         """Whether its output is identically zero (``C = 0``, ``D = 0``), whatever its input."""
         return self.D == 0 and not np.any(self.C)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The controller-file form, with ``Ts``."""
-        return {**self.spec, "Ts": bm.SAMPLE_TIME}
 
     def transfer_function(self) -> tuple[np.ndarray, np.ndarray]:
         """``(num, den)`` in powers of z^-1, ``den[0] = 1``, of equal length.
@@ -210,6 +224,49 @@ class MultiSensorController:
 
     def key(self) -> tuple:
         return (self.structure,) + tuple(part.key() for part in self.parts.values())
+
+
+@dataclass(frozen=True, eq=False)
+class MultiInputController(_StateSpaceFile):
+    """One state space with an input per sensor: ``xc+ = A xc + B e``,
+    ``u = C xc + D e``, ``e = (e_j)`` in the order of :attr:`sensors` (an
+    ``ss_multi`` file). Unlike :class:`MultiSensorController` the inputs share
+    one state, so it has no separate parts; :meth:`columns` gives each input's
+    SISO system (all of the full order)."""
+
+    spec: dict[str, Any]
+    A: np.ndarray = field(repr=False)
+    B: np.ndarray = field(repr=False)    # order x sensors
+    C: np.ndarray = field(repr=False)
+    D: np.ndarray = field(repr=False)    # one entry per sensor
+
+    @property
+    def sensors(self) -> tuple[str, ...]:
+        return tuple(self.spec["sensors"])
+
+    @property
+    def silent(self) -> bool:
+        """Whether its output is identically zero (``C = 0``, ``D = 0``)."""
+        return not (np.any(self.C) or np.any(self.D))
+
+    def realization(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, C, D)`` as stored: ``B`` order x sensors, ``D`` one entry per sensor."""
+        return self.A, self.B, self.C, self.D
+
+    def columns(self) -> dict[str, Controller]:
+        """Each sensor's channel ``e_j -> u`` alone, an ``ss`` :class:`Controller`
+        of the full order (their outputs sum to this controller's)."""
+        return {name: state_space_controller(self.A, self.B[:, j], self.C, self.D[j])
+                for j, name in enumerate(self.sensors)}
+
+    def key(self) -> tuple:
+        """Identity of the realized system (for de-duplicating runs)."""
+        return (self.structure, self.sensors, self.A.tobytes(), self.B.tobytes(),
+                self.C.tobytes(), self.D.tobytes())
+
+
+#: Any controller a file describes.
+AnyController = Controller | MultiSensorController | MultiInputController
 
 
 def _shown(value: Any, limit: int = 60) -> str:
@@ -316,6 +373,22 @@ def state_space_controller(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: float
     return Controller(spec, np.ascontiguousarray(A), B, C, D)
 
 
+def multi_input_controller(sensors: tuple[str, ...], A: np.ndarray, B: np.ndarray, C: np.ndarray,
+                           D: np.ndarray, description: str | None = None) -> MultiInputController:
+    """The ``ss_multi`` controller ``(A, B, C, D)`` reading ``sensors``, as
+    ``from_dict`` of its file form would give it (``B`` order x sensors, ``D``
+    one entry per sensor). Goes through :func:`from_dict`, so every check of
+    a file applies."""
+    spec: dict[str, Any] = {"type": SS_MULTI, "sensors": list(sensors),
+                            "A": np.asarray(A, dtype=float).tolist(),
+                            "B": np.asarray(B, dtype=float).tolist(),
+                            "C": np.asarray(C, dtype=float).ravel().tolist(),
+                            "D": np.asarray(D, dtype=float).ravel().tolist()}
+    if description is not None:
+        spec["description"] = description
+    return cast(MultiInputController, from_dict(spec))
+
+
 def register_controller_type(kind: str, sensors: tuple[str, ...]) -> None:
     """Make ``kind`` a controller-file type with one part per sensor of ``sensors``.
 
@@ -334,7 +407,7 @@ def register_controller_type(kind: str, sensors: tuple[str, ...]) -> None:
         is unknown or given twice.
     """
     sensors = tuple(sensors)
-    if kind in STRUCTURES or MULTI_SENSOR_TYPES.get(kind, sensors) != sensors:
+    if kind in STRUCTURES or kind == SS_MULTI or MULTI_SENSOR_TYPES.get(kind, sensors) != sensors:
         raise ValueError(f"controller type {kind!r} is taken")
     loop_of(sensors)    # raises for an unknown or repeated sensor
     MULTI_SENSOR_TYPES[kind] = sensors
@@ -406,12 +479,71 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return obj
 
 
-def from_dict(spec: Any) -> Controller | MultiSensorController:
+def from_dict(spec: Any) -> AnyController:
     """Validate a controller description (the file's JSON object)."""
-    if isinstance(spec, dict) and isinstance(spec.get("type"), str) \
-            and spec["type"] in MULTI_SENSOR_TYPES:
-        return _multi_sensor_from_dict(spec)
+    if isinstance(spec, dict) and isinstance(spec.get("type"), str):
+        if spec["type"] in MULTI_SENSOR_TYPES:
+            return _multi_sensor_from_dict(spec)
+        if spec["type"] == SS_MULTI:
+            return _multi_input_from_dict(spec)
     return _single_from_dict(spec)
+
+
+def _sensor_names(spec: dict) -> list[str]:
+    """The checked ``sensors`` of an ``ss_multi`` file: registered, none twice."""
+    names = spec["sensors"]
+    if not (isinstance(names, list) and names and all(isinstance(n, str) for n in names)):
+        raise ControllerError(f"'sensors' must be a non-empty list of sensor names like "
+                              f"[\"motor\", \"tool_acceleration\"], got {_shown(names)}")
+    try:
+        loop_of(tuple(names))
+    except ValueError as exc:
+        raise ControllerError(f"'sensors': {exc}") from None
+    return list(names)
+
+
+def _multi_input_from_dict(spec: dict) -> MultiInputController:
+    _check_keys(spec, SS_MULTI)
+    names = _sensor_names(spec)
+    k = len(names)
+    A, B, C, D = (_array(spec, key) for key in ("A", "B", "C", "D"))
+    n = C.size
+    if C.ndim > 1:
+        raise ControllerError(f"'C' must be a list of numbers (one per state), "
+                              f"got shape {'x'.join(map(str, C.shape))}")
+    _check_order(n)
+    if n == 0:   # a static gain: no states
+        A, B = A.reshape(0, 0) if A.size == 0 else A, B.reshape(0, k) if B.size == 0 else B
+    if A.shape != (n, n):
+        raise ControllerError(f"'A' must be {n}x{n} to match 'C' of length {n}, "
+                              f"got shape {'x'.join(map(str, A.shape))}")
+    if B.shape != (n, k):
+        raise ControllerError(f"'B' must be {n}x{k} (a row per state, a column per sensor: "
+                              f"{', '.join(names)}), got shape {'x'.join(map(str, B.shape))}")
+    if D.shape != (k,):
+        raise ControllerError(f"'D' must be a list of {k} numbers (one per sensor: "
+                              f"{', '.join(names)}), got {_shown(spec['D'])}")
+    clean: dict[str, Any] = {"type": SS_MULTI, "sensors": names, "A": A.tolist(),
+                             "B": B.tolist(), "C": C.tolist(), "D": D.tolist(), **_texts(spec)}
+    if PROVENANCE in spec:
+        clean[PROVENANCE] = _provenance(spec[PROVENANCE])
+    return MultiInputController(clean, np.ascontiguousarray(A), np.ascontiguousarray(B),
+                                np.ascontiguousarray(C), np.ascontiguousarray(D))
+
+
+def _check_keys(spec: dict, kind: str) -> None:
+    """Refuse a file of ``kind`` with a missing or an unknown key, check its ``Ts``."""
+    missing = [k for k in _REQUIRED[kind] if k not in spec]
+    if missing:
+        raise ControllerError(f"missing key{'s' if len(missing) > 1 else ''} "
+                              f"{', '.join(repr(k) for k in missing)} for type '{kind}'")
+    unknown = [k for k in spec if k not in _REQUIRED[kind] and k not in _OPTIONAL]
+    if unknown:
+        raise ControllerError(f"unknown key{'s' if len(unknown) > 1 else ''} "
+                              f"{', '.join(repr(k) for k in unknown)} for type '{kind}' "
+                              f"(allowed: {', '.join(_REQUIRED[kind] + _OPTIONAL)})")
+    if "Ts" in spec:
+        _check_sample_time(spec)
 
 
 def _multi_sensor_from_dict(spec: dict) -> MultiSensorController:
@@ -455,7 +587,7 @@ def _check_sample_time(spec: dict) -> None:
 
 
 def _single_from_dict(spec: Any) -> Controller:
-    types = ", ".join(STRUCTURES + tuple(MULTI_SENSOR_TYPES))
+    types = ", ".join(STRUCTURES + tuple(MULTI_SENSOR_TYPES) + (SS_MULTI,))
     if not isinstance(spec, dict):
         raise ControllerError("a controller must be a JSON object like {\"type\": \"pid\", ...}")
     kind = spec.get("type")
@@ -463,22 +595,12 @@ def _single_from_dict(spec: Any) -> Controller:
         raise ControllerError(f"missing key 'type' (one of {types})")
     if not isinstance(kind, str):
         raise ControllerError(f"'type' must be a string, one of {types}; got {_shown(kind)}")
-    if kind in MULTI_SENSOR_TYPES:
+    if kind in MULTI_SENSOR_TYPES or kind == SS_MULTI:
         raise ControllerError(f"type '{kind}' cannot be a part of another controller "
                               f"(use one of {', '.join(STRUCTURES)})")
     if kind not in STRUCTURES:
         raise ControllerError(f"unknown type {json.dumps(kind)} (use one of {types})")
-    missing = [k for k in _REQUIRED[kind] if k not in spec]
-    if missing:
-        raise ControllerError(f"missing key{'s' if len(missing) > 1 else ''} "
-                              f"{', '.join(repr(k) for k in missing)} for type '{kind}'")
-    unknown = [k for k in spec if k not in _REQUIRED[kind] and k not in _OPTIONAL]
-    if unknown:
-        raise ControllerError(f"unknown key{'s' if len(unknown) > 1 else ''} "
-                              f"{', '.join(repr(k) for k in unknown)} for type '{kind}' "
-                              f"(allowed: {', '.join(_REQUIRED[kind] + _OPTIONAL)})")
-    if "Ts" in spec:
-        _check_sample_time(spec)
+    _check_keys(spec, kind)
 
     if kind == "pid":
         Kp, Ki, Kd, Tf = (_number(spec, k) for k in _REQUIRED["pid"])
@@ -530,7 +652,7 @@ def _single_from_dict(spec: Any) -> Controller:
                       np.asarray(C, dtype=float), float(D))
 
 
-def load(path: str | Path) -> Controller | MultiSensorController:
+def load(path: str | Path) -> AnyController:
     """Read a controller file; raises :class:`ControllerFileError` naming the file."""
     if "\0" in str(path):   # os.stat would raise ValueError
         raise ControllerFileError(str(path).replace("\0", "\\x00"),
@@ -566,6 +688,6 @@ def load(path: str | Path) -> Controller | MultiSensorController:
         raise ControllerFileError(path, str(exc)) from None
 
 
-def save(controller: Controller | MultiSensorController, path: str | Path) -> None:
+def save(controller: AnyController, path: str | Path) -> None:
     """Write ``controller`` in the controller-file format."""
     Path(path).write_text(json.dumps(controller.to_dict(), indent=1) + "\n")

@@ -20,7 +20,7 @@ import numpy as np
 
 from objectives import benchmark as bm
 from objectives.compiled import compile_library, fill_template, load_symbol
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import AnyController
 from objectives.kernels import KERNEL_FLAGS, KernelError, zoh_kernel
 from objectives.loop import (
     _SEGMENT_SIZE,
@@ -153,7 +153,7 @@ class LaneSimulation:
     """
 
     def __init__(self, lanes: LaneRollout, cases: Sequence[tuple[np.ndarray, float, int]],
-                 controller: Controller | MultiSensorController,
+                 controller: AnyController,
                  torque_limit: float = bm.TORQUE_LIMIT):
         if not 1 <= len(cases) <= lanes.lanes:
             raise ValueError(f"1..{lanes.lanes} runs, got {len(cases)}")
@@ -228,7 +228,7 @@ def lane_rollout(order: int, sensors: tuple[Sensor, ...] = MOTOR_ONLY,
 
 
 def simulate_many(cases: Sequence[tuple[np.ndarray, float, int]],
-                  controller: Controller | MultiSensorController, compiled: bool = True,
+                  controller: AnyController, compiled: bool = True,
                   method: str = "exact", torque_limit: float = bm.TORQUE_LIMIT) -> list[Response]:
     """:func:`simulate` of one controller on several ``(model_parameters, gain,
     delay_samples)``, in groups of :data:`LANES` side by side where the lockstep

@@ -19,7 +19,8 @@ report and compare pages show is computed here.
   channel, ``L = L_m + L_a`` with ``L_m = C_m(z) z^-1 G_qm(z)`` and ``L_a =
   C_a(z) z^-1 G_a(z)``, ``G_a`` the linearized plant with the tool-acceleration
   output (:func:`objectives.plant.linearize_output`); the margins and ``S`` are
-  those of the total ``L``, the channels are shown beside it;
+  those of the total ``L``, the channels are shown beside it; an ``ss_multi``
+  controller's channels are its inputs' columns ``(A, B[:, j], C, D[j])``;
 * the torque-to-motor-acceleration response ``(A, B, A[4, :], B[4, :])``
   (paper Fig. 11-13).
 """
@@ -35,7 +36,7 @@ import numpy as np
 
 from objectives import benchmark as bm
 from objectives import constraints
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import AnyController, Controller, MultiInputController, MultiSensorController
 from objectives.models import Model
 from objectives.plant import Slope, linearize, linearize_output
 from objectives.sensors import SensorView, loop_of
@@ -72,9 +73,6 @@ def frequency_grid_hz(f_min: float = 0.1, f_max: float | None = None,
     return np.logspace(math.log10(f_min), math.log10(f_max), points)
 
 
-#: A motor-only or a multi-sensor (``two_sensor``) controller.
-AnyController = Controller | MultiSensorController
-
 #: Where each sensor channel's loop-gain phase starts (see :func:`frequency_response`),
 #: its :attr:`Sensor.phase_from`: the motor channel holds the integrators of the total
 #: L (-360, as L); the acceleration does not see the rigid-body double integrator, so
@@ -84,9 +82,12 @@ CHANNEL_PHASE_FROM: SensorView[float] = SensorView(lambda sensor: sensor.phase_f
 
 def controller_parts(controller: AnyController) -> dict[str, Controller]:
     """The SISO parts of a controller by sensor name: ``{"motor": controller}`` for a
-    motor-only controller, ``controller.parts`` for a multi-sensor one."""
+    motor-only controller, ``controller.parts`` for a multi-sensor one, each input's
+    channel (:meth:`MultiInputController.columns`, full order) for an ``ss_multi`` one."""
     if isinstance(controller, MultiSensorController):
         return dict(controller.parts)
+    if isinstance(controller, MultiInputController):
+        return controller.columns()
     return {"motor": controller}
 
 

@@ -50,7 +50,7 @@ import scipy.linalg
 
 from objectives import benchmark as bm
 from objectives.compiled import cache_dir, compile_library, fill_template, load_symbol
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import AnyController
 from objectives.disturbances import disturbances
 from objectives.kernels import KERNEL_FLAGS, KernelError, zoh_kernel
 from objectives.plant import (
@@ -170,7 +170,7 @@ def step_function(order: int, smooth_width: float | None = None,
         ["state", "inputs", "params"], ["next_state", "outputs"])
 
 
-def loop_parameters(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
+def loop_parameters(model_parameters: np.ndarray, controller: AnyController,
                     gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES,
                     torque_limit: float = bm.TORQUE_LIMIT) -> np.ndarray:
     """The ``params`` vector of :func:`step_function`."""
@@ -550,7 +550,7 @@ class Simulation:
     """
 
     def __init__(self, model_parameters: np.ndarray,
-                 controller: Controller | MultiSensorController, gain: float = 1.0,
+                 controller: AnyController, gain: float = 1.0,
                  delay_samples: int = bm.DELAY_SAMPLES, compiled: bool = True,
                  method: str = "exact", torque_limit: float = bm.TORQUE_LIMIT):
         sensors = loop_of(controller.sensors)
@@ -615,7 +615,7 @@ def run_inputs(sensors: tuple[Sensor, ...] = MOTOR_ONLY) -> np.ndarray:
     return _INPUTS[sensors]
 
 
-def simulate(model_parameters: np.ndarray, controller: Controller | MultiSensorController,
+def simulate(model_parameters: np.ndarray, controller: AnyController,
              gain: float = 1.0, delay_samples: int = bm.DELAY_SAMPLES,
              n_samples: int = bm.N_SAMPLES, compiled: bool = True,
              method: str = "exact", torque_limit: float = bm.TORQUE_LIMIT) -> Response:

@@ -25,7 +25,15 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from objectives.controller import Controller, ControllerError, MultiSensorController, from_dict, load
+from objectives.controller import (
+    AnyController,
+    Controller,
+    ControllerError,
+    MultiInputController,
+    MultiSensorController,
+    from_dict,
+    load,
+)
 from tuner.ccode import C_FORMS
 from tuner.errors import InputError
 from tuner.export import export as export_study
@@ -37,7 +45,6 @@ from tuner.study import LoadedStudy, Study, load_study_file
 if TYPE_CHECKING:
     from objectives.evaluate import Evaluation
 
-AnyController = Controller | MultiSensorController
 #: A controller as the API takes it: an object, a controller file's path, or its dict.
 ControllerLike = AnyController | str | Path | Mapping[str, Any]
 #: First line of a study file written from a dict: only such a file is ever rewritten.
@@ -100,7 +107,7 @@ def design(structure: str, params: Mapping[str, float],
 
 
 def _controller_of(value: ControllerLike) -> AnyController:
-    if isinstance(value, (Controller, MultiSensorController)):
+    if isinstance(value, (Controller, MultiSensorController, MultiInputController)):
         return value
     if isinstance(value, Mapping):
         return controller(value)

@@ -23,7 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import (
+    SS_MULTI,
+    AnyController,
+    Controller,
+    MultiInputController,
+    MultiSensorController,
+)
 
 #: The forms the C code can be written in.
 C_FORMS = ("sos", "ss")
@@ -48,7 +54,10 @@ def _array(values, ctype: str) -> str:
     return "{" + ", ".join(_literal(v, ctype) for v in np.ravel(values)) + "}"
 
 
-def _parts(controller: Controller | MultiSensorController) -> dict[str, Controller]:
+def _parts(controller: AnyController) -> dict[str, Controller]:
+    if isinstance(controller, MultiInputController):
+        raise ValueError(f"C code for an {SS_MULTI} controller is not offered (its inputs share "
+                         "one state); deploy its A, B, C, D (best_controller.json)")
     if isinstance(controller, MultiSensorController):
         return dict(controller.parts)
     return {controller.sensors[0]: controller}

@@ -15,7 +15,9 @@ coefficients as written (float64, float32) are from the eigenvalues of the
 design's ``A``. The verdicts go to ``deploy.md`` (with the poles, zeros and
 DC gain of each part, also in ``parts.csv``), ``checks.csv``, and the python-control and MATLAB
 scripts (``controller.py``, ``controller.m``). A part is a role's controller
-(``C2``) or, for a two_sensor design, one sensor's (``C2.motor``).
+(``C2``) or, for a two_sensor design, one sensor's (``C2.motor``); an
+``ss_multi`` controller is one part, in the ``ss`` form only
+(:func:`tuner.forms.forms_of`).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, MultiSensorController, multi_sensor_controller
+from objectives.controller import AnyController, MultiSensorController, multi_sensor_controller
 from tuner import forms as fm
 
 #: float64 forms reproduce the design's V to this relative difference.
@@ -42,7 +44,7 @@ PYTHON_FILE, MATLAB_FILE = "controller.py", "controller.m"
 #: The keys of ``forms.json`` with each form's verdict and the lines to show.
 CHECKS_KEY, WARNINGS_KEY = "checks", "verdicts"
 
-Design = dict[str, Controller | MultiSensorController]
+Design = dict[str, AnyController]
 
 
 @dataclass(frozen=True)
@@ -94,7 +96,7 @@ def _v(value: float | None) -> str:
     return "-" if value is None else f"{value:.4f}"
 
 
-def parts_of(design: Design) -> dict[str, Controller]:
+def parts_of(design: Design) -> dict[str, fm.Part]:
     """The design's parts by name: ``C2``, or ``C2.motor``, ``C2.tool_acceleration``."""
     parts = {}
     for role, controller in design.items():
@@ -105,12 +107,13 @@ def parts_of(design: Design) -> dict[str, Controller]:
     return parts
 
 
-def substituted(design: Design, part_name: str, part: Controller) -> Design:
+def substituted(design: Design, part_name: str, part: fm.Part) -> Design:
     """``design`` with the part ``part_name`` replaced by ``part``."""
     role, _, sensor = part_name.partition(".")
     if not sensor:
         return {**design, role: part}
     whole = design[role]
+    assert isinstance(whole, MultiSensorController) and not isinstance(part, fm.MultiInputController)
     return {**design, role: multi_sensor_controller(whole.structure, {**whole.parts, sensor: part})}
 
 
@@ -126,7 +129,7 @@ def forms_document(design: Design) -> dict:
     """What ``forms.json`` holds: every part's forms, with ``Ts``."""
     return {"Ts": bm.SAMPLE_TIME,
             "row": "sos rows are [b0, b1, b2, 1, a1, a2] in z^-1; tf num/den in z^-1",
-            "parts": {name: {form: fm.form_arrays(part, form) for form in fm.FORMS}
+            "parts": {name: {form: fm.form_arrays(part, form) for form in fm.forms_of(part)}
                       for name, part in parts_of(design).items()}}
 
 
@@ -143,7 +146,7 @@ def check_forms(design: Design, document: dict, evaluator=None) -> list[FormChec
     for name, written in document["parts"].items():
         # a part switched off (C = 0, D = 0) has no poles that show
         true = np.zeros(0, complex) if parts[name].silent else fm.poles(parts[name])
-        for form in fm.FORMS:
+        for form in (f for f in fm.FORMS if f in written):
             arrays, arrays32 = written[form], fm.rounded(written[form])
             V64, feasible64 = score(substituted(design, name, fm.form_controller(form, arrays)),
                                     evaluator)
@@ -196,7 +199,7 @@ def table_text(name: str, design: Design, checks: list[FormCheck]) -> str:
         lines += ["", f"## {part_name}: {part.structure} of order {part.order}", "",
                   f"- poles: {_complex_list(fm.poles(part)) or 'none'}",
                   f"- zeros: {_complex_list(fm.zeros(part)) or 'none'}",
-                  f"- DC gain: {fm.dc_gain(part):.6g}", "",
+                  f"- DC gain: {_dc_text(part)}", "",
                   "| form | V float64 | V float32 | pole shift float64 | float32 | max abs pole "
                   "| verdict |", "|---|---|---|---|---|---|---|"]
         for c in (c for c in checks if c.part == part_name):
@@ -207,12 +210,23 @@ def table_text(name: str, design: Design, checks: list[FormCheck]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _dc_text(part: fm.Part) -> str:
+    """The DC gain, one per input of an ``ss_multi`` controller (whose forms
+    are ``ss`` alone: said here too)."""
+    gains = fm.dc_gains(part)
+    if not isinstance(part, fm.MultiInputController):
+        return f"{gains[0]:.6g}"
+    return (", ".join(f"{g:.6g} ({s})" for g, s in zip(gains, part.sensors))
+            + "; ss form only: its inputs share one state, so no sections or transfer "
+              "function per input are offered")
+
+
 def _matrix(values) -> str:
     rows = np.atleast_2d(np.asarray(values, dtype=float))
     return "[" + "; ".join(" ".join(repr(float(v)) for v in row) for row in rows) + "]"
 
 
-def _stacked(controller: Controller | MultiSensorController):
+def _stacked(controller: AnyController):
     """``(A, B, C, D)`` with ``B`` order x inputs and ``D`` 1 x inputs."""
     A, B, C, D = controller.realization()
     return A, B, C[None, :], D[None, :]
@@ -228,7 +242,7 @@ def python_text(design: Design, document: dict) -> str:
         lines += ["", f"# {role}: inputs {', '.join(controller.sensors)}",
                   f"{role} = control.ss(np.array({A.tolist()!r}).reshape({A.shape[0]}, "
                   f"{A.shape[0]}), {B.tolist()!r}, {C.tolist()!r}, {D.tolist()!r}, dt=Ts)"]
-    for name, written in document["parts"].items():
+    for name, written in ((n, w) for n, w in document["parts"].items() if "sos" in w):
         lines += ["", f"# {name} as second-order sections [b0 b1 b2 1 a1 a2] "
                   "(scipy.signal.sosfilt)", f"sos_{name.replace('.', '_')} = {written['sos']['sos']!r}"]
     return "\n".join(lines) + "\n"
@@ -243,7 +257,7 @@ def matlab_text(design: Design, document: dict) -> str:
         lines += [f"% {role}: inputs {', '.join(controller.sensors)}",
                   f"{role} = ss({_matrix(A) if A.size else '[]'}, {_matrix(B) if B.size else '[]'}, "
                   f"{_matrix(C) if C.size else '[]'}, {_matrix(D)}, Ts);"]
-    for name, written in document["parts"].items():
+    for name, written in ((n, w) for n, w in document["parts"].items() if "sos" in w):
         lines += [f"% {name}: SOS matrix for a Biquad Filter block (gain inside, ScaleValues 1)",
                   f"sos_{name.replace('.', '_')} = {_matrix(written['sos']['sos'])};"]
     return "\n".join(lines) + "\n"
@@ -284,7 +298,8 @@ def write_forms(name: str, design: Design, out_dir: Path,
         writer = csv.writer(file)
         writer.writerow(["part", "structure", "order", "dc_gain", "poles", "zeros"])
         for part_name, part in parts_of(design).items():
-            writer.writerow([part_name, part.structure, part.order, fm.dc_gain(part),
+            writer.writerow([part_name, part.structure, part.order,
+                             " ".join(map(str, fm.dc_gains(part))),
                              " ".join(map(str, fm.poles(part))), " ".join(map(str, fm.zeros(part)))])
     python_path, matlab_path = out_dir / PYTHON_FILE, out_dir / MATLAB_FILE
     python_path.write_text(python_text(design, document))

@@ -39,6 +39,7 @@ from objectives.controller import (
     PROVENANCE,
     Controller,
     ControllerError,
+    MultiInputController,
     MultiSensorController,
     from_dict,
     save,
@@ -400,6 +401,18 @@ def _tf_lines(controller: Controller, suffix: str = "",
     return lines
 
 
+def _multi_input_lines(controller: MultiInputController,
+                       checks: dict[str, FormCheck] | None) -> list[str]:
+    """What ``coefficients.txt`` says of an ``ss_multi`` controller: its ss form."""
+    inputs = ", ".join(f"e_{part_name(s)[0]}" for s in controller.sensors)
+    lines = [f"# ss_multi: one state space, ({inputs}) -> u [Nm], x+ = A x + B e, "
+             "u = C x + D e, B a column per input in that order",
+             "# its A, B, C, D are the controller line's (forms.json: the ss form); "
+             "a transfer function or sections per input are not offered (the inputs share "
+             "one state)"]
+    return lines + [f"# {form} form: {check.verdict()}" for form, check in (checks or {}).items()]
+
+
 def coefficients_text(name: str, target: str, storage: str,
                       exported: dict[str, tuple[optuna.Study, optuna.trial.FrozenTrial,
                                                 Controller | MultiSensorController]],
@@ -411,7 +424,9 @@ def coefficients_text(name: str, target: str, storage: str,
     (``two_sensor``, BENCHMARK.md §9) has a pair per part, ``num_m``/``den_m``
     (motor angle, e_m -> u) and ``num_a``/``den_a`` (tool acceleration, e_a -> u),
     with ``u = C_m(e_m) + C_a(e_a)``; the part of any other sensor is named by
-    :func:`part_name`.
+    :func:`part_name`. An ``ss_multi`` controller (one state, an input per
+    sensor) is given as its ``A``, ``B``, ``C``, ``D`` only (the controller
+    line): no transfer function or sections per input.
     """
     lines = [f"# tuner export of {name!r} (target {target}) from {storage}",
              "# Each controller as a discrete transfer function in powers of z^-1,",
@@ -436,6 +451,9 @@ def coefficients_text(name: str, target: str, storage: str,
         lines += [f"{key}: {as_float(trial.user_attrs.get(key))!r}" for key in V_COLUMNS]
         lines += [f"controller: {json.dumps(controller.to_dict())}",
                   f"Ts = {bm.SAMPLE_TIME!r}"]
+        if isinstance(controller, MultiInputController):
+            lines += _multi_input_lines(controller, by_part.get(role))
+            continue
         if not isinstance(controller, MultiSensorController):
             lines += _tf_lines(controller, checks=by_part.get(role))
             continue
@@ -525,6 +543,10 @@ def export(storage: str, name: str, target: str, out_dir: Path,
     """
     studies = load_studies(storage, name, target)
     exported = {role: (study, *_best_controller(study, storage)) for role, study in studies.items()}
+    if c_form is not None and any(isinstance(c, MultiInputController) for _, _, c in exported.values()):
+        raise ExportError(f"study {name!r}: C code for an ss_multi controller is not offered "
+                          "(its inputs share one state); export without the C form and deploy "
+                          "its A, B, C, D")
     tables = {role: (trials_frame(study), pareto_frame(study)) for role, study in studies.items()}
 
     out_dir = Path(out_dir)

@@ -9,6 +9,10 @@ u out) is exported in three forms:
 - ``ss``: ``A``, ``B``, ``C``, ``D`` as in the controller file;
 - ``tf``: ``num``/``den`` in z^-1 (``den[0] = 1``).
 
+An ``ss_multi`` controller (one state shared by an input per sensor) is
+exported in the ``ss`` form only (:func:`forms_of`): sections or a transfer
+function per input are not offered.
+
 Each form reads back as a controller (:func:`form_controller`, an ``ss``
 controller for a cascade: its sections in series), so the evaluator can score
 exactly what was written; :func:`rounded` rounds a form's coefficients to
@@ -20,27 +24,44 @@ plant here.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, from_dict, state_space_controller
+from objectives.controller import (
+    SS_MULTI,
+    Controller,
+    MultiInputController,
+    from_dict,
+    state_space_controller,
+)
 
 #: The exported forms, in the order they are recommended.
 FORMS = ("sos", "ss", "tf")
 #: Where a cascade's gain is computed (``H(z0)``, real, outside the unit
 #: circle and away from every pole and zero of a benchmark controller).
 _GAIN_POINT = 1.5
+#: A part of a design: one input, or the inputs of an ``ss_multi`` controller.
+Part = Controller | MultiInputController
 
 
-def poles(part: Controller) -> np.ndarray:
+def forms_of(part: Part) -> tuple[str, ...]:
+    """The forms ``part`` is exported in: :data:`FORMS`; ``ss`` alone for an
+    ``ss_multi`` controller, whose inputs share one state."""
+    return ("ss",) if isinstance(part, MultiInputController) else FORMS
+
+
+def poles(part: Part) -> np.ndarray:
     """The eigenvalues of ``A``."""
     return np.linalg.eigvals(part.A) if part.order else np.zeros(0, complex)
 
 
-def zeros(part: Controller) -> np.ndarray:
+def zeros(part: Part) -> np.ndarray:
     """The invariant zeros of ``(A, B, C, D)`` (python-control's, from the
-    state space, not from the badly conditioned numerator polynomial)."""
-    if part.order == 0 or part.silent:
+    state space, not from the badly conditioned numerator polynomial); none
+    listed for an ``ss_multi`` controller (one output, several inputs)."""
+    if isinstance(part, MultiInputController) or part.order == 0 or part.silent:
         return np.zeros(0, complex)
     import control
 
@@ -143,8 +164,20 @@ def sos_state_space(sos: np.ndarray):
     return A, B, C, D
 
 
-def form_arrays(part: Controller, form: str) -> dict[str, list]:
-    """The coefficients of ``part`` in ``form``, as plain lists (the file's form)."""
+def dc_gains(part: Part) -> list[float]:
+    """:func:`dc_gain` of each input's channel (one entry for one input)."""
+    if isinstance(part, MultiInputController):
+        return [dc_gain(column) for column in part.columns().values()]
+    return [dc_gain(part)]
+
+
+def form_arrays(part: Part, form: str) -> dict[str, list]:
+    """The coefficients of ``part`` in ``form``, as plain lists (the file's
+    form; an ``ss_multi`` controller's with its ``sensors``)."""
+    if isinstance(part, MultiInputController):
+        if form != "ss":
+            raise ValueError(f"an {SS_MULTI} controller has the ss form only, not {form!r}")
+        return {key: part.spec[key] for key in ("sensors", "A", "B", "C", "D")}
     if form == "sos":
         return {"sos": sos_of(part).tolist()}
     if form == "ss":
@@ -158,17 +191,19 @@ def form_arrays(part: Controller, form: str) -> dict[str, list]:
     raise ValueError(f"unknown form {form!r} (use one of {', '.join(FORMS)})")
 
 
-def form_controller(form: str, arrays: dict) -> Controller:
+def form_controller(form: str, arrays: dict) -> Part:
     """The controller that ``arrays`` (:func:`form_arrays`, maybe read back
     from a file) of ``form`` is."""
     if form == "sos":
         return state_space_controller(*sos_state_space(np.asarray(arrays["sos"], dtype=float)))
-    return from_dict({"type": form, **arrays})
+    kind = SS_MULTI if "sensors" in arrays else form
+    return cast(Part, from_dict({"type": kind, **arrays}))
 
 
 def rounded(arrays: dict, dtype: type = np.float32) -> dict[str, list]:
     """``arrays`` with every coefficient rounded to ``dtype`` (and back to float)."""
-    return {key: np.asarray(value, dtype=float).astype(dtype).astype(float).tolist()
+    return {key: value if key == "sensors"
+            else np.asarray(value, dtype=float).astype(dtype).astype(float).tolist()
             for key, value in arrays.items()}
 
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from objectives.controller import Controller, MultiSensorController, Provenance, provenance_of
+from objectives.controller import AnyController, Provenance, provenance_of
 
 #: The relative difference of frequency responses taken as the same controller.
 RESPONSE_RTOL = 1e-7
@@ -35,7 +35,7 @@ def describe(record: Provenance) -> str:
     return f"structure {record.structure}: {values or 'no parameters'}"
 
 
-def _responses(controller: Controller | MultiSensorController) -> np.ndarray:
+def _responses(controller: AnyController) -> np.ndarray:
     A, B, C, D = controller.realization()
     if A.size == 0:
         return np.tile(D, (len(_POINTS), 1)).astype(complex)
@@ -43,7 +43,7 @@ def _responses(controller: Controller | MultiSensorController) -> np.ndarray:
     return np.array([C @ np.linalg.solve(z * eye - A, B) + D for z in _POINTS])
 
 
-def mismatch(controller: Controller | MultiSensorController) -> str | None:
+def mismatch(controller: AnyController) -> str | None:
     """Why the controller's provenance does not give its matrices, or None
     when it does (or there is no provenance)."""
     record = provenance_of(controller)

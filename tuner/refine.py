@@ -33,7 +33,7 @@ from optuna.distributions import FloatDistribution
 from optuna.trial import FrozenTrial, TrialState
 
 from objectives import benchmark as bm
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import AnyController, MultiSensorController
 from objectives.evaluate import Evaluator
 from tuner.errors import InputError
 from tuner.export import load_studies
@@ -73,7 +73,7 @@ def refine_objective(loaded: LoadedStudy, role: str) -> str:
     return bm.DEFAULT_OBJECTIVE[role]
 
 
-def _form(controller: Controller | MultiSensorController) -> str | None:
+def _form(controller: AnyController) -> str | None:
     """The realization form ("tf" or "ss") to keep across neighbouring
     parameters: the controller's, or its motor part's (the part a structure's
     ``form`` applies to); None where the structure has no choice."""
@@ -143,7 +143,7 @@ class _Problem:
                                           f", best {best}", refresh=False)
             self.progress.update(1)
 
-    def controller(self, u: np.ndarray) -> Controller | MultiSensorController:
+    def controller(self, u: np.ndarray) -> AnyController:
         return self.loaded.structure.controller(self.params(u), self.loaded.space, form=self.form)
 
     def value_and_gradient(self, u: np.ndarray) -> tuple[float, np.ndarray]:

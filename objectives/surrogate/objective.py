@@ -12,7 +12,7 @@ import numpy as np
 
 from objectives import benchmark as bm
 from objectives import constraints, loop
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import AnyController
 from objectives.cost import c2_share, total_cost
 from objectives.evaluate import RunSpec, role_specs
 from objectives.executor import StridedExecutor
@@ -120,11 +120,11 @@ class Surrogate:
         self._inputs_lock = threading.Lock()
 
     # -- public API ----------------------------------------------------------------
-    def value(self, controller: Controller | MultiSensorController) -> float:
+    def value(self, controller: AnyController) -> float:
         """The surrogate objective (with penalties); ``inf`` if a run diverged."""
         return self.evaluate(controller).value
 
-    def value_and_gradient(self, controller: Controller | MultiSensorController,
+    def value_and_gradient(self, controller: AnyController,
                            ) -> tuple[float, np.ndarray]:
         """Value and its exact gradient with respect to :func:`realization`.
 
@@ -134,7 +134,7 @@ class Surrogate:
         assert result.gradient is not None
         return result.value, result.gradient
 
-    def soft_measures(self, controller: Controller | MultiSensorController,
+    def soft_measures(self, controller: AnyController,
                       model: Model) -> dict[str, float]:
         """The 15 soft measures and ``"limit_cycle_um"`` of ``model``'s regular run.
 
@@ -145,7 +145,7 @@ class Surrogate:
             return {k: math.nan for k in SOFT_MEASURE_NAMES}
         return soft.as_dict()
 
-    def evaluate(self, controller: Controller | MultiSensorController,
+    def evaluate(self, controller: AnyController,
                  gradient: bool = False) -> SurrogateResult:
         """Value, its parts and, with ``gradient``, d value / d realization."""
         store = gradient and self.store_states
@@ -180,10 +180,10 @@ class Surrogate:
         return result
 
     # -- internals -------------------------------------------------------------------
-    def _engine(self, controller: Controller | MultiSensorController) -> Engine:
+    def _engine(self, controller: AnyController) -> Engine:
         return engine(controller.order, self.compiled, loop_of(controller.sensors))
 
-    def _inputs_of(self, controller: Controller | MultiSensorController) -> np.ndarray:
+    def _inputs_of(self, controller: AnyController) -> np.ndarray:
         """The benchmark's inputs for the controller's loop (w, v, one noise per sensor)."""
         sensors = loop_of(controller.sensors)
         with self._inputs_lock:
@@ -193,11 +193,11 @@ class Surrogate:
             return self._inputs[sensors]
 
     @staticmethod
-    def _params(controller: Controller | MultiSensorController, run: RunSpec) -> np.ndarray:
+    def _params(controller: AnyController, run: RunSpec) -> np.ndarray:
         return loop.loop_parameters(run.model.parameter_vector, controller, run.gain,
                                     run.delay_samples, run.torque_limit)
 
-    def _soft_run(self, controller: Controller | MultiSensorController, run: RunSpec,
+    def _soft_run(self, controller: AnyController, run: RunSpec,
                   store: bool) -> tuple[SoftRun | None, np.ndarray | None]:
         """Forward rollout and soft measures of one run (None if it diverged)."""
         with np.errstate(all="ignore"):
@@ -209,7 +209,7 @@ class Surrogate:
             return soft_measures_of(z, u, bm.SETTLING_BAND_MM[run.model.set_name], self.settings,
                                     limit_cycle_only=not run.regular), states
 
-    def _adjoint_run(self, controller: Controller | MultiSensorController, run: RunSpec,
+    def _adjoint_run(self, controller: AnyController, run: RunSpec,
                      soft: SoftRun, states: np.ndarray | None, seed: np.ndarray) -> np.ndarray:
         """d(seed . soft measures)/d realization for one run."""
         gz, gu = soft.backward(seed)
@@ -237,7 +237,7 @@ class Surrogate:
         w = self.settings.penalty_weight
         return w * excess ** 2, 2 * w * excess / threshold
 
-    def _spectral_penalty(self, controller: Controller | MultiSensorController, gradient: bool):
+    def _spectral_penalty(self, controller: AnyController, gradient: bool):
         """Penalty on spectral radii above ``exp(-spectral_margin_per_s Ts)``, and its gradient."""
         s = self.settings
         total = 0.0

@@ -3,11 +3,11 @@ with respect to, and the controller of such a vector."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from objectives.controller import Controller, MultiSensorController, from_dict
+from objectives.controller import AnyController, Controller, MultiSensorController, from_dict
 
 __all__ = ["controller_from_realization", "realization", "realization_blocks",
            "realization_size"]
@@ -18,7 +18,7 @@ def realization_size(order: int, k: int = 1) -> int:
     return order * order + order * k + order + k
 
 
-def realization(controller: Controller | MultiSensorController) -> np.ndarray:
+def realization(controller: AnyController) -> np.ndarray:
     """The realization vector ``[vec(A), vec(B), C, D]`` (column-major) of a controller.
 
     ``B`` is ``order x k`` and ``D`` has ``k`` entries, one per sensor of its
@@ -112,4 +112,4 @@ def controller_from_realization(vector: np.ndarray, order: int,
     for key in ("name", "description"):
         if spec and key in spec:
             description[key] = spec[key]
-    return from_dict(description)
+    return cast(Controller | MultiSensorController, from_dict(description))

@@ -10,7 +10,7 @@ import scipy.linalg
 
 from objectives import benchmark as bm
 from objectives import constraints
-from objectives.controller import Controller, MultiSensorController
+from objectives.controller import AnyController
 from objectives.plant import N_STATES, Slope
 from objectives.sensors import loop_of
 from objectives.surrogate.realizations import realization_size
@@ -19,7 +19,7 @@ __all__ = ["spectral_radius_and_gradient"]
 
 
 def spectral_radius_and_gradient(parameters: tuple[float, ...],
-                                 controller: Controller | MultiSensorController,
+                                 controller: AnyController,
                                  slope: Slope, gain: float = 1.0,
                                  delay_samples: int = bm.DELAY_SAMPLES,
                                  gradient: bool = True) -> tuple[float, np.ndarray | None]:

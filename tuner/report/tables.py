@@ -8,7 +8,7 @@ import math
 import optuna
 
 from objectives import benchmark as bm
-from objectives.controller import Controller
+from objectives.controller import Controller, MultiInputController
 from objectives.evaluate import Evaluation
 from objectives.linear_analysis import (
     K1_VALUES,
@@ -136,9 +136,12 @@ def margins_table(loops: dict[str, list[LoopAnalysis]], labels: dict[str, str]) 
 
 
 def structure_text(controller: AnyController) -> str:
-    """``"pid"``; a multi-sensor controller with its parts: ``"two_sensor (pid + tf)"``."""
+    """``"pid"``; a multi-sensor controller with its parts: ``"two_sensor (pid + tf)"``;
+    an ``ss_multi`` one with its inputs: ``"ss_multi (motor, tool_acceleration)"``."""
     if not is_multi_sensor(controller):
         return controller.structure
+    if isinstance(controller, MultiInputController):
+        return f"{controller.structure} ({', '.join(controller.sensors)})"
     parts = " + ".join(part.structure for part in controller_parts(controller).values())
     return f"{controller.structure} ({parts})"
 
@@ -162,10 +165,13 @@ def controllers_blocks(controllers: list[tuple[str, AnyController]]) -> list[Blo
         if not is_multi_sensor(c):
             code.append(_tf_code(label, c))
             continue
-        for name, part in controller_parts(c).items():
+        shared = isinstance(c, MultiInputController)   # its parts: the inputs' columns
+        for j, (name, part) in enumerate(controller_parts(c).items()):
             sub, what, unit = CHANNELS[name]
             rows.append([f"{label}: part C_{sub}, e_{sub} → u ({what})", part.structure,
-                         str(part.order), f'its "{name}" entry'])
+                         str(part.order),
+                         f"column {j} of its B, entry {j} of D (A, C shared)" if shared
+                         else f'its "{name}" entry'])
             code.append(_tf_code(f"{label}: part C_{sub}(z), e_{sub} = -({what}) -> u [Nm], "
                                  f"gain {unit}", part, f"_{sub}"))
     text = f"As discrete transfer functions in powers of z^-1 (Ts = {bm.SAMPLE_TIME} s):"

@@ -37,6 +37,10 @@ Structures (the six families of :data:`STRUCTURES`):
     A Kalman filter and LQR gain of the nominal plant linearized at one gear
     slope (:mod:`objectives.lqg`), with log-uniform weights; an order-10
     ``ss`` controller (:class:`LQGStructure`).
+``lqg+acc``
+    The LQG controller whose filter also reads the tool acceleration, one more
+    weight (its noise scale); an order-11 ``ss_multi`` controller
+    (:class:`LQGAccStructure`).
 
 The transfer-function structures are continuous prototypes in time-constant
 form, with every ``w = 2 pi f > 0`` and ``zeta > 0``, mapped to discrete time
@@ -62,7 +66,7 @@ from typing import TYPE_CHECKING
 from objectives.design import DISCRETIZATIONS
 from tuner.spaces.acceleration import ToolAccelerationStructure
 from tuner.spaces.base import MAX_ORDER, NYQUIST_HZ, SpaceError, Structure, _show
-from tuner.spaces.lqg import LQGStructure
+from tuner.spaces.lqg import LQGAccStructure, LQGStructure
 from tuner.spaces.sections import SECTION_KINDS, PIDSectionsStructure, PIDStructure, Sections
 from tuner.spaces.transfer import LeadLagStructure, OrderStructure
 
@@ -75,7 +79,8 @@ if TYPE_CHECKING:
 # of structure names is here.
 
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
-           "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "LQGStructure", "SECTION_KINDS", "STRUCTURES",
+           "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "LQGStructure",
+           "LQGAccStructure", "SECTION_KINDS", "STRUCTURES",
            "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure", "suggest"]
 
 
@@ -85,6 +90,9 @@ STRUCTURES: tuple[tuple[str, str, str, Callable[[re.Match], Structure]], ...] = 
      "the PID times sections " + ", ".join(SECTION_KINDS)
      + ", e.g. pid+notch+notch+lowpass; holds every PID",
      lambda m: PIDSectionsStructure(tuple(m.group(1).split("+")[1:]))),
+    (r"lqg\+acc", "lqg+acc", "the LQG controller reading the motor angle and the tool "
+     "acceleration (an ss_multi controller), searched by its weights",
+     lambda m: LQGAccStructure()),
     (r"(.+?)\+acc((?:\+(?:" + "|".join(SECTION_KINDS) + r"))*)", "<motor>+acc+..",
      "a motor structure plus tool-acceleration feedback Ka/(s + w0) times sections, "
      "e.g. pid+acc, pid+notch+acc+lowpass (two_sensor controllers)",

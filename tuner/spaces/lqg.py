@@ -11,7 +11,8 @@ import numpy as np
 
 from objectives import benchmark as bm
 from objectives.controller import (
-    Controller,
+    MultiInputController,
+    multi_input_controller,
     provenance_of,
     state_space_controller,
 )
@@ -64,15 +65,20 @@ class LQGStructure(Structure):
         space = self.validate_space(space)
         return {key: _log_float(space[key]) for key in self.PARAMETERS}
 
+    def _values(self, params) -> list[float]:
+        """The parameters in :attr:`PARAMETERS` order, each checked > 0."""
+        values = [_parameter(params, key, self.name) for key in self.PARAMETERS]
+        for key, value in zip(self.PARAMETERS, values):
+            if value <= 0:
+                raise SpaceError(key, f"parameter '{key}' of structure '{self.name}' must be "
+                                      f"> 0, got {value:g}")
+        return values
+
     def controller(self, params, space=None, form=None):
         from objectives.lqg import lqg_realization
 
         slope = self.validate_space(space)["slope"]
-        values = [_parameter(params, key, self.name) for key in self.PARAMETERS]
-        for key, value in zip(self.PARAMETERS, values):
-            if value <= 0:
-                raise SpaceError(key, f"parameter '{key}' of structure 'lqg' must be > 0, "
-                                      f"got {value:g}")
+        values = self._values(params)
         description = (f"lqg structure: Kalman filter and LQR of the plant at k1_{slope}, "
                        "delay and input-disturbance states")
         try:
@@ -96,11 +102,50 @@ class LQGStructure(Structure):
             return None
         params = {key: float(record.parameters[key]) for key in self.PARAMETERS}
         again = self.controller(params, space)
-        if not (isinstance(controller, Controller) and controller.order == again.order
-                and np.allclose(controller.A, again.A) and np.allclose(controller.B, again.B)
-                and np.allclose(controller.C, again.C) and np.isclose(controller.D, again.D)):
+        if not (type(controller) is type(again) and controller.order == again.order
+                and all(np.allclose(m, n) for m, n in zip(controller.realization(),
+                                                          again.realization()))):
             return None
         return params
+
+
+class LQGAccStructure(LQGStructure):
+    """The LQG controller reading both sensors (BENCHMARK.md §9), ``lqg+acc``.
+
+    :func:`objectives.lqg.lqg_acc_realization`: the filter of
+    :class:`LQGStructure` also reads the tool acceleration, behind its own
+    one-sample delay line; realized as an ``ss_multi`` controller (sensors
+    ``motor``, ``tool_acceleration``) of order 11. One more log-uniform
+    parameter, ``acceleration_noise``: the filter's acceleration noise as a
+    multiple of the benchmark's 0.05 m/s^2 (large: the filter leans on the
+    motor angle; the motor-only design in the limit).
+    """
+
+    name = "lqg+acc"
+    PARAMETERS = LQGStructure.PARAMETERS + ("acceleration_noise",)
+    #: objectives.lqg.ACC_ORDER: a delay line per sensor.
+    order = 8 + 2 * bm.DELAY_SAMPLES + 1
+
+    def default_space(self):
+        # Centred at 10: at 1 (the true noise) the middle's loop is unstable at
+        # k1_low (radius 1.0011), the design model being at k1_mid.
+        return {**super().default_space(), "acceleration_noise": [0.1, 1000.0]}
+
+    def controller(self, params, space=None, form=None) -> MultiInputController:
+        from objectives.lqg import BOTH_SENSORS, lqg_acc_realization
+
+        slope = self.validate_space(space)["slope"]
+        values = self._values(params)
+        description = (f"lqg+acc structure: Kalman filter (motor angle and tool acceleration) "
+                       f"and LQR of the plant at k1_{slope}, delay and input-disturbance states")
+        try:
+            A, B, C, D = lqg_acc_realization(*values, slope=slope)
+        except ValueError as exc:   # no stabilizing Riccati solution: a zero controller
+            n, k = self.order, len(BOTH_SENSORS)
+            return multi_input_controller(BOTH_SENSORS, np.zeros((n, n)), np.zeros((n, k)),
+                                          np.zeros(n), np.zeros(k),
+                                          f"{description}; design failed ({exc}): zero output")
+        return multi_input_controller(BOTH_SENSORS, A, B, C, D, description)
 
 
 # --- Lookup and sampling ------------------------------------------------------
