@@ -187,6 +187,7 @@ def test_export_writes_the_ss_form_only_and_checks_it(tmp_path, acc_best):
     document = json.loads((out / deploy.FORMS_FILE).read_text())
     assert list(document["parts"]) == ["C2"] and list(document["parts"]["C2"]) == ["ss"]
     assert document["checks"]["C2 ss"] == "passes"   # float64 exact, float32 within 0.5 %
+    assert document["verdicts"][0].startswith("forms: every form (ss) of every part passes")
     table = (out / deploy.TABLE_FILE).read_text()
     assert "## C2: ss_multi of order 12" in table and "ss form only" in table
     namespace: dict = {}

@@ -170,7 +170,8 @@ def verdict_lines(checks: list[FormCheck]) -> list[str]:
     if all pass."""
     failing = [c for c in checks if not c.passed]
     if not failing:
-        return [f"forms: every form (sos, ss, tf) of every part passes the float64 (V to "
+        checked = ", ".join(f for f in fm.FORMS if any(c.form == f for c in checks))
+        return [f"forms: every form ({checked}) of every part passes the float64 (V to "
                 f"{FLOAT64_RTOL:g}) and float32 (verdict, V to {FLOAT32_RTOL:.1%}) checks"]
     lines = []
     for c in failing:
