@@ -68,7 +68,7 @@ from objectives.sensors import MOTOR_ONLY, Sensor, loop_of, loop_tag
 
 log = logging.getLogger(__name__)
 
-DELAY_LINE = 4  # taps: enough for Td = 2 ms
+DELAY_LINE = bm.ROBUST_DELAY_SAMPLES  # taps: the longest delay of any run (the 2-ms check)
 METHODS = ("exact", "rk4")
 
 #: Gear segments, from the most negative deflection: slopes kh, km, kl, km, kh.

@@ -71,10 +71,6 @@ class ModelSets:
     def nominal(self) -> Model:
         return self.models["nom"][0]
 
-    def all_models(self) -> tuple[Model, ...]:
-        """Mnom, then M1 and M2 in order."""
-        return self.models["nom"] + self.models["M1"] + self.models["M2"]
-
     @property
     def is_benchmark(self) -> bool:
         """The benchmark's own models and limits (numbers compared, not names)."""

@@ -30,6 +30,7 @@ import control
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from objectives.constraints import GEAR_SLOPES
 from objectives.linear_analysis import FrequencyResponse, frequency_response
 from objectives.plant import Slope, linearize
 
@@ -38,7 +39,7 @@ __all__ = ["MODE_KINDS", "OUTPUT_UNITS", "SLOPES", "Mode", "ModeSpread", "antire
 
 ModeKind = Literal["resonance", "antiresonance"]
 MODE_KINDS: tuple[ModeKind, ...] = ("resonance", "antiresonance")
-SLOPES: tuple[Slope, ...] = ("low", "mid", "high")
+SLOPES: tuple[Slope, ...] = GEAR_SLOPES   # the slopes the stability check linearizes at
 #: The responses of :func:`frequency_responses` and their units per Nm of motor torque.
 OUTPUT_UNITS = {"motor_angle": "rad", "tool_position": "m"}
 

@@ -36,8 +36,9 @@ from objectives.models import Model
 
 #: The name :func:`load_plant` reads as the package's ``plants/benchmark.toml``.
 BENCHMARK = "benchmark"
-#: The loop's delay line holds this many samples (the delay check uses all of them).
-MAX_DELAY_SAMPLES = 4
+#: The loop's delay line (:data:`objectives.loop.DELAY_LINE`) holds this many samples:
+#: the delay check's 2 ms, the longest delay of any run.
+MAX_DELAY_SAMPLES = bm.ROBUST_DELAY_SAMPLES
 #: A plant or sets file larger than this [bytes] is refused before it is parsed.
 MAX_FILE_BYTES = 1 << 20
 MAX_NAME_CHARS = 200

@@ -507,7 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="plant file, or the word benchmark for the built-in plant")
     plant.add_argument("--sets", metavar="SETS",
                        help="model sets file for the spread (default: the benchmark's M1 and "
-                            "M2 for its own plant, none for another)")
+                            "M2 for its own plant, the benchmark's recipe drawn around another)")
     plant.add_argument("--out", metavar="DIR",
                        help="output folder (default results/plant_<name>)")
     plant.set_defaults(handler=cmd_plant)
