@@ -25,7 +25,7 @@ from objectives.lanes import LANES
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = ("studies/reference_pid.json", "results/designs/c2_best/controller.json",
-           "results/designs/acc_best/controller.json")
+           "results/designs/acc_cascade/controller.json")
 
 
 def main() -> None:

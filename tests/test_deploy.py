@@ -39,7 +39,7 @@ def parts(controller):
     return getattr(controller, "parts", None) or {controller.sensors[0]: controller}
 
 
-@pytest.mark.parametrize("name", ["reference_pid", "c2_best", "acc_best"])
+@pytest.mark.parametrize("name", ["reference_pid", "c2_best", "acc_cascade"])
 def test_sections_have_the_response_of_the_state_space(name):
     for part in parts(load(design_file(name))).values():
         sos = forms.sos_of(part)
@@ -79,10 +79,10 @@ def test_c2_best_tf_form_fails_and_the_export_says_to_use_sos(evaluator, tmp_pat
 
 
 def test_every_form_of_a_low_order_part_passes(evaluator, tmp_path):
-    """acc_best's order-3 tool-acceleration part passes in every form (its
+    """acc_cascade's order-3 tool-acceleration part passes in every form (its
     motor part's tf fails, named per part)."""
-    design = {"C2": load(design_file("acc_best"))}
-    _, checks = deploy.write_forms("acc_best", design, tmp_path, evaluator)
+    design = {"C2": load(design_file("acc_cascade"))}
+    _, checks = deploy.write_forms("acc_cascade", design, tmp_path, evaluator)
     acceleration = [c for c in checks if c.part == "C2.tool_acceleration"]
     assert [c.form for c in acceleration] == list(forms.FORMS)
     assert all(c.passed for c in acceleration)
@@ -124,8 +124,8 @@ def stepped_in_python(controller, form: str, errors: list[np.ndarray]) -> np.nda
     return u
 
 
-@pytest.mark.parametrize("path", [PID, design_file("c2_best"), design_file("acc_best")],
-                         ids=["pid", "c2_best", "acc_best"])
+@pytest.mark.parametrize("path", [PID, design_file("c2_best"), design_file("acc_cascade")],
+                         ids=["pid", "c2_best", "acc_cascade"])
 @pytest.mark.parametrize("form", ccode.C_FORMS)
 def test_c_code_matches_the_form_stepped_in_python(path, form, tmp_path):
     controller = load(path)
@@ -163,9 +163,9 @@ def make_study(tmp_path: Path, trials: list[tuple[dict, dict]]) -> Path:
 
 
 def test_export_format_c_writes_code_that_matches(tmp_path, capsys):
-    """python -m tuner export --format c on a study whose best is acc_best (two_sensor):
+    """python -m tuner export --format c on a study whose best is acc_cascade (two_sensor):
     one C controller with an input per sensor, and the failing tf named on stderr."""
-    spec = json.loads(design_file("acc_best").read_text())
+    spec = json.loads(design_file("acc_cascade").read_text())
     study = make_study(tmp_path, [(spec, {})])
     out = tmp_path / "out"
     assert main(["export", str(study), "--out", str(out), "--format", "c"]) == 0
@@ -244,17 +244,17 @@ def test_every_committed_design_has_a_form_that_passes(tmp_path):
         assert verdicts[design, part, "ss"] == "passes", (design, part)
     assert verdicts["c2_best", "C2", "tf"].startswith("FAILS float64")
     assert verdicts["c2_pid", "C2", "sos"].startswith("FAILS float32")
-    assert {part for d, part, _ in verdicts if d == "acc_best"} == {"C2.motor", "C2.tool_acceleration"}
+    assert {part for d, part, _ in verdicts if d == "acc_cascade"} == {"C2.motor", "C2.tool_acceleration"}
 
 
 def test_a_part_switched_off_is_a_zero_gain_section(evaluator, tmp_path):
-    """acc_best's start: the reference PID in the motor part, the tool-acceleration
+    """acc_cascade's start: the reference PID in the motor part, the tool-acceleration
     part at gain 0 (C = 0, D = 0): one section [0 0 0 1 0 0], every form passes."""
     import tomllib
 
     from tuner.spaces import get_structure
 
-    settings = tomllib.loads((ROOT / "studies" / "acc_best.toml").read_text())
+    settings = tomllib.loads((ROOT / "studies" / "acc_cascade.toml").read_text())
     structure = get_structure(settings["structure"])
     space = structure.validate_space(settings.get("space"))
     start = structure.controller(structure.params_of(load(PID), space), space)

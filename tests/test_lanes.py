@@ -20,7 +20,7 @@ from objectives.sensors import loop_of
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = {"reference PID": ROOT / "studies" / "reference_pid.json",
            "order 9": ROOT / "results" / "designs" / "c2_best" / "controller.json",
-           "two sensors": ROOT / "results" / "designs" / "acc_best" / "controller.json"}
+           "two sensors": ROOT / "results" / "designs" / "acc_cascade" / "controller.json"}
 
 compiled_only = pytest.mark.skipif(
     bool(os.environ.get("TUNER_NO_COMPILE")) or shutil.which(os.environ.get("CC") or "cc") is None,

@@ -151,14 +151,14 @@ def test_evaluate_and_compare_take_a_plant_and_refuse_a_bad_one_in_one_line(tmp_
 
 def test_a_two_sensor_design_scores_on_its_own_plant(tmp_path):
     # tool-acceleration feedback: the second sensor reads the same plant
-    acc_best = ROOT / "results" / "designs" / "acc_best" / "controller.json"
+    acc_cascade = ROOT / "results" / "designs" / "acc_cascade" / "controller.json"
     (tmp_path / "stiff.toml").write_text(plant_text({"k2": 132.0, "Ja2": 0.024}))
-    own = tuner(tmp_path, "evaluate", acc_best, "--plant", tmp_path / "stiff.toml", "--json")
+    own = tuner(tmp_path, "evaluate", acc_cascade, "--plant", tmp_path / "stiff.toml", "--json")
     assert own.returncode == 0, own.stderr
     models = load_model_sets(tmp_path / "stiff.toml")
-    expected = Evaluator(models=models).evaluate(load_controller(acc_best)).to_dict()
+    expected = Evaluator(models=models).evaluate(load_controller(acc_cascade)).to_dict()
     assert json.loads(own.stdout)["V"] == expected["V"]
-    built_in = json.loads(tuner(tmp_path, "evaluate", acc_best, "--json").stdout)
+    built_in = json.loads(tuner(tmp_path, "evaluate", acc_cascade, "--json").stdout)
     assert built_in["V"] != expected["V"]
 
 

@@ -132,13 +132,13 @@ def test_refine_starts_in_distinct_basins():
 # --- Two sensors: a <motor>+acc structure (BENCHMARK.md section 9) ----------------------
 
 def acc_study(folder, n_trials=30):
-    """A small study like studies/acc_best.toml (its objective V, sampler and
+    """A small study like studies/acc_cascade.toml (its objective V, sampler and
     space) with the structure pid+acc: the reference PID enqueued (acc_gain = 0)."""
     import tomllib
 
     from conftest import ROOT
 
-    shipped = tomllib.loads((ROOT / "studies" / "acc_best.toml").read_text())
+    shipped = tomllib.loads((ROOT / "studies" / "acc_cascade.toml").read_text())
     keys = ("Kp", "Ki", "Kd", "Tf", "acc_gain", "acc_hz")   # pid+acc's part of its space
     space = "".join(f"{k} = {shipped['space'][k]}\n" for k in keys)
     path = folder / "acc.toml"

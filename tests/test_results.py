@@ -28,7 +28,7 @@ def controllers(folder: Path):
 
 def test_the_designs_are_there():
     names = {p.name for p in FOLDERS}
-    assert {"reference_pid", "c2_pid", "c2_best", "both_best", "acc_best"} <= names, names
+    assert {"reference_pid", "c2_pid", "c2_best", "both_best", "acc_best", "acc_cascade"} <= names, names
 
 
 @pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: p.name)

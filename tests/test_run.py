@@ -121,12 +121,35 @@ def test_target_both_runs_two_searches_and_exports_both(tmp_path):
     c1, c2 = load(tmp_path, "pair.c1", "pair"), load(tmp_path, "pair.c2", "pair")
     assert c1.metric_names == ["V_nom"] and c2.metric_names == ["V_C2"]
     assert {t.user_attrs["role"] for t in c1.get_trials(states=(TrialState.COMPLETE,))} == {"C1"}
-    # C2 runs first; C1 also starts from C2's best (unless that is the enqueued PID itself).
+    # C2 runs first; C1 searches from the enqueued PID, then evaluates C2's best
+    # in full as its last trial (unless that is the enqueued PID itself).
     assert c2.trials[0].datetime_start < c1.trials[0].datetime_start
     first_c2 = min((t for t in c2.trials if t.user_attrs.get("feasible")), key=lambda t: t.values[0])
-    sources = [t.user_attrs.get("source", "") for t in c1.trials]
-    assert (f"enqueued: best of pair.c2, trial {first_c2.number}" in sources
-            or first_c2.params == c1.trials[0].params)
+    assert c1.trials[0].user_attrs["source"].startswith("enqueued: ")
+    assert "best of" not in c1.trials[0].user_attrs["source"]
+    if first_c2.params != c1.trials[0].params:
+        last = c1.trials[-1]
+        assert last.user_attrs["source"] == f"enqueued: best of pair.c2, trial {first_c2.number}"
+        assert last.params == first_c2.params and last.state == TrialState.COMPLETE
+        # Run again: nothing is evaluated twice.
+        assert tuner(tmp_path, "run", study_file).returncode == 0
+        again = load(tmp_path, "pair.c1", "pair")
+        assert [t.user_attrs.get("source") for t in again.trials].count(last.user_attrs["source"]) == 1
+    # What the C1 search gets after it: a start evaluated in full, once.
+    from objectives.evaluate import Evaluator
+    from tuner.search import add_starts_after
+    from tuner.study import load_study_file
+
+    loaded = load_study_file(study_file)
+    other = {"Kp": 30.0, "Ki": 120.0, "Kd": 2.0, "Tf": 0.004}
+    add_starts_after(c1, loaded, "C1", Evaluator(n_jobs=1), [("another PID", other)])
+    add_starts_after(c1, loaded, "C1", Evaluator(n_jobs=1), [("another PID", other)])
+    added = [t for t in c1.get_trials() if t.user_attrs.get("source") == "enqueued: another PID"]
+    assert len(added) == 1 and added[0].params == other and added[0].state == TrialState.COMPLETE
+    pid = {"type": "pid", "Kp": 30.0, "Ki": 120.0, "Kd": 2.0, "Tf": 0.004}
+    (tmp_path / "other.json").write_text(json.dumps(pid))
+    alone = json.loads(tuner(tmp_path, "evaluate", tmp_path / "other.json", "--json").stdout)
+    assert added[0].user_attrs["V_nom"] == alone["V_nom"]
     assert tuner(tmp_path, "export", study_file).returncode == 0
     out = tmp_path / "results" / "pair"
     evaluated = tuner(tmp_path, "evaluate", out / "best_controller_c2.json", "--c1",

@@ -36,7 +36,7 @@ from tuner.export import ExportError, export
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
-ACC_BEST = ROOT / "results" / "designs" / "acc_best" / "controller.json"
+ACC_CASCADE = ROOT / "results" / "designs" / "acc_cascade" / "controller.json"
 BOTH = ["motor", "tool_acceleration"]
 SMALL = {"type": "ss_multi", "sensors": BOTH, "A": [[0.5, 0.1], [0.0, 0.9]],
          "B": [[1.0, 0.01], [0.5, -0.02]], "C": [2.0, 3.0], "D": [20.0, 0.03]}
@@ -45,12 +45,12 @@ SMALL = {"type": "ss_multi", "sensors": BOTH, "A": [[0.5, 0.1], [0.0, 0.9]],
 def as_ss_multi(controller) -> MultiInputController:
     """A two_sensor controller as ``ss_multi``: its block-diagonal realization."""
     A, B, C, D = controller.realization()
-    return multi_input_controller(controller.sensors, A, B, C, D, "acc_best as ss_multi")
+    return multi_input_controller(controller.sensors, A, B, C, D, "acc_cascade as ss_multi")
 
 
 @pytest.fixture(scope="module")
-def acc_best():
-    two = load(ACC_BEST)
+def acc_cascade():
+    two = load(ACC_CASCADE)
     return two, as_ss_multi(two)
 
 
@@ -130,8 +130,8 @@ def test_missing_keys_order_cap_nan_and_nesting_are_refused():
 # --- Evaluation and the linear analysis -----------------------------------------------
 
 
-def test_evaluation_equals_the_two_sensor_one_bit_for_bit(acc_best):
-    two, multi = acc_best
+def test_evaluation_equals_the_two_sensor_one_bit_for_bit(acc_cascade):
+    two, multi = acc_cascade
     assert multi.order == two.order == 12 and multi.sensors == two.sensors
     for ours, theirs in zip(multi.realization(), two.realization()):
         np.testing.assert_array_equal(ours, theirs)
@@ -143,8 +143,8 @@ def test_evaluation_equals_the_two_sensor_one_bit_for_bit(acc_best):
     assert want.feasible and 124.0 < want.V < 124.7
 
 
-def test_loop_gain_is_the_sum_of_its_columns(acc_best):
-    two, multi = acc_best
+def test_loop_gain_is_the_sum_of_its_columns(acc_cascade):
+    two, multi = acc_cascade
     f = la.frequency_grid_hz(1.0, points=40)
     for slope in ("low", "high"):
         want = la.frequency_response(la.loop_gain(NOMINAL.parameter_vector, two, slope), f)
@@ -170,8 +170,8 @@ def _study_with(storage: str, spec: dict) -> None:
         "source": "sampled"}))
 
 
-def test_export_writes_the_ss_form_only_and_checks_it(tmp_path, acc_best):
-    _, multi = acc_best
+def test_export_writes_the_ss_form_only_and_checks_it(tmp_path, acc_cascade):
+    _, multi = acc_cascade
     storage = f"sqlite:///{tmp_path}/s.db"
     _study_with(storage, multi.to_dict())
     out = tmp_path / "out"

@@ -189,6 +189,28 @@ def test_budget_stops_where_it_says_and_a_resumed_study_continues_its_count(tmp_
     assert spent_fresh == spent_first
 
 
+def test_c1_budget_bounds_the_c1_search_of_a_pair(tmp_path):
+    """Target both: ``budget`` bounds the C2 search and ``c1_budget`` the C1
+    search; on another target the key is refused in one line."""
+    path = budget_study(tmp_path, 40)
+    text = path.read_text().replace('target = "c2"', 'target = "both"\nc1_budget = 8')
+    path.write_text(text)
+    done = tuner(tmp_path, "run", path)
+    assert done.returncode == 0, done.stderr
+    for role, runs in (("c2", 40), ("c1", 8)):
+        study = optuna.load_study(study_name=f"spend.{role}", storage=f"sqlite:///{tmp_path}/spend.db")
+        spent_role = [charge(t.user_attrs[SIMULATED_RUNS]) for t in study.get_trials(deepcopy=False)
+                      if SIMULATED_RUNS in t.user_attrs]
+        assert sum(spent_role) >= runs > sum(spent_role[:-1]), role
+    again = tuner(tmp_path, "run", path)
+    assert again.returncode == 0 and "raise c1_budget in" in again.stdout
+
+    path.write_text(text.replace('target = "both"', 'target = "c2"'))
+    refused = tuner(tmp_path, "run", path)
+    assert refused.returncode == 2 and "c1_budget" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1 and "Traceback" not in refused.stderr
+
+
 def test_the_schedule_is_the_same_with_any_number_of_threads():
     """More threads only simulate ahead: every stop, bound and count is the
     one-thread schedule's, so a search's trajectory does not depend on n_jobs."""

@@ -24,7 +24,7 @@ from tuner.cluster_url import cluster_problem, unreachable
 from tuner.errors import InputError
 from tuner.export import best_trial, summary
 from tuner.runtime import StopOnInterrupt, close_log, run_settings, setup_log
-from tuner.search import open_role, run_role
+from tuner.search import add_starts_after, open_role, run_role
 from tuner.storage import read_definitions
 from tuner.study import LoadedStudy, StudyFileError
 from tuner.workers import run_workers
@@ -137,23 +137,25 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
                  ", ".join(f"{key} {value}" for key, value in shown.items()))
         studies = {}
         with StopOnInterrupt() as stopper:
-            # Target both: C2 first, then C1 also from C2's best. C2's constraints
-            # include Mnom's, so its best is a feasible C1 too (measured on
-            # both_best: C1 from the reference PID stalled at V_nom 74.43; C2's
-            # best alone has 68.77).
+            # Target both: C2 first, then C1, which searches from the file's start
+            # and then also evaluates C2's best (C2's constraints include Mnom's,
+            # so it is a feasible C1 too). Started at C2's best, the C1 search
+            # stalled there: on both_best nothing beat its V_nom 68.83 in 30,000
+            # trials, where the search from the reference PID reached 67.49.
             for role in sorted(settings.roles, reverse=True):
-                best_c2 = best_trial(studies["C2"]) if role == "C1" and "C2" in studies else None
-                starts = [] if best_c2 is None or not best_c2.params else [
-                    (f"best of {studies['C2'].study_name}, trial {best_c2.number}",
-                     dict(best_c2.params))]
                 if workers == 1 and cluster is None:
-                    studies[role] = run_role(loaded, role, storage, evaluator, stopper, starts)
+                    studies[role] = run_role(loaded, role, storage, evaluator, stopper)
                 else:
-                    study, seed = open_role(loaded, role, storage, evaluator, starts)
+                    study, seed = open_role(loaded, role, storage, evaluator)
                     studies[role] = run_workers(loaded, role, study, seed, workers, cluster, stopper,
                                                  handler)
                 if stopper.requested:
                     break
+                best_c2 = best_trial(studies["C2"]) if role == "C1" else None
+                if best_c2 is not None and best_c2.params:
+                    add_starts_after(studies["C1"], loaded, "C1", evaluator, [
+                        (f"best of {studies['C2'].study_name}, trial {best_c2.number}",
+                         dict(best_c2.params))])
         _print_summary(loaded, studies)
         if settings.refine_top and not stopper.requested:
             from tuner.refine import refine_study  # (scipy and the surrogate: only to refine)

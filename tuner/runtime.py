@@ -269,7 +269,8 @@ def run_settings(settings: Study, n_jobs: int | None, workers: int = 1) -> dict[
     ``n_jobs``: the threads (or processes ahead) of each search process, None
     for the default share of the cores."""
     return {"n_trials": settings.n_trials, "timeout": settings.timeout,
-            "budget": settings.budget, "n_jobs": n_jobs, "workers": workers}
+            "budget": settings.budget, "n_jobs": n_jobs, "workers": workers,
+            **({"c1_budget": settings.c1_budget} if settings.c1_budget is not None else {})}
 
 
 def record_last_run(study: optuna.Study, why: str, trials: int, seconds: float,

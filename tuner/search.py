@@ -46,7 +46,7 @@ from tuner.study import LoadedStudy
 from tuner.text import plural
 
 __all__ = ["add_finished", "open_role", "optimize_in_memory", "run_role", "search_role",
-           "study_sampler", "warm_start", "worker_seed"]
+           "study_sampler", "warm_start", "worker_seed", "add_starts_after"]
 
 log = logging.getLogger("tuner.run")
 
@@ -228,6 +228,23 @@ def _enqueue(study: optuna.Study, loaded: LoadedStudy, objective: Objective,
             system_attrs=constraint_attrs(attrs[CONSTRAINT_ATTR])))
 
 
+def add_starts_after(study: optuna.Study, loaded: LoadedStudy, role: str, evaluator: Evaluator,
+                     starts: Sequence[tuple[str, dict[str, float]]]) -> None:
+    """Evaluate ``starts`` (label, the structure's parameters) in full after a
+    search, as finished trials, unless the study holds them already:
+    candidates for the study's best that the search did not start from."""
+    stored = study.get_trials(deepcopy=False)
+    sources = {t.user_attrs.get(SOURCE) for t in stored}
+    objective = Objective(loaded, role, evaluator, study)
+    for label, params in starts:
+        source = f"enqueued: {label}"
+        if source in sources or any(t.params == params for t in stored):
+            continue
+        trial = objective.finished_trial(params, objective.evaluate(params, None))
+        trial.user_attrs[SOURCE] = source
+        study.add_trial(trial)
+
+
 def open_role(loaded: LoadedStudy, role: str, storage: TunerStorage, evaluator: Evaluator,
               starts: Sequence[tuple[str, dict[str, float]]] = ()) -> tuple[optuna.Study, int | None]:
     """Create the Optuna study of one role, or load it; returns it (with its
@@ -293,12 +310,15 @@ def search_role(loaded: LoadedStudy, role: str, study: optuna.Study, evaluator: 
                   f"{settings.n_trials}); raise n_trials in {loaded.path} (or run "
                   "--n-trials N) to continue")
         return study
-    budget = None if settings.budget is None else Budget(study, settings.budget, shared=quiet)
+    runs = settings.role_budget(role)
+    budget = None if runs is None else Budget(study, runs, shared=quiet)
     if budget is not None and budget.reached:
+        own = role == "C1" and settings.c1_budget is not None   # run --budget sets budget
         if not quiet:
             print(f"{study_name}: already used its budget ({budget.charged:,.1f} of "
-                  f"{settings.budget:,g} run-equivalents, {done}); raise budget in "
-                  f"{loaded.path} (or run --budget RUNS) to continue")
+                  f"{runs:,g} run-equivalents, {done}); raise "
+                  + (f"c1_budget in {loaded.path}" if own
+                     else f"budget in {loaded.path} (or run --budget RUNS)") + " to continue")
         return study
     if settings.n_trials is not None and isinstance(storage, TunerStorage):
         storage.trial_limits[study._study_id] = settings.n_trials   # exact with many workers

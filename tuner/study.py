@@ -93,6 +93,9 @@ class Study(BaseModel):
     # Simulation work per search, in run-equivalents (27 s of closed loop each;
     # tuner.budget): the same file gives the same trials on any machine.
     budget: PositiveFloat | None = Field(default=None, allow_inf_nan=False)
+    # Target both: the C1 search's budget, if not `budget` (a C1 trial simulates
+    # Mnom alone, about a tenth of a C2 trial's work).
+    c1_budget: PositiveFloat | None = Field(default=None, allow_inf_nan=False)
     timeout: PositiveFloat | None = Field(default=None, allow_inf_nan=False)  # seconds, per search
     n_jobs: PositiveInt | None = None             # cores per search (default: all, shared out
                                                   # among the workers): processes evaluating
@@ -154,6 +157,9 @@ class Study(BaseModel):
     def _consistent(self) -> "Study":
         if self.n_trials is None and self.timeout is None and self.budget is None:
             raise ValueError("set budget, n_trials or timeout (any of them) so the study ends")
+        if self.c1_budget is not None and self.target != "both":
+            raise ValueError("'c1_budget' is for target both (the C1 search of the pair); "
+                             "for one controller set 'budget'")
         if self.objectives is not None:
             if self.target == "both":
                 raise ValueError("'objectives' needs target c1 or c2 (target both runs two "
@@ -206,6 +212,13 @@ class Study(BaseModel):
     def roles(self) -> tuple[str, ...]:
         """Controllers this study tunes: ("C1",), ("C2",) or ("C1", "C2")."""
         return {"c1": ("C1",), "c2": ("C2",), "both": ("C1", "C2")}[self.target]
+
+    def role_budget(self, role: str) -> float | None:
+        """The search budget of ``role`` [run-equivalents]: ``c1_budget`` for
+        target both's C1 if set, else ``budget``."""
+        if role == "C1" and self.c1_budget is not None:
+            return self.c1_budget
+        return self.budget
 
     def objective_names(self, role: str) -> list[str]:
         return list(self.objectives) if self.objectives else [DEFAULT_OBJECTIVE[role]]
