@@ -208,3 +208,55 @@ def test_bad_acceleration_space_is_named(space, message):
 
     with pytest.raises(SpaceError, match=message):
         get_structure("pid+acc").validate_space(space)
+
+
+# --- The band-pass head (accband) ----------------------------------------------
+
+def test_band_pass_head_at_zero_gain_gives_the_motor_only_loop(reference_controller):
+    # acc_gain = 0: the head's C and D are 0, whatever acc_hz and acc_zeta.
+    structure = get_structure("pid+accband+lowpass")
+    controller = structure.controller(structure.params_of(reference_controller))
+    assert controller.parts["tool_acceleration"].silent
+    params = loop_parameters(NOMINAL.parameter_vector, controller)
+    z, u = rollout(controller.order, sensors=WITH_TOOL_ACCELERATION).run(
+        params, benchmark_inputs(6000, WITH_TOOL_ACCELERATION))
+    z0, u0 = rollout(2).run(loop_parameters(NOMINAL.parameter_vector, reference_controller),
+                            benchmark_inputs(6000))
+    assert np.array_equal(z, z0) and np.array_equal(u, u0)
+
+
+def test_band_pass_head_order_parameters_and_response(reference_controller):
+    structure = get_structure("pid+notch+accband+lowpass")
+    assert type(structure).__name__ == "ToolAccelerationBandStructure"
+    assert structure.order == 2 + 2 + 2 + 2 and structure.acceleration_order == 4
+    names = list(structure.distributions())
+    assert names[7:] == ["acc_gain", "acc_hz", "acc_zeta", "acc_lowpass1_hz",
+                         "acc_lowpass1_ratio", "acc_lowpass1_zeta"]
+    params = structure.params_of(reference_controller)
+    assert params["acc_gain"] == 0.0 and params["acc_lowpass1_ratio"] == 1.0
+    Ka, f, zeta = 80.0, 10.0, 0.3
+    params.update(acc_gain=Ka, acc_hz=f, acc_zeta=zeta)
+    part = structure.controller(params).parts["tool_acceleration"]
+    assert part.order == 4
+    # The section at its identity is 1: the part is the head, Ka (s/w^2)/(..) by Tustin.
+    w = 2 * np.pi * f
+    for hz in (0.0, 1.0, 10.0, 60.0, 900.0):
+        z = np.exp(2j * np.pi * hz * bm.SAMPLE_TIME)
+        s = 2 / bm.SAMPLE_TIME * (z - 1) / (z + 1)
+        expected = Ka * (s / w**2) / (s**2 / w**2 + 2 * zeta * s / w + 1)
+        got = (part.C @ np.linalg.solve(z * np.eye(part.order) - part.A, part.B) + part.D).item()
+        assert abs(got - expected) <= 1e-12 * max(1.0, abs(expected))
+    assert np.all(np.abs(np.linalg.eigvals(part.A)) < 1)
+
+
+@pytest.mark.parametrize("structure, space, message", [
+    ("pid+accband", {"acc_zeta": [0.0, 1.0]}, "'acc_zeta' is searched on a log scale"),
+    ("pid+accband", {"acc_gain": [1.0, 100.0]}, "'acc_gain' must hold 0"),
+    ("pid+acc", {"acc_zeta": [0.1, 1.0]}, "unknown key 'acc_zeta'"),
+])
+def test_bad_band_pass_space_is_one_line(structure, space, message):
+    from tuner.spaces import SpaceError
+
+    with pytest.raises(SpaceError, match=message) as caught:
+        get_structure(structure).validate_space(space)
+    assert "\n" not in str(caught.value)

@@ -27,6 +27,9 @@ Structures (the six families of :data:`STRUCTURES`):
     A motor structure plus tool-acceleration feedback ``Ka/(s + w0)`` times
     sections, e.g. ``pid+acc``, ``pid+notch+acc+lowpass``: ``two_sensor``
     controllers (:class:`ToolAccelerationStructure`).
+``<motor>+accband+..``
+    The same with a band-pass head ``Ka (s/w^2)/(s^2/w^2 + 2 zeta s/w + 1)``
+    (:class:`ToolAccelerationBandStructure`).
 ``leadlag``
     ``K (1 + w_i/s) (s/w_z + 1)/(s/w_p + 1)``: a PI with one lead or lag.
 ``order1`` .. ``order13``
@@ -64,7 +67,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from objectives.design import DISCRETIZATIONS
-from tuner.spaces.acceleration import ToolAccelerationStructure
+from tuner.spaces.acceleration import ToolAccelerationBandStructure, ToolAccelerationStructure
 from tuner.spaces.base import MAX_ORDER, NYQUIST_HZ, SpaceError, Structure, _show
 from tuner.spaces.lqg import LQGAccStructure, LQGStructure
 from tuner.spaces.sections import SECTION_KINDS, PIDSectionsStructure, PIDStructure, Sections
@@ -79,7 +82,8 @@ if TYPE_CHECKING:
 # of structure names is here.
 
 __all__ = ["SpaceError", "Structure", "PIDStructure", "LeadLagStructure", "OrderStructure",
-           "PIDSectionsStructure", "Sections", "ToolAccelerationStructure", "LQGStructure",
+           "PIDSectionsStructure", "Sections", "ToolAccelerationStructure",
+           "ToolAccelerationBandStructure", "LQGStructure",
            "LQGAccStructure", "SECTION_KINDS", "STRUCTURES",
            "MAX_ORDER", "NYQUIST_HZ", "DISCRETIZATIONS", "get_structure", "suggest"]
 
@@ -98,6 +102,11 @@ STRUCTURES: tuple[tuple[str, str, str, Callable[[re.Match], Structure]], ...] = 
      "e.g. pid+acc, pid+notch+acc+lowpass (two_sensor controllers)",
      lambda m: ToolAccelerationStructure(get_structure(m.group(1)),
                                          tuple(m.group(2).split("+")[1:]))),
+    (r"(.+?)\+accband((?:\+(?:" + "|".join(SECTION_KINDS) + r"))*)", "<motor>+accband+..",
+     "the same with a band-pass head Ka (s/w^2)/(s^2/w^2 + 2 zeta s/w + 1), "
+     "e.g. pid+accband+lowpass",
+     lambda m: ToolAccelerationBandStructure(get_structure(m.group(1)),
+                                             tuple(m.group(2).split("+")[1:]))),
     (r"leadlag", "leadlag", "a PI times one lead or lag", lambda m: LeadLagStructure()),
     (r"lqg", "lqg", "an LQG controller (Kalman filter and LQR, integral action) of the "
      "nominal plant, searched by its weights", lambda m: LQGStructure()),
