@@ -239,6 +239,48 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_hinf(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from objectives.controller import PROVENANCE, save
+    from objectives.evaluate import Evaluator
+    from objectives.hinf import HinfDesign
+    from tuner.provenance import provenance
+    from tuner.spaces import SpaceError
+    from tuner.study import load_study_file
+    from tuner.warm_starts import hinf_start, require_cascaded
+
+    loaded = load_study_file(args.study)
+    try:
+        require_cascaded(loaded.structure)
+    except SpaceError as exc:
+        raise InputError(f"{args.study}: {exc.message}") from None
+    design = HinfDesign(method=args.method, shaping_gain=args.shaping_gain,
+                        gamma_factor=args.gamma_factor, bandwidth_hz=args.bandwidth_hz,
+                        control_weight=args.control_weight)
+    try:
+        fit, _ = hinf_start(loaded.structure, loaded.space, design, args.order)
+    except ValueError as exc:
+        raise InputError(f"{args.study}: {exc}") from None
+    name = f"{loaded.study.structure} fitted to the H-infinity design"
+    spec = {**fit.controller.spec, "name": name,
+            "description": f"{name} ({design}, reduced to order {args.order or loaded.structure.order} "
+                           f"by balanced truncation; fit RMS {fit.rms:.3g}): python -m tuner hinf "
+                           f"{args.study}",
+            PROVENANCE: provenance(loaded.structure.name, fit.params, loaded.space).to_dict()}
+    controller = dataclasses.replace(fit.controller, spec=spec)
+    out = Path(args.out) if args.out else loaded.study.results_dir / "hinf.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save(controller, out)
+    result = Evaluator(n_jobs=args.jobs, models=loaded.models).evaluate(controller)
+    print(out)
+    print(f"fit RMS {fit.rms:.3f} (log magnitude and phase [rad] over 0.1-950 Hz)")
+    print(f"V_C2 {_number(result.V_C2)}, feasible: {'yes' if result.feasible else 'no'}"
+          + ("" if result.feasible else f" ({len(result.violations)} violations, first: "
+             f"{result.violations[0]})"))
+    return 0
+
+
 def cmd_show(args: argparse.Namespace) -> int:
     from tuner.export import summary
     from tuner.study import load_study_file
@@ -443,6 +485,36 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--c-form", choices=("sos", "ss"), default="sos",
                         help="the C code's form: second-order sections (default) or state space")
     export.set_defaults(handler=cmd_export)
+
+    hinf = commands.add_parser(
+        "hinf", help="a warm start: the study's cascaded structure fitted to an H-infinity design",
+        description="Design an H-infinity controller on the linearized nominal plant "
+                    "(objectives/hinf.py), reduce it to the structure's order by balanced "
+                    "truncation, fit the study's pid+<section>+.. structure to its frequency "
+                    "response inside the study's space, write that controller file and print its "
+                    "V_C2. List the file in the study's enqueue to start the search there "
+                    "(docs/hinf.md).",
+        epilog=_examples("hinf studies/c2_best.toml --out results/c2_best/hinf.json"))
+    hinf.add_argument("study", metavar="STUDY.toml")
+    hinf.add_argument("--out", metavar="FILE",
+                      help="controller file to write (default results/<name>/hinf.json)")
+    hinf.add_argument("--method", choices=("loop_shaping", "mixed_sensitivity"),
+                      default="loop_shaping",
+                      help="Glover-McFarlane loop shaping of the reference PID (default) or "
+                           "mixed sensitivity S/KS/SG")
+    hinf.add_argument("--shaping-gain", type=_positive_float, default=0.3, metavar="G",
+                      help="loop shaping: the weight is G times the reference PID (default 0.3)")
+    hinf.add_argument("--gamma-factor", type=_positive_float, default=1.5, metavar="F",
+                      help="loop shaping: gamma over gamma_min, > 1 (default 1.5)")
+    hinf.add_argument("--bandwidth-hz", type=_positive_float, default=3.0, metavar="HZ",
+                      help="mixed sensitivity: the sensitivity weight's bandwidth (default 3)")
+    hinf.add_argument("--control-weight", type=_positive_float, default=0.01, metavar="W",
+                      help="mixed sensitivity: the control weight, per Nm/rad (default 0.01)")
+    hinf.add_argument("--order", type=_positive_int, default=None, metavar="N",
+                      help="balanced truncation's order (default: the structure's)")
+    hinf.add_argument("--jobs", type=_positive_int, default=None, metavar="N",
+                      help="parallel runs of the evaluation (default: all cores)")
+    hinf.set_defaults(handler=cmd_hinf)
 
     show = commands.add_parser("show", help="summarize a study: trials, feasible share, best",
                                epilog=_examples("show studies/quick.toml"))

@@ -43,6 +43,36 @@ def _responses(controller: AnyController) -> np.ndarray:
     return np.array([C @ np.linalg.solve(z * eye - A, B) + D for z in _POINTS])
 
 
+def _difference(controller: AnyController, again: AnyController) -> float:
+    """The largest relative difference of the two controllers' frequency responses."""
+    ours, theirs = _responses(controller), _responses(again)
+    scale = np.maximum(np.abs(theirs), np.max(np.abs(theirs)) * 1e-9)
+    return float(np.max(np.abs(ours - theirs) / scale))
+
+
+def params_from_provenance(controller: AnyController, structure: Any,
+                           space: dict[str, Any]) -> dict[str, float] | None:
+    """The parameters a controller file's provenance gives in ``structure``
+    (a :class:`tuner.spaces.Structure`) and ``space``: when it names that
+    structure, has its parameters, and realizes the file's frequency response
+    there (within ``RESPONSE_RTOL``); else None. So a file exported from, or
+    fitted to, a study's structure (``tuner hinf``) warm-starts that study."""
+    record = provenance_of(controller)
+    if record is None or record.structure != structure.name:
+        return None
+    from tuner.spaces import SpaceError
+
+    try:
+        if set(record.parameters) != set(structure.distributions(space)):
+            return None
+        again = structure.controller(record.parameters, space)
+    except (SpaceError, ValueError):
+        return None
+    if again.sensors != controller.sensors or _difference(controller, again) > RESPONSE_RTOL:
+        return None
+    return dict(record.parameters)
+
+
 def mismatch(controller: AnyController) -> str | None:
     """Why the controller's provenance does not give its matrices, or None
     when it does (or there is no provenance)."""
@@ -60,9 +90,7 @@ def mismatch(controller: AnyController) -> str | None:
     if again.sensors != controller.sensors:
         return (f"its provenance (structure {record.structure}) reads sensors "
                 f"{', '.join(again.sensors)}, the matrices {', '.join(controller.sensors)}")
-    ours, theirs = _responses(controller), _responses(again)
-    scale = np.maximum(np.abs(theirs), np.max(np.abs(theirs)) * 1e-9)
-    difference = float(np.max(np.abs(ours - theirs) / scale))
+    difference = _difference(controller, again)
     if difference <= RESPONSE_RTOL:
         return None
     return (f"its matrices are not what its provenance (structure {record.structure}) "

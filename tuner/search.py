@@ -38,6 +38,7 @@ from tuner import ahead
 from tuner.budget import Budget
 from tuner.export import best_trial
 from tuner.objective import CONSTRAINT_ATTR, Against, Objective, constraint_attrs
+from tuner.provenance import params_from_provenance
 from tuner.records import DIVERGED_VALUE, FEASIBLE, RANKED_AS, SOURCE, STOPPED
 from tuner.runtime import Progress, StopOnInterrupt, StopRequested, record_last_run, run_settings, stopped_by
 from tuner.samplers import WarmStartCmaEs, make_sampler
@@ -158,6 +159,8 @@ def _params_in_space(loaded: LoadedStudy, controller: Controller
     study's space, else None and why (not a point of the structure, or outside
     a narrowed range)."""
     params = loaded.structure.params_of(controller, loaded.space)
+    if params is None:   # a file of this structure's (an export, tuner hinf's fit)
+        params = params_from_provenance(controller, loaded.structure, loaded.space)
     if params is None:
         return None, f"it is not a point of the structure {loaded.study.structure!r}"
     for name, d in loaded.structure.distributions(loaded.space).items():
