@@ -91,8 +91,8 @@ class HinfDesign:
     """
 
     method: str = "loop_shaping"
-    shaping_gain: float = 0.3
-    gamma_factor: float = 1.5
+    shaping_gain: float = 1.2
+    gamma_factor: float = 1.2
     bandwidth_hz: float = 3.0
     control_weight: float = 0.01
     disturbance_weight: float = 1.0

@@ -502,10 +502,10 @@ def build_parser() -> argparse.ArgumentParser:
                       default="loop_shaping",
                       help="Glover-McFarlane loop shaping of the reference PID (default) or "
                            "mixed sensitivity S/KS/SG")
-    hinf.add_argument("--shaping-gain", type=_positive_float, default=0.3, metavar="G",
-                      help="loop shaping: the weight is G times the reference PID (default 0.3)")
-    hinf.add_argument("--gamma-factor", type=_positive_float, default=1.5, metavar="F",
-                      help="loop shaping: gamma over gamma_min, > 1 (default 1.5)")
+    hinf.add_argument("--shaping-gain", type=_positive_float, default=1.2, metavar="G",
+                      help="loop shaping: the weight is G times the reference PID (default 1.2)")
+    hinf.add_argument("--gamma-factor", type=_positive_float, default=1.2, metavar="F",
+                      help="loop shaping: gamma over gamma_min, > 1 (default 1.2)")
     hinf.add_argument("--bandwidth-hz", type=_positive_float, default=3.0, metavar="HZ",
                       help="mixed sensitivity: the sensitivity weight's bandwidth (default 3)")
     hinf.add_argument("--control-weight", type=_positive_float, default=0.01, metavar="W",
