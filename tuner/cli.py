@@ -494,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "response inside the study's space, write that controller file and print its "
                     "V_C2. List the file in the study's enqueue to start the search there "
                     "(docs/hinf.md).",
-        epilog=_examples("hinf studies/c2_best.toml --out results/c2_best/hinf.json"))
+        epilog=_examples("hinf studies/c2_best.toml", "hinf studies/c2_best.toml --shaping-gain 0.8"))
     hinf.add_argument("study", metavar="STUDY.toml")
     hinf.add_argument("--out", metavar="FILE",
                       help="controller file to write (default results/<name>/hinf.json)")
