@@ -97,6 +97,13 @@ def test_the_command_writes_a_warm_start_of_the_study(c2_best, tmp_path, capsys)
     params, why = _params_in_space(c2_best, controller)
     assert params is not None, why
     assert set(params) == set(c2_best.structure.distributions(c2_best.space))
+    # A provenance that does not give the file's matrices gives no parameters.
+    spec = json.loads(out.read_text())
+    spec["D"] *= 1.01
+    tampered = tmp_path / "tampered.json"
+    tampered.write_text(json.dumps(spec))
+    params, why = _params_in_space(c2_best, load(tampered))
+    assert params is None and "not a point of the structure" in why
 
 
 def test_a_structure_that_is_not_cascaded_is_one_line_and_exit_2(tmp_path, capsys):
