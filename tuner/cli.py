@@ -259,7 +259,8 @@ def cmd_hinf(args: argparse.Namespace) -> int:
                         gamma_factor=args.gamma_factor, bandwidth_hz=args.bandwidth_hz,
                         control_weight=args.control_weight)
     try:
-        fit, _ = hinf_start(loaded.structure, loaded.space, design, args.order)
+        fit, _ = hinf_start(loaded.structure, loaded.space, design, args.order,
+                            loaded.models.nominal.parameters)   # the study's own plant
     except ValueError as exc:
         raise InputError(f"{args.study}: {exc}") from None
     name = f"{loaded.study.structure} fitted to the H-infinity design"

@@ -20,6 +20,7 @@ import scipy.optimize
 from objectives import benchmark as bm
 from objectives.controller import Controller
 from objectives.hinf import REFERENCE_PID, HinfDesign, hinf_realization
+from objectives.models import NOMINAL
 from tuner.spaces import PIDSectionsStructure, SpaceError, Structure
 
 #: The fit's frequencies [Hz]: 0.1 Hz to 95 % of Nyquist, log-spaced.
@@ -126,11 +127,13 @@ def _reference_pid() -> Controller:
 
 
 def hinf_start(structure: Structure, space: dict[str, Any], design: HinfDesign = HinfDesign(),
-               order: int | None = None) -> tuple[Fit, tuple[np.ndarray, np.ndarray, np.ndarray, float]]:
-    """The fit of ``structure`` to the H-infinity design reduced to ``order``
-    states (default: the structure's order), and that reduced controller's
-    discrete ``(A, B, C, D)``. Raises SpaceError for a structure that is not
-    cascaded, ValueError if the synthesis fails."""
+               order: int | None = None, parameters: tuple[float, ...] = NOMINAL.parameters
+               ) -> tuple[Fit, tuple[np.ndarray, np.ndarray, np.ndarray, float]]:
+    """The fit of ``structure`` to the H-infinity design (on the plant of
+    ``parameters``) reduced to ``order`` states (default: the structure's
+    order), and that reduced controller's discrete ``(A, B, C, D)``. Raises
+    SpaceError for a structure that is not cascaded, ValueError if the
+    synthesis fails."""
     require_cascaded(structure)   # before the synthesis
-    target = hinf_realization(order or structure.order, design)
+    target = hinf_realization(order or structure.order, design, parameters)
     return fit_structure(structure, space, target), target
