@@ -15,7 +15,7 @@ from pathlib import Path
 from objectives import benchmark as bm
 
 DESIGNS = Path(__file__).resolve().parent.parent / "results" / "designs"
-ORDER = ("reference_pid", "c2_pid", "c2_best", "both_best", "acc_best")
+ORDER = ("reference_pid", "c2_pid", "c2_best", "both_best", "acc_best", "acc_cascade")
 
 
 def main() -> None:

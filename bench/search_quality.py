@@ -19,12 +19,12 @@ instance ``--set restart=start`` against ``--set restart=best``: the
 setting becomes part of each row's name and of its folder names.
 
     python bench/search_quality.py --studies c2_best --seeds 1 2 3 --budget 100000 --parallel 2
-    python bench/search_quality.py --studies acc_best --seeds 1 2 3 --budget 200000 --set population=96
+    python bench/search_quality.py --studies acc_cascade --seeds 1 2 3 --budget 200000 --set population=96
     python bench/search_quality.py --studies c2_best --seeds 1 2 3 --budget 100000 --table-only
 
-For target both, ``budget`` is each search's (the C2 search, then C1's), and
-the value is the total V of the pair; otherwise it is the study's first
-objective (V_C2, or V for ``acc_best``).
+For target both, ``budget`` is the C2 search's, and the C1 search's too unless
+the file sets ``c1_budget``; the value is the total V of the pair. Otherwise it
+is the study's first objective (V_C2, or V for ``acc_best``).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import argparse
 import concurrent.futures
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -63,6 +64,7 @@ class Cell:
     @property
     def label(self) -> str:
         setting = self.setting.replace("=", "-").replace(",", "_")
+        setting = re.sub(r"[^A-Za-z0-9._-]+", "", setting)   # a file name: no / of a path value
         return f"{self.study}{'.' + setting if setting else ''}.s{self.seed}"
 
 
