@@ -346,6 +346,9 @@ def test_shipped_studies_run(tmp_path, name):
     roles = [f"{name}.c1", f"{name}.c2"] if settings.get("target") == "both" else [name]
     for role in roles:
         trials = load(tmp_path, role, database=name).get_trials()
+        if role.endswith(".c1") and len(trials) == 4:   # C2's best, evaluated after the search
+            assert trials[-1].user_attrs["source"].startswith(f"enqueued: best of {name}.c2")
+            trials = trials[:3]
         # n_trials counts trials completed and stopped early.
         assert len(trials) == 3
         assert all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials)

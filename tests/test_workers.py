@@ -282,6 +282,8 @@ def test_run_prestarts_its_workers_and_both_searches_share_them(tmp_path):
     assert "total V = 0.6 V_nom(C1, trial" in out
     for name in ("tiny.c1", "tiny.c2"):
         trials = optuna.load_study(study_name=name, storage=storage_url).trials
+        # and C1 evaluates C2's best after its search (if not one of its trials)
+        trials = [t for t in trials if "best of" not in t.user_attrs.get("source", "")]
         assert len(trials) == 6 and all(t.state in (TrialState.COMPLETE, TrialState.PRUNED)
                                         for t in trials)
     log = (tmp_path / "results" / "tiny" / "run.log").read_text()
