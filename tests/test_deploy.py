@@ -54,8 +54,10 @@ def test_sections_have_the_response_of_the_state_space(name):
 
 
 def test_c2_best_tf_form_fails_and_the_export_says_to_use_sos(evaluator, tmp_path):
-    """The known bad case: the order-9 transfer function has a denominator root
-    outside the unit circle; the sections and the state space reproduce V."""
+    """The known bad case: the order-9 transfer function's denominator, rounded,
+    moves the integrator outside the unit circle (on this design only just, but
+    V moves by 0.3 %, and in float32 a run diverges); the sections and the state
+    space reproduce V."""
     design = {"C2": load(design_file("c2_best"))}
     files, checks = deploy.write_forms("c2_best", design, tmp_path, evaluator)
     verdict = {c.form: c for c in checks}
@@ -63,13 +65,14 @@ def test_c2_best_tf_form_fails_and_the_export_says_to_use_sos(evaluator, tmp_pat
     assert verdict["ss"].V64 == verdict["ss"].V   # the same matrices, read back
     assert abs(verdict["sos"].V64 / verdict["sos"].V - 1) < deploy.FLOAT64_RTOL
     tf = verdict["tf"]
-    assert not tf.passed64 and not tf.passed and tf.radius64 > 1.0005
+    assert not tf.passed64 and not tf.passed and tf.radius64 > 1.0
+    assert abs(tf.V64 / tf.V - 1) > 1e-3 and tf.V32 is None
     warnings = [line for line in deploy.verdict_lines(checks) if line.startswith("WARNING")]
-    assert warnings == [f"WARNING: C2 tf form {tf.verdict()} against V 135.6978; use the sos form"]
+    assert warnings == [f"WARNING: C2 tf form {tf.verdict()} against V 135.2734; use the sos form"]
     assert deploy.verdicts_in(tmp_path) == deploy.verdict_lines(checks)
     table = (tmp_path / deploy.TABLE_FILE).read_text()
     assert f"**{warnings[0]}**" in table and "DC gain: inf" in table
-    assert "| sos | 135.6978 |" in table and "- zeros: 0.995765" in table
+    assert "| sos | 135.2734 |" in table and "- zeros: 0.995428+0.00269639j" in table
     with (tmp_path / deploy.PARTS_FILE).open() as file:
         (row,) = csv.DictReader(file)
     assert row["part"] == "C2" and row["order"] == "9" and row["dc_gain"] == "inf"
