@@ -151,7 +151,7 @@ def run_study(loaded: LoadedStudy, workers: int | None = None, cluster: str | No
                                                  handler)
                 if stopper.requested:
                     break
-                best_c2 = best_trial(studies["C2"]) if role == "C1" else None
+                best_c2 = best_trial(studies["C2"]) if role == "C1" and "C2" in studies else None
                 if best_c2 is not None and best_c2.params:
                     add_starts_after(studies["C1"], loaded, "C1", evaluator, [
                         (f"best of {studies['C2'].study_name}, trial {best_c2.number}",
