@@ -39,7 +39,9 @@ from tuner.compare import draw_time_overlay, evaluate_designs, summary_line
 from tuner.dashboard import dashboard_app
 
 REFERENCE = ROOT / "studies" / "reference_pid.json"
-C2_BEST = ROOT / "results" / "designs" / "c2_best" / "controller.json"
+# c2_best's design of 2026-12-15 (trial 15,549), the case the figures' margin
+# issue was about; results/designs/c2_best/ holds a later one.
+C2_BEST = ROOT / "tests" / "data" / "c2_best_2026-12-15.json"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 STUDY = """name = "{name}"
