@@ -53,8 +53,6 @@ PADE_ORDER = 2
 SHIFT = 1e-3
 #: The design methods of :class:`HinfDesign`.
 METHODS = ("loop_shaping", "mixed_sensitivity")
-#: The reference PID (BENCHMARK.md's test vector): the loop-shaping weight.
-REFERENCE_PID = {"Kp": 22.9, "Ki": 97.7, "Kd": 2.37, "Tf": 0.0042}
 #: Where the loop-shaping weight's integrator sits [rad/s] (a stable pole, so
 #: that balanced truncation's stable branch takes it; z = 1 - 5e-7 at Ts).
 INTEGRATOR_SHIFT = 1e-3
@@ -120,13 +118,13 @@ def loop_shaping_controller(design: HinfDesign = HinfDesign(),
     and its ``gamma``.
 
     The shaping weight ``W`` is ``shaping_gain`` times the reference PID
-    (continuous, its integrator at ``-INTEGRATOR_SHIFT``, see :data:`REFERENCE_PID`);
+    (continuous, its integrator at ``-INTEGRATOR_SHIFT``, see :data:`objectives.benchmark.REFERENCE_PID`);
     ``K_inf`` is the central controller that robustly stabilizes the
     normalized coprime factors of ``G W`` at ``gamma = gamma_factor gamma_min``
     (Skogestad and Postlethwaite, eq. 9.66-9.70, D = 0), from two Riccati
     equations (``scipy.linalg.solve_continuous_are``).
     """
-    Kp, Ki, Kd, Tf = (REFERENCE_PID[key] for key in ("Kp", "Ki", "Kd", "Tf"))
+    Kp, Ki, Kd, Tf = (bm.REFERENCE_PID[key] for key in ("Kp", "Ki", "Kd", "Tf"))
     pid = (control.tf([Kp], [1]) + control.tf([Ki], [1, INTEGRATOR_SHIFT])
            + control.tf([Kd, 0], [Tf, 1]))
     weight = control.ss(pid) * design.shaping_gain

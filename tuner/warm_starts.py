@@ -18,8 +18,8 @@ import numpy as np
 import scipy.optimize
 
 from objectives import benchmark as bm
-from objectives.controller import Controller
-from objectives.hinf import REFERENCE_PID, HinfDesign, hinf_realization
+from objectives.controller import Controller, from_dict
+from objectives.hinf import HinfDesign, hinf_realization
 from objectives.models import NOMINAL
 from tuner.spaces import PIDSectionsStructure, SpaceError, Structure
 
@@ -121,9 +121,7 @@ def require_cascaded(structure: Structure) -> None:
 
 
 def _reference_pid() -> Controller:
-    from objectives.controller import from_dict
-
-    return from_dict({"type": "pid", **REFERENCE_PID, "Ts": bm.SAMPLE_TIME})  # type: ignore[return-value]
+    return from_dict({**bm.REFERENCE_PID, "Ts": bm.SAMPLE_TIME})  # type: ignore[return-value]
 
 
 def hinf_start(structure: Structure, space: dict[str, Any], design: HinfDesign = HinfDesign(),
